@@ -1,0 +1,73 @@
+"""Every tunable number of SIRL in one typed config.
+
+The paper fixes only a2, b2 and c1; everything else is our choice. `docs/parameters.md`
+lists each default and the reason for it, so a change here must be mirrored there.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class MediumConfig(_Strict):
+    """The digital pheromone map (eq. 2 and the three principles)."""
+
+    a1: float = Field(1.0, gt=0, description="added at an agent's cell when it stands in the labeled area")
+    b1: float = Field(0.5, gt=0, lt=1, description="multiplies the cell of an agent standing outside it")
+    diffusion: float = Field(0.3, ge=0, le=1, description="share of a deposit added to each of the 8 neighbours")
+    decay: float = Field(0.3, ge=0, lt=1, description="fraction lost per step at occupied cells")
+    initial: float = Field(1.0, ge=0, description="pheromone on every labeled cell at step 0")
+
+
+class SensingConfig(_Strict):
+    """Attractor selection, eq. 1: C_ij ~ D(d_ij) * eps_j."""
+
+    radius: int = Field(5, ge=1, le=12, description="Chebyshev sensing radius in cells")
+    a2: float = Field(1.0, gt=0)
+    b2: float = Field(0.0)
+    c1: float = Field(0.25, gt=0)
+
+
+class RewardConfig(_Strict):
+    """Rewards: eq. 9 for the medium, the exact per-agent share of dSI, Table II for -O."""
+
+    rho1: float = Field(1.0, ge=0, description="scale of the approach reward (eq. 9)")
+    si_weight: float = Field(1.0, ge=0, description="weight of the agent's own share of dSI (times N)")
+    a3: float = Field(1.0, description="Table II: reward on entering the shape")
+    b3: float = Field(10.0, description="Table II: weight of max(dSI, 0) inside the shape")
+
+
+Neighbourhood = Literal["moore", "von_neumann", "none"]
+
+
+class SirlConfig(_Strict):
+    """The whole parameter set of one swarm run."""
+
+    medium: MediumConfig = MediumConfig()
+    sensing: SensingConfig = SensingConfig()
+    reward: RewardConfig = RewardConfig()
+    steps: int = Field(400, ge=1, description="test iterations (Algorithm 2)")
+
+    @classmethod
+    def load(cls, path: str | Path) -> "SirlConfig":
+        """Read a JSON config; a bad file names itself and the field that is wrong."""
+        try:
+            data = json.loads(Path(path).read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ConfigError(f"config {path}: {exc}") from exc
+        try:
+            return cls.model_validate(data)
+        except ValidationError as exc:
+            raise ConfigError(f"config {path}: {exc}") from exc
+
+
+class ConfigError(ValueError):
+    """A config that cannot be used; the message names the file and the field."""

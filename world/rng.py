@@ -1,0 +1,37 @@
+"""Counter-based random numbers: a draw depends on (run seed, agent id, step, stream) only.
+
+Both backends need the same draws whatever order agents are processed or messages arrive
+in, and a separate agent process must reproduce its own draws alone. A stateless hash
+(SplitMix64's finaliser) gives that, vectorised, with no generator objects per agent.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+# Streams separate independent uses of randomness at the same (seed, agent, step).
+ATTRACTOR = 1
+ACTION = 2
+START = 3
+CENTRAL = 4
+
+_M1 = np.uint64(0xBF58476D1CE4E5B9)
+_M2 = np.uint64(0x94D049BB133111EB)
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+
+
+def _mix(x: np.ndarray) -> np.ndarray:
+    x = x ^ (x >> np.uint64(30))
+    x = x * _M1
+    x = x ^ (x >> np.uint64(27))
+    x = x * _M2
+    return x ^ (x >> np.uint64(31))
+
+
+def uniform(seed, agent, step, stream: int) -> np.ndarray:
+    """Uniform floats in [0, 1), broadcast over the shapes of seed, agent and step."""
+    with np.errstate(over="ignore"):
+        h = _mix(np.asarray(seed, dtype=np.uint64) + _GOLDEN * np.uint64(stream))
+        h = _mix(h ^ (np.asarray(agent, dtype=np.uint64) + _GOLDEN))
+        h = _mix(h ^ (np.asarray(step, dtype=np.uint64) * _GOLDEN))
+    return (h >> np.uint64(11)).astype(np.float64) * (1.0 / (1 << 53))

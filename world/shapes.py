@@ -1,0 +1,166 @@
+"""Target shapes: MNIST IDX files, the shapes shipped with the project, and user images.
+
+One `--shape` syntax everywhere:
+  `4`                 a paper digit (1, 4, 2, 0, 6, 8: the t10k images of DESIGN §6)
+  `mnist:<index>`     a t10k test image: shipped, or read from `--mnist-dir DIR`
+  `png:PATH`          the user's own image; a pixel is labeled when its grey level >= 128
+  `txt:PATH`          a text grid, `#` labeled and `.` free, one row per line
+Every failure raises `ShapeError` with one line saying what and where.
+"""
+
+from __future__ import annotations
+
+import gzip
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+THRESHOLD = 128
+# digit -> t10k index of the paper's shape (../shared/data/mnist/README.md)
+PAPER_SHAPES = {1: 265, 4: 1679, 2: 1381, 0: 6264, 6: 1458, 8: 7524}
+PAPER_ORDER = (1, 4, 2, 0, 6, 8)
+IMAGES_MAGIC = 2051
+IMAGES_NAMES = ("t10k-images-idx3-ubyte.gz", "t10k-images-idx3-ubyte", "t10k-images.idx3-ubyte")
+
+
+class ShapeError(ValueError):
+    """A shape that cannot be used; the message says which input and why."""
+
+
+@dataclass(frozen=True)
+class Shape:
+    name: str
+    labeled: np.ndarray  # (H, W) bool
+
+    @property
+    def agents(self) -> int:
+        return int(self.labeled.sum())
+
+    @property
+    def grid(self) -> tuple[int, int]:
+        return self.labeled.shape
+
+
+def read_idx(path: str | Path) -> np.ndarray:
+    """Read an IDX file (gzip or raw) of unsigned bytes into an array of its dimensions."""
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+        if raw[:2] == b"\x1f\x8b":
+            raw = gzip.decompress(raw)
+    except (OSError, EOFError, gzip.BadGzipFile) as exc:
+        raise ShapeError(f"{path}: cannot read IDX file ({exc})") from exc
+    if len(raw) < 4 or raw[0] != 0 or raw[1] != 0 or raw[2] != 0x08:
+        raise ShapeError(f"{path}: not an unsigned-byte IDX file (magic {raw[:4].hex() or 'missing'})")
+    ndim = raw[3]
+    header = 4 + 4 * ndim
+    if ndim == 0 or len(raw) < header:
+        raise ShapeError(f"{path}: truncated IDX header")
+    dims = tuple(int.from_bytes(raw[4 + 4 * i: 8 + 4 * i], "big") for i in range(ndim))
+    if len(raw) - header != int(np.prod(dims)):
+        raise ShapeError(f"{path}: IDX body holds {len(raw) - header} bytes, dims {dims} need {int(np.prod(dims))}")
+    return np.frombuffer(raw, dtype=np.uint8, offset=header).reshape(dims)
+
+
+def binarise(image: np.ndarray) -> np.ndarray:
+    return np.asarray(image) >= THRESHOLD
+
+
+def read_mnist_images(directory: str | Path) -> np.ndarray:
+    """The t10k images (10000, 28, 28) from a directory holding the IDX file."""
+    directory = Path(directory)
+    for name in IMAGES_NAMES:
+        if (directory / name).is_file():
+            path = directory / name
+            break
+    else:
+        raise ShapeError(f"--mnist-dir {directory}: no {' or '.join(IMAGES_NAMES)} there")
+    images = read_idx(path)
+    magic = 0x0800 + images.ndim  # unsigned bytes, then the number of dimensions
+    if magic != IMAGES_MAGIC:
+        raise ShapeError(f"{path}: wrong IDX magic {magic} (t10k images have {IMAGES_MAGIC})")
+    return images
+
+
+def shipped() -> dict[str, np.ndarray]:
+    """The shipped subset of t10k: `index`, `label` and binarised `labeled` (K, 28, 28)."""
+    with resources.files("world").joinpath("data/shapes.npz").open("rb") as fh:
+        data = np.load(fh)
+        bits = np.unpackbits(data["bits"], axis=1)[:, : 28 * 28].astype(bool)
+        return {"index": data["index"], "label": data["label"], "labeled": bits.reshape(-1, 28, 28)}
+
+
+def _mnist(index: int, mnist_dir: str | Path | None) -> np.ndarray:
+    if mnist_dir is not None:
+        images = read_mnist_images(mnist_dir)
+        if not 0 <= index < len(images):
+            raise ShapeError(f"mnist:{index}: index out of range 0..{len(images) - 1}")
+        return binarise(images[index])
+    table = shipped()
+    hit = np.flatnonzero(table["index"] == index)
+    if hit.size == 0:
+        raise ShapeError(f"mnist:{index} is not shipped with the project; pass --mnist-dir DIR holding the t10k IDX files")
+    return table["labeled"][hit[0]]
+
+
+def _png(path: Path) -> np.ndarray:
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as img:
+            return binarise(np.asarray(img.convert("L")))
+    except (OSError, UnidentifiedImageError) as exc:
+        raise ShapeError(f"png:{path}: cannot read image ({exc})") from exc
+
+
+def _text(path: Path) -> np.ndarray:
+    try:
+        lines = [ln.rstrip("\r\n") for ln in path.read_text().splitlines() if ln.strip()]
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ShapeError(f"txt:{path}: cannot read text grid ({exc})") from exc
+    if not lines:
+        raise ShapeError(f"txt:{path}: the grid has no rows")
+    width = len(lines[0])
+    for row, line in enumerate(lines, 1):
+        if len(line) != width:
+            raise ShapeError(f"txt:{path}: row {row} has {len(line)} cells, row 1 has {width}")
+        bad = set(line) - {"#", "."}
+        if bad:
+            raise ShapeError(f"txt:{path}: row {row} holds {sorted(bad)}; only '#' and '.' are allowed")
+    return np.array([[c == "#" for c in line] for line in lines], dtype=bool)
+
+
+def load_shape(spec: str, mnist_dir: str | Path | None = None) -> Shape:
+    """Parse one `--shape` value (see the module docstring)."""
+    spec = str(spec).strip()
+    kind, _, arg = spec.partition(":")
+    if not arg:
+        if not spec.isdigit() or int(spec) not in PAPER_SHAPES:
+            raise ShapeError(
+                f"--shape {spec!r}: expected a paper digit {sorted(PAPER_SHAPES)}, mnist:<index>, png:PATH or txt:PATH"
+            )
+        labeled, name = _mnist(PAPER_SHAPES[int(spec)], None), spec
+    elif kind == "mnist":
+        if not arg.isdigit():
+            raise ShapeError(f"--shape {spec!r}: the t10k index must be a non-negative integer")
+        labeled, name = _mnist(int(arg), mnist_dir), spec
+    elif kind == "png":
+        labeled, name = _png(Path(arg)), spec
+    elif kind == "txt":
+        labeled, name = _text(Path(arg)), spec
+    else:
+        raise ShapeError(f"--shape {spec!r}: unknown kind {kind!r} (use mnist:, png: or txt:)")
+    return validate(Shape(name, labeled))
+
+
+def validate(shape: Shape, agents: int | None = None) -> Shape:
+    """A usable shape has a labeled cell and room for its agents plus one free cell to move into."""
+    count = shape.agents if agents is None else agents
+    cells = shape.labeled.size
+    if shape.agents == 0:
+        raise ShapeError(f"shape {shape.name}: no labeled cell (nothing to form)")
+    if count >= cells:
+        raise ShapeError(f"shape {shape.name}: {count} agents do not fit a {shape.grid[0]}x{shape.grid[1]} grid with a free cell")
+    return shape

@@ -1,0 +1,159 @@
+"""The in-process backend: R independent swarms on one shape, stepped together as arrays.
+
+One step (DESIGN §2): `sense` builds every agent's view (neighbours, labeled bit, pheromone
+window, attractor drawn from (seed, agent id, step)); a policy returns priorities and
+actions; `advance` keeps only the conflict-avoidance winners' moves, resolves all moves at
+once, updates the medium and records SI. The distributed world runs the same functions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from agent import attractor as attr
+from agent.state import local_state
+from pheromone_server import medium
+from world import rng, rules
+from world.grid import window_offsets, windows
+from world.config import Neighbourhood, SirlConfig
+from world.shapes import Shape
+
+def random_start(labeled: np.ndarray, agents: int, seed: int) -> np.ndarray:
+    """(agents, 2) distinct cells drawn uniformly over the whole grid from the run seed."""
+    cells = np.random.default_rng([seed, rng.START]).permutation(labeled.size)[:agents]
+    return np.stack(np.unravel_index(cells, labeled.shape), axis=-1).astype(np.int64)
+
+
+@dataclass
+class View:
+    """What the agents of every run know at the start of a step (and, for central
+    baselines, the whole world)."""
+
+    step: int
+    seeds: np.ndarray        # (R,)
+    ids: np.ndarray          # (N,)
+    pos: np.ndarray          # (R, N, 2)
+    alive: np.ndarray        # (R, N)
+    occ: np.ndarray          # (R, H, W) agent index or EMPTY
+    block: np.ndarray        # (R, N, 9) agent index in each 3x3 block (rules.around)
+    labeled: np.ndarray      # (H, W)
+    pheromone: np.ndarray    # (R, H, W)
+    attractor: np.ndarray    # (R, N, 2) absolute cell, valid where has_attractor
+    has_attractor: np.ndarray
+    nbrs: np.ndarray         # (R, N, 4)
+    inside: np.ndarray       # (R, N) standing in the labeled area
+    state: np.ndarray        # (R, N, 7) float32
+    radius: int
+
+
+@dataclass
+class Outcome:
+    """What a step did, for rewards and counters."""
+
+    acted: np.ndarray
+    moved: np.ndarray
+    prev_pos: np.ndarray
+    pos: np.ndarray
+    was_in: np.ndarray
+    now_in: np.ndarray
+    si: np.ndarray
+
+
+class Policy(Protocol):
+    """Anything that maps a view to (priority, action), both (R, N)."""
+
+    neighbourhood: Neighbourhood
+
+    def decide(self, view: View) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+def perceive(step: int, seeds, ids, pos, alive, block, inside, window, cfg: SirlConfig):
+    """From what an agent senses to what it knows: its attractor (eq. 1, drawn from
+    (seed, id, step)), neighbour bits and 7-number state. Batched (R, N); an agent process
+    calls it with R = N = 1, the simulator with the whole swarm.
+
+    block: (R, N, 9) rules.around; window: (R, N, side, side) candidate pheromone.
+    """
+    radius = cfg.sensing.radius
+    u = rng.uniform(np.asarray(seeds)[:, None], np.asarray(ids)[None, :], step, rng.ATTRACTOR)
+    pick = attr.choose(window, u, cfg.sensing)
+    has = (pick != attr.NONE) & alive
+    rel = np.where(has[..., None], window_offsets(radius)[np.maximum(pick, 0)], 0)
+    nbrs = rules.neighbours(block)
+    return pos + rel, has, nbrs, local_state(nbrs, rel, inside, radius)
+
+
+def sense(step, seeds, ids, pos, alive, occ, labeled, pheromone, cfg: SirlConfig) -> View:
+    """Every alive agent's view of this step, from the whole world (in-process backend)."""
+    window = windows(medium.candidates(pheromone, occ != rules.EMPTY), pos, cfg.sensing.radius)
+    block = rules.around(occ, pos)
+    inside = rules.on_labeled(labeled, pos)
+    target, has, nbrs, state = perceive(step, seeds, ids, pos, alive, block, inside, window, cfg)
+    return View(step, seeds, ids, pos, alive, occ, block, labeled, pheromone, target, has, nbrs, inside,
+                state, cfg.sensing.radius)
+
+
+class Simulator:
+    def __init__(self, shape: Shape, cfg: SirlConfig, seeds, start: np.ndarray | None = None):
+        self.shape, self.cfg = shape, cfg
+        self.labeled = shape.labeled
+        self.seeds = np.asarray(seeds, dtype=np.uint64).reshape(-1)
+        runs, n = len(self.seeds), shape.agents
+        if start is None:
+            start = np.stack([random_start(self.labeled, n, int(s)) for s in self.seeds])
+        self.pos = np.asarray(start, dtype=np.int64).reshape(runs, -1, 2).copy()
+        self.ids = np.arange(self.pos.shape[1], dtype=np.int64)
+        self.alive = np.ones(self.pos.shape[:2], dtype=bool)
+        self.pheromone = medium.initial_map(self.labeled, runs, cfg.medium)
+        self.t = 0
+
+    @property
+    def occ(self) -> np.ndarray:
+        return rules.occupancy(self.pos, self.alive, self.labeled.shape)
+
+    def si(self) -> np.ndarray:
+        return rules.similarity(self.labeled, self.pos, self.alive)
+
+    def sense(self) -> View:
+        return sense(self.t, self.seeds, self.ids, self.pos, self.alive, self.occ, self.labeled,
+                     self.pheromone, self.cfg)
+
+    def advance(self, view: View, priority: np.ndarray, action: np.ndarray,
+                neighbourhood: Neighbourhood) -> Outcome:
+        acted = rules.winners(priority, self.ids, view.block, view.alive, neighbourhood)
+        action = np.where(acted, action, rules.STOP)
+        new_pos, moved = rules.resolve_moves(view.pos, action, priority, self.ids, view.occ, view.alive)
+        occupied = rules.occupancy(new_pos, self.alive, self.labeled.shape) != rules.EMPTY
+        self.pheromone = medium.update(self.pheromone, occupied, self.labeled, self.cfg.medium)
+        self.pos, self.t = new_pos, self.t + 1
+        now_in = rules.on_labeled(self.labeled, new_pos)
+        return Outcome(acted, moved, view.pos, new_pos, view.inside, now_in, self.si())
+
+    def run(self, policy: Policy, steps: int, record: bool = False) -> "Trajectory":
+        si = np.zeros((len(self.seeds), steps))
+        moves = np.zeros(len(self.seeds), dtype=np.int64)
+        frames = [self.pos.copy()] if record else []
+        for t in range(steps):
+            view = self.sense()
+            priority, action = policy.decide(view)
+            out = self.advance(view, priority, action, policy.neighbourhood)
+            si[:, t] = out.si
+            moves += out.moved.sum(axis=-1)
+            if record:
+                frames.append(self.pos.copy())
+        return Trajectory(si, moves, np.stack(frames, axis=1) if record else None)
+
+
+@dataclass
+class Trajectory:
+    si: np.ndarray               # (R, T) SI after each step
+    moves: np.ndarray            # (R,) successful moves in total
+    frames: np.ndarray | None    # (R, T + 1, N, 2) positions, when recorded
+
+    def steps_to(self, level: float) -> list[int | None]:
+        """First step (1-based) at which SI reached `level`, per run; None if never."""
+        hit = self.si >= level - 1e-12
+        return [int(np.argmax(h)) + 1 if h.any() else None for h in hit]
