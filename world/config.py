@@ -48,12 +48,35 @@ class RewardConfig(_Strict):
 Neighbourhood = Literal["moore", "von_neumann", "none"]
 
 
+class NetConfig(_Strict):
+    """Sizes of the Evaluation and Behavior nets (the paper does not give them)."""
+
+    hidden: int = Field(64, ge=4, le=1024)
+    layers: int = Field(2, ge=1, le=4)
+
+
+class TrainConfig(_Strict):
+    """Algorithm 1 and the virtual agent's momentum SGD (eqs. 10-11)."""
+
+    lr: float = Field(3e-3, gt=0)
+    momentum: float = Field(0.9, ge=0, lt=1)
+    gamma: float = Field(0.9, ge=0, le=1, description="discount of the Behavior Module's A2C")
+    gamma2: float = Field(0.0, ge=0, le=1, description="discount of the Evaluation target (paper: 0 is best)")
+    entropy: float = Field(0.01, ge=0)
+    t_max: int = Field(30, ge=1, description="longest session, in steps")
+    target_period: int = Field(10, ge=1, description="rounds between target-net syncs")
+    rounds: int = Field(300, ge=1)
+    runs: int = Field(16, ge=1, description="samples played side by side in one round")
+
+
 class SirlConfig(_Strict):
     """The whole parameter set of one swarm run."""
 
     medium: MediumConfig = MediumConfig()
     sensing: SensingConfig = SensingConfig()
     reward: RewardConfig = RewardConfig()
+    net: NetConfig = NetConfig()
+    train: TrainConfig = TrainConfig()
     steps: int = Field(400, ge=1, description="test iterations (Algorithm 2)")
 
     @classmethod

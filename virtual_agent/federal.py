@@ -1,0 +1,48 @@
+"""The virtual agent's core (eqs. 10-11): average the gradients of the N_t participating
+agents, then momentum SGD, v <- rho v - lr mean_i(g_i), theta <- theta + v.
+
+Parameters carry a version that grows by one per update, so a late joiner or a bus
+subscriber can tell stale weights from fresh ones. The bus service wraps this class.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+class VirtualAgent:
+    def __init__(self, params: dict[str, torch.Tensor], lr: float, momentum: float, version: int = 0):
+        self.params = {k: v.detach().clone() for k, v in params.items()}
+        self.velocity = {k: torch.zeros_like(v) for k, v in self.params.items()}
+        self.lr, self.momentum, self.version = lr, momentum, version
+
+    def apply(self, grads: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+        """One federal update from the gradients of the participating agents."""
+        if not grads:
+            raise ValueError("a federal update needs the gradients of at least one agent")
+        for name, theta in self.params.items():
+            missing = [i for i, g in enumerate(grads) if name not in g]
+            if missing:
+                raise ValueError(f"gradient of agent #{missing[0]} lacks parameter {name!r}")
+            mean = torch.stack([g[name].to(theta.dtype) for g in grads]).mean(dim=0)
+            if mean.shape != theta.shape:
+                raise ValueError(f"gradient for {name!r} has shape {tuple(mean.shape)}, parameter {tuple(theta.shape)}")
+            self.velocity[name].mul_(self.momentum).sub_(self.lr * mean)
+            theta.add_(self.velocity[name])
+        self.version += 1
+        return self.params
+
+    def state(self) -> dict:
+        return {"params": self.params, "velocity": self.velocity, "version": self.version}
+
+    def load_state(self, state: dict) -> None:
+        for key in ("params", "velocity"):
+            if set(state[key]) != set(self.params):
+                raise ValueError(f"checkpoint {key} hold {sorted(state[key])}, the nets need {sorted(self.params)}")
+            for name, value in state[key].items():
+                if value.shape != self.params[name].shape:
+                    raise ValueError(f"checkpoint {key}[{name!r}] has shape {tuple(value.shape)}, "
+                                     f"the nets need {tuple(self.params[name].shape)}")
+        self.params = {k: v.clone() for k, v in state["params"].items()}
+        self.velocity = {k: v.clone() for k, v in state["velocity"].items()}
+        self.version = int(state["version"])
