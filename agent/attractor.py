@@ -56,8 +56,9 @@ def choose(window: np.ndarray, u: np.ndarray, cfg: SensingConfig) -> np.ndarray:
 
 
 def _count_below(cum: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """How many entries of each row of `cum` lie below x: the inverse-CDF index."""
-    below = (cum < x[..., None]).view(np.uint8)
+    """How many entries of each row of `cum` are <= x: the inverse-CDF index. `<=`, not `<`,
+    so that x = 0 (u = 0) skips leading zero weights instead of picking a non-candidate."""
+    below = (cum <= x[..., None]).view(np.uint8)
     return (below @ np.ones(cum.shape[-1], dtype=np.int64)).astype(np.int64)
 
 
@@ -72,7 +73,7 @@ def _choose_log(window: np.ndarray, u: np.ndarray, cfg: SensingConfig) -> np.nda
         logw = np.log(window) + log_kernel(cfg)
     w = np.exp(logw - logw.max(axis=-1, keepdims=True))
     cum = np.cumsum(w, axis=-1)
-    return np.minimum((cum < (u * cum[..., -1])[..., None]).sum(axis=-1), window.shape[-1] - 1)
+    return np.minimum((cum <= (u * cum[..., -1])[..., None]).sum(axis=-1), window.shape[-1] - 1)
 
 
 def probabilities(window: np.ndarray, cfg: SensingConfig) -> np.ndarray:
