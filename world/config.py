@@ -84,12 +84,13 @@ class SirlConfig(_Strict):
         """Read a JSON config; a bad file names itself and the field that is wrong."""
         try:
             data = json.loads(Path(path).read_text())
-        except (OSError, json.JSONDecodeError) as exc:
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise ConfigError(f"config {path}: {exc}") from exc
         try:
             return cls.model_validate(data)
-        except ValidationError as exc:
-            raise ConfigError(f"config {path}: {exc}") from exc
+        except ValidationError as exc:  # one line per config, one clause per wrong field
+            fields = "; ".join(f"{'.'.join(map(str, e['loc'])) or '(top level)'}: {e['msg']}" for e in exc.errors())
+            raise ConfigError(f"config {path}: {fields}") from exc
 
 
 class ConfigError(ValueError):
