@@ -100,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
         report = evaluate(args.method, shape, args.runs, args.steps or cfg.steps, args.seed, cfg)
         wall = time.perf_counter() - t0
     except (ShapeError, ConfigError, MethodError, ValueError) as exc:
-        console.print(f"error: {exc}", style="bold red", highlight=False)
+        console.print(f"error: {exc}", style="bold red", highlight=False, markup=False, soft_wrap=True)
         return 2
     Console().print(summary_table(report, wall))
     if args.json:
@@ -110,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
         from deploy.plots import plot_reports
 
         for path in plot_reports([report], args.plot):
-            console.print(f"wrote {path}")
+            console.print(f"wrote {path}", markup=False, soft_wrap=True)
     return 0
 
 
