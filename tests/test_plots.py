@@ -1,0 +1,102 @@
+"""deploy/plots.py: the PNGs exist, are valid images of sensible size and carry content,
+from the API, its CLI and deploy.evaluate --plot."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from deploy.evaluate import evaluate
+from deploy.plots import plot_reports
+from world.config import SirlConfig
+from world.shapes import load_shape
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _check_png(path: Path) -> np.ndarray:
+    assert path.is_file() and path.suffix == ".png"
+    with Image.open(path) as img:
+        img.verify()
+    with Image.open(path) as img:
+        assert img.format == "PNG"
+        w, h = img.size
+        assert 300 <= w <= 2000 and 300 <= h <= 2000, img.size
+        pixels = np.asarray(img.convert("RGB"))
+    assert len(np.unique(pixels.reshape(-1, 3), axis=0)) > 10, "an empty canvas"
+    return pixels
+
+
+@pytest.fixture(scope="module")
+def reports() -> list[dict]:
+    shape = load_shape("1")
+    cfg = SirlConfig()
+    return [evaluate(m, shape, 2, 60, 0, cfg) for m in ("dc", "oracle")] + [evaluate("dc", shape, 1, 10, 9, cfg)]
+
+
+def test_plot_reports(tmp_path: Path, reports: list[dict]) -> None:
+    paths = plot_reports(reports, tmp_path / "png")
+    names = [p.name for p in paths]
+    assert names == ["si_1.png", "formation_dc_1.png", "formation_oracle_1.png", "formation_dc_1_2.png"]
+    for path in paths:
+        _check_png(path)
+
+
+def test_formation_colours(tmp_path: Path, reports: list[dict]) -> None:
+    """The Oracle run is fully formed: agents on target (green), none off (red)."""
+    oracle = reports[1]
+    assert oracle["runs"][0]["final_si"] == 1.0
+    pixels = _check_png(plot_reports([oracle], tmp_path)[1]).astype(int)
+    green = (pixels[..., 1] > 100) & (pixels[..., 0] < 80) & (pixels[..., 2] < 80)
+    red = (pixels[..., 0] > 180) & (pixels[..., 1] < 80) & (pixels[..., 2] < 80)
+    assert green.sum() > 200
+    assert red.sum() < green.sum() / 4  # only the legend's marker
+
+
+def test_txt_shape_names_are_safe(tmp_path: Path) -> None:
+    path = tmp_path / "my shape.txt"
+    path.write_text("......\n.##...\n.##...\n......\n")
+    report = evaluate("dc", load_shape(f"txt:{path}"), 2, 12, 0, SirlConfig())
+    paths = plot_reports([report], tmp_path / "out")
+    assert all(p.parent == tmp_path / "out" for p in paths) and len(paths) == 2
+    for p in paths:
+        _check_png(p)
+
+
+def test_no_reports(tmp_path: Path) -> None:
+    with pytest.raises(ValueError):
+        plot_reports([], tmp_path)
+
+
+def test_cli(tmp_path: Path, reports: list[dict]) -> None:
+    files = []
+    for i, report in enumerate(reports[:2]):
+        files.append(tmp_path / f"r{i}.json")
+        files[-1].write_text(json.dumps(report))
+    proc = subprocess.run([sys.executable, "-m", "deploy.plots", *map(str, files), "--out", str(tmp_path / "o")],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    written = [Path(line.removeprefix("wrote ")) for line in proc.stdout.splitlines()]
+    assert len(written) == 3
+    for p in written:
+        _check_png(p)
+    (tmp_path / "bad.json").write_text("{")
+    proc = subprocess.run([sys.executable, "-m", "deploy.plots", str(tmp_path / "bad.json"), "--out", str(tmp_path)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and proc.stderr.startswith("error: ") and "Traceback" not in proc.stderr
+
+
+def test_evaluate_plot_flag(tmp_path: Path) -> None:
+    proc = subprocess.run([sys.executable, "-m", "deploy.evaluate", "--method", "oracle", "--shape", "1", "--runs", "1",
+                           "--steps", "20", "--plot", str(tmp_path / "p")], cwd=ROOT, capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert sorted(p.name for p in (tmp_path / "p").iterdir()) == ["formation_oracle_1.png", "si_1.png"]
+    for p in (tmp_path / "p").iterdir():
+        _check_png(p)
