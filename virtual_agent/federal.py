@@ -20,14 +20,23 @@ class VirtualAgent:
         """One federal update from the gradients of the participating agents."""
         if not grads:
             raise ValueError("a federal update needs the gradients of at least one agent")
+        mean = {}
         for name, theta in self.params.items():
             missing = [i for i, g in enumerate(grads) if name not in g]
             if missing:
                 raise ValueError(f"gradient of agent #{missing[0]} lacks parameter {name!r}")
-            mean = torch.stack([g[name].to(theta.dtype) for g in grads]).mean(dim=0)
-            if mean.shape != theta.shape:
-                raise ValueError(f"gradient for {name!r} has shape {tuple(mean.shape)}, parameter {tuple(theta.shape)}")
-            self.velocity[name].mul_(self.momentum).sub_(self.lr * mean)
+            mean[name] = torch.stack([g[name].to(theta.dtype) for g in grads]).mean(dim=0)
+        return self.step(mean)
+
+    def step(self, mean: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Momentum SGD on an already averaged gradient (the in-process trainer computes
+        the mean over agents in one backward pass, which is the same quantity)."""
+        for name, theta in self.params.items():
+            if mean[name].shape != theta.shape:
+                raise ValueError(f"gradient for {name!r} has shape {tuple(mean[name].shape)}, "
+                                 f"parameter {tuple(theta.shape)}")
+        for name, theta in self.params.items():
+            self.velocity[name].mul_(self.momentum).sub_(self.lr * mean[name])
             theta.add_(self.velocity[name])
         self.version += 1
         return self.params

@@ -22,7 +22,7 @@ class MediumConfig(_Strict):
 
     a1: float = Field(1.0, gt=0, description="added at an agent's cell when it stands in the labeled area")
     b1: float = Field(0.5, gt=0, lt=1, description="multiplies the cell of an agent standing outside it")
-    diffusion: float = Field(0.3, ge=0, le=1, description="share of a deposit added to each of the 8 neighbours")
+    diffusion: float = Field(0.0, ge=0, le=1, description="share of a deposit added to each of the 8 neighbours")
     decay: float = Field(0.3, ge=0, lt=1, description="fraction lost per step at occupied cells")
     initial: float = Field(1.0, ge=0, description="pheromone on every labeled cell at step 0")
 
@@ -39,8 +39,8 @@ class SensingConfig(_Strict):
 class RewardConfig(_Strict):
     """Rewards: eq. 9 for the medium, the exact per-agent share of dSI, Table II for -O."""
 
-    rho1: float = Field(1.0, ge=0, description="scale of the approach reward (eq. 9)")
-    si_weight: float = Field(1.0, ge=0, description="weight of the agent's own share of dSI (times N)")
+    rho1: float = Field(2.5, ge=0, description="scale of the approach reward (eq. 9)")
+    si_weight: float = Field(2.0, ge=0, description="weight of the agent's own share of dSI (times N)")
     a3: float = Field(1.0, description="Table II: reward on entering the shape")
     b3: float = Field(10.0, description="Table II: weight of max(dSI, 0) inside the shape")
 
@@ -58,7 +58,7 @@ class NetConfig(_Strict):
 class TrainConfig(_Strict):
     """Algorithm 1 and the virtual agent's momentum SGD (eqs. 10-11)."""
 
-    lr: float = Field(3e-3, gt=0)
+    lr: float = Field(0.03, gt=0)
     momentum: float = Field(0.9, ge=0, lt=1)
     gamma: float = Field(0.9, ge=0, le=1, description="discount of the Behavior Module's A2C")
     gamma2: float = Field(0.0, ge=0, le=1, description="discount of the Evaluation target (paper: 0 is best)")

@@ -97,7 +97,10 @@ def sense(step, seeds, ids, pos, alive, occ, labeled, pheromone, cfg: SirlConfig
 
 
 class Simulator:
-    def __init__(self, shape: Shape, cfg: SirlConfig, seeds, start: np.ndarray | None = None):
+    def __init__(self, shape: Shape, cfg: SirlConfig, seeds, start: np.ndarray | None = None,
+                 pheromone: np.ndarray | None = None):
+        """R = len(seeds) runs; `start` (R, N, 2) and `pheromone` (R, H, W) resume recorded
+        configurations (training samples), else random starts and the initial map."""
         self.shape, self.cfg = shape, cfg
         self.labeled = shape.labeled
         self.seeds = np.asarray(seeds, dtype=np.uint64).reshape(-1)
@@ -107,7 +110,8 @@ class Simulator:
         self.pos = np.asarray(start, dtype=np.int64).reshape(runs, -1, 2).copy()
         self.ids = np.arange(self.pos.shape[1], dtype=np.int64)
         self.alive = np.ones(self.pos.shape[:2], dtype=bool)
-        self.pheromone = medium.initial_map(self.labeled, runs, cfg.medium)
+        self.pheromone = (medium.initial_map(self.labeled, runs, cfg.medium) if pheromone is None
+                          else np.asarray(pheromone, dtype=np.float64).copy())
         self.t = 0
 
     @property

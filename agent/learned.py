@@ -1,0 +1,86 @@
+"""The learned methods of the paper as policies over the simulator's view.
+
+A variant fixes what differs between SIRL and its ablations: the conflict-avoidance
+neighbourhood, the net input (own state, the Moore block of states for JL, own
+coordinates instead of the attractor for -O), whether an Evaluation Module is trained,
+and which reward the Behavior Module learns from.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import numpy as np
+import torch
+
+from agent import state as local
+from agent.nets import Brain
+from world import rng, rules
+from world.config import Neighbourhood
+from world.simulator import View
+
+# Priorities and logits are rounded before they are compared, so that a one-row forward
+# pass (an agent process) and a batched one (the simulator) take the same decisions even
+# where the two kernels differ in the last bits.
+DECIMALS = 6
+
+
+@dataclass(frozen=True)
+class Variant:
+    name: str
+    neighbourhood: Neighbourhood
+    evaluation: bool  # trains and uses an Evaluation Module (priorities)
+    stigmergy: bool = True  # False (-O): own coordinates replace the attractor, Table II reward
+    block: bool = False  # JL: the input is the Moore block of local states
+
+    @property
+    def input_size(self) -> int:
+        return 9 * local.SIZE if self.block else local.SIZE
+
+
+VARIANTS = {v.name: v for v in [
+    Variant("sirl", "moore", evaluation=True),
+    Variant("sirl-a", "von_neumann", evaluation=True),
+    Variant("sirl-ws", "none", evaluation=True),
+    Variant("irl", "none", evaluation=False),
+    Variant("jl", "none", evaluation=False, block=True),
+    Variant("irl-o", "none", evaluation=False, stigmergy=False),
+    Variant("jl-o", "none", evaluation=False, stigmergy=False, block=True),
+]}
+
+
+def inputs(view: View, variant: Variant) -> np.ndarray:
+    """The net input of every agent, (R, N, input_size)."""
+    own = view.state if variant.stigmergy else local.own_coordinates(view.state, view.pos, view.labeled.shape)
+    if not variant.block:
+        return own
+    # own and the 8 neighbours' states, row-major over the 3x3 block, zeros where empty
+    present = view.block != rules.EMPTY
+    idx = np.where(present, view.block, 0)
+    stacked = np.where(present[..., None], own[np.arange(own.shape[0])[:, None, None], idx], 0.0)
+    return stacked.reshape(*own.shape[:2], -1).astype(np.float32)
+
+
+def sample_actions(logits: torch.Tensor, view: View) -> np.ndarray:
+    """Draw actions from softmax(logits) with the counter-based generator (seed, id, step)."""
+    probs = torch.softmax(logits.double(), dim=-1).numpy().round(DECIMALS)
+    cum = np.cumsum(probs, axis=-1)
+    u = rng.uniform(view.seeds[:, None], view.ids[None, :], view.step, rng.ACTION) * cum[..., -1]
+    return np.minimum((cum < u[..., None]).sum(axis=-1), probs.shape[-1] - 1)
+
+
+class LearnedPolicy:
+    """A trained (or training) brain acting for every agent of the view."""
+
+    def __init__(self, brain: Brain, variant: Variant, greedy: bool = True):
+        self.brain, self.variant, self.greedy = brain, variant, greedy
+        self.neighbourhood = variant.neighbourhood
+
+    def decide(self, view: View):
+        x = torch.from_numpy(inputs(view, self.variant))
+        priority, logits = self.brain.priority_and_logits(x)
+        if self.greedy:
+            action = np.argmax(logits.double().numpy().round(DECIMALS), axis=-1)
+        else:
+            action = sample_actions(logits, view)
+        priority = priority.double().numpy().round(DECIMALS) if self.variant.evaluation else np.zeros(action.shape)
+        return priority, action

@@ -1,0 +1,84 @@
+"""The training sample set of Algorithm 1: swarm configurations (positions and pheromone
+map) recorded at many steps of formation runs of the digit "4".
+
+Produced by the DC baseline (a hand-set policy, so the set does not depend on any net) from
+random starts: `runs` runs of `steps` steps, keeping every `every`-th step from step 0,
+which spans fresh random starts to well-formed swarms. Stored compactly in an .npz: cells
+as uint8, pheromone as float16. Same seed, same file.
+
+  python -m deploy.samples --seed 0 --out runs/samples-4.npz
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from agent.handset import DC
+from world.config import SirlConfig
+from world.shapes import load_shape
+from world.simulator import Simulator
+
+FORMAT = 1
+
+
+@dataclass
+class Samples:
+    shape: str
+    pos: np.ndarray        # (S, N, 2) int64
+    pheromone: np.ndarray  # (S, H, W) float64
+
+    def __len__(self) -> int:
+        return len(self.pos)
+
+
+def generate(seed: int, cfg: SirlConfig, shape: str = "4", runs: int = 75, steps: int = 400,
+             every: int = 4) -> Samples:
+    sim = Simulator(load_shape(shape), cfg, np.arange(runs) + seed * 1000)
+    policy, pos, pher = DC(), [], []
+    for t in range(steps):
+        if t % every == 0:
+            pos.append(sim.pos.copy())
+            pher.append(sim.pheromone.copy())
+        view = sim.sense()
+        sim.advance(view, *policy.decide(view), policy.neighbourhood)
+    n = sim.pos.shape[1]
+    return Samples(shape, np.concatenate(pos).reshape(-1, n, 2),
+                   np.concatenate(pher).reshape(-1, *sim.labeled.shape))
+
+
+def save(samples: Samples, path: str | Path, seed: int) -> None:
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(path, format=FORMAT, shape=samples.shape, seed=seed, pos=samples.pos.astype(np.uint8),
+                        pheromone=samples.pheromone.astype(np.float16))
+
+
+def load(path: str | Path) -> Samples:
+    try:
+        with np.load(path) as data:
+            if int(data["format"]) != FORMAT:
+                raise ValueError(f"format {int(data['format'])}, expected {FORMAT}")
+            return Samples(str(data["shape"]), data["pos"].astype(np.int64), data["pheromone"].astype(np.float64))
+    except (OSError, KeyError, ValueError) as exc:
+        raise ValueError(f"sample set {path}: {exc}") from exc
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(prog="python -m deploy.samples", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default="runs/samples-4.npz")
+    ap.add_argument("--runs", type=int, default=75)
+    ap.add_argument("--steps", type=int, default=400)
+    ap.add_argument("--every", type=int, default=4)
+    args = ap.parse_args(argv)
+    samples = generate(args.seed, SirlConfig(), runs=args.runs, steps=args.steps, every=args.every)
+    save(samples, args.out, args.seed)
+    print(f"wrote {args.out}: {len(samples)} samples of {samples.pos.shape[1]} agents, "
+          f"{Path(args.out).stat().st_size / 1e6:.1f} MB")
+
+
+if __name__ == "__main__":
+    main()

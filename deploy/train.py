@@ -1,0 +1,116 @@
+"""Train a learned method with the paper's federal Algorithm 1 on the digit "4".
+
+  python -m deploy.train --method sirl --seed 0 --out runs/sirl
+
+Writes OUT/log.jsonl (one line per round; every --test-every rounds also `test_si`, the
+greedy swarm's final SI from held-out random starts: the paper's Fig. 5a curve) and
+OUT/checkpoint.pt (every --test-every rounds and at the end). `--resume` continues from
+OUT/checkpoint.pt and gives the same result as an uninterrupted run with the same seed.
+The sample set is made on first use (deploy.samples) and reused from --samples.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+import time
+from pathlib import Path
+
+import torch
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from agent.learned import VARIANTS
+from agent.training import Trainer
+from deploy import samples as sample_set
+from virtual_agent import checkpoint
+from world.config import ConfigError, SirlConfig
+from world.shapes import load_shape
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m deploy.train", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--method", default="sirl", choices=sorted(VARIANTS))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", required=True, help="directory for log.jsonl and checkpoint.pt")
+    ap.add_argument("--rounds", type=int, help="default: the config's train.rounds")
+    ap.add_argument("--gamma2", type=float, help="override train.gamma2 (the Fig. 7 sweep)")
+    ap.add_argument("--config", help="JSON file overriding defaults of world.config.SirlConfig")
+    ap.add_argument("--samples", default="runs/samples-4.npz", help="sample set; made with seed 0 if missing")
+    ap.add_argument("--test-every", type=int, default=10)
+    ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    return ap
+
+
+def configure(args) -> SirlConfig:
+    cfg = SirlConfig.load(args.config) if args.config else SirlConfig()
+    train = cfg.train.model_dump()
+    if args.rounds is not None:
+        train["rounds"] = args.rounds
+    if args.gamma2 is not None:
+        train["gamma2"] = args.gamma2
+    return SirlConfig.model_validate({**cfg.model_dump(), "train": train})
+
+
+def load_samples(path: str, cfg: SirlConfig, console: Console) -> sample_set.Samples:
+    if not Path(path).exists():
+        console.print(f"making the sample set {path} (seed 0) ...")
+        sample_set.save(sample_set.generate(0, cfg), path, 0)
+    return sample_set.load(path)
+
+
+def train(args, console: Console) -> Path:
+    torch.set_num_threads(1)  # tiny nets: threads cost more than they give
+    cfg = configure(args)
+    out = Path(args.out)
+    ckpt, log_path = out / "checkpoint.pt", out / "log.jsonl"
+    trainer = Trainer(VARIANTS[args.method], cfg, load_samples(args.samples, cfg, console), load_shape("4"), args.seed)
+    if args.resume:
+        trainer.brain, trainer.va, trainer.round = checkpoint.resume(ckpt, args.method, cfg, args.seed)
+        kept = [ln for ln in log_path.read_text().splitlines() if json.loads(ln)["round"] < trainer.round]
+        log_path.write_text("".join(ln + "\n" for ln in kept))
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+        log_path.write_text("")
+    command = "python -m deploy.train " + shlex.join(sys.argv[1:])
+    start, rounds = time.perf_counter(), cfg.train.rounds
+    columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+               TextColumn("{task.fields[status]}")]
+    with Progress(*columns, console=console, disable=args.quiet) as bar, log_path.open("a") as log:
+        task = bar.add_task(f"train {args.method}", total=rounds, completed=trainer.round, status="")
+        test_si = None
+        while trainer.round < rounds:
+            row = trainer.play_round()
+            if trainer.round % args.test_every == 0 or trainer.round == rounds:
+                row["test_si"] = test_si = trainer.test()
+                checkpoint.save(ckpt, method=args.method, cfg=cfg, brain=trainer.brain, va=trainer.va,
+                                round=trainer.round, seed=args.seed, command=command)
+            row["wall_s"] = round(time.perf_counter() - start, 2)
+            log.write(json.dumps(row) + "\n")
+            log.flush()
+            losses = " ".join(f"{k}={row[k]:.3f}" for k in ("eval_loss", "behavior_loss") if k in row)
+            bar.update(task, completed=trainer.round,
+                       status=f"{losses} test SI={test_si:.3f}" if test_si is not None else losses)
+    if test_si is None:  # resumed a finished run
+        test_si = trainer.test()
+    console.print(f"{args.method}: {rounds} rounds, last test SI {test_si:.3f}, "
+                  f"{time.perf_counter() - start:.0f} s this run; checkpoint {ckpt}")
+    return ckpt
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    console = Console(stderr=True)
+    try:
+        train(args, console)
+    except (ConfigError, checkpoint.CheckpointError, ValueError, OSError) as exc:
+        console.print(f"error: {exc}", style="bold red", highlight=False)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,96 @@
+"""Checkpoints of the virtual agent: nets (with target copies), momentum, version, config
+and training state, in one torch file read back with `weights_only=True` (no pickled code).
+
+Every way a file can be wrong (missing, not a checkpoint, another format, another method,
+nets that do not fit) raises CheckpointError naming the file and the mismatch.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+from pydantic import ValidationError
+
+from agent.learned import VARIANTS, LearnedPolicy, Variant
+from agent.nets import Brain
+from virtual_agent.federal import VirtualAgent
+from world.config import SirlConfig
+
+FORMAT = 1
+KEYS = {"format", "method", "config", "brain", "velocity", "version", "round", "seed", "command"}
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used; the message names the file and why."""
+
+
+def save(path: str | Path, *, method: str, cfg: SirlConfig, brain: Brain, va: VirtualAgent,
+         round: int, seed: int, command: str) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save({"format": FORMAT, "method": method, "config": cfg.model_dump_json(), "brain": brain.state_dict(),
+                "velocity": va.velocity, "version": va.version, "round": round, "seed": seed,
+                "command": command}, tmp)
+    tmp.replace(path)  # never leave a half-written checkpoint behind
+
+
+def read(path: str | Path) -> dict:
+    """The validated contents; the config comes back as a SirlConfig."""
+    try:
+        data = torch.load(Path(path), map_location="cpu", weights_only=True)
+    except FileNotFoundError as exc:
+        raise CheckpointError(f"checkpoint {path}: no such file") from exc
+    except Exception as exc:  # torch raises many types for a file that is not a checkpoint
+        raise CheckpointError(f"checkpoint {path}: not a readable torch checkpoint ({type(exc).__name__}: {exc})") from exc
+    if not isinstance(data, dict) or not KEYS <= set(data):
+        missing = sorted(KEYS - set(data)) if isinstance(data, dict) else sorted(KEYS)
+        raise CheckpointError(f"checkpoint {path}: not a SIRL checkpoint (missing {', '.join(missing)})")
+    if data["format"] != FORMAT:
+        raise CheckpointError(f"checkpoint {path}: format {data['format']}, this version reads {FORMAT}")
+    if data["method"] not in VARIANTS:
+        raise CheckpointError(f"checkpoint {path}: unknown method {data['method']!r}")
+    try:
+        data["config"] = SirlConfig.model_validate(json.loads(data["config"]))
+    except (ValidationError, json.JSONDecodeError, TypeError) as exc:
+        raise CheckpointError(f"checkpoint {path}: invalid config ({exc})") from exc
+    return data
+
+
+def restore(path: str | Path, method: str | None = None) -> tuple[Brain, Variant, dict]:
+    """Nets of a checkpoint, checked against the method asked for (if any)."""
+    data = read(path)
+    if method is not None and data["method"] != method:
+        raise CheckpointError(f"checkpoint {path}: trained for {data['method']!r}, not {method!r}")
+    variant = VARIANTS[data["method"]]
+    brain = Brain(variant.input_size, data["config"].net)
+    try:
+        brain.load_state_dict(data["brain"])
+    except (RuntimeError, KeyError) as exc:
+        raise CheckpointError(f"checkpoint {path}: nets do not fit {variant.name} with {data['config'].net} ({exc})") from exc
+    return brain, variant, data
+
+
+def resume(path: str | Path, method: str, cfg: SirlConfig, seed: int) -> tuple[Brain, VirtualAgent, int]:
+    """Brain, virtual agent and next round of a training run, refusing a checkpoint made
+    with another method, config or seed (resuming it would silently train something else)."""
+    brain, variant, data = restore(path, method)
+    if data["config"] != cfg:
+        diff = {k: (v, cfg.model_dump()[k]) for k, v in data["config"].model_dump().items() if cfg.model_dump()[k] != v}
+        raise CheckpointError(f"checkpoint {path}: trained with another config; differing sections "
+                              f"(checkpoint, now): {diff}")
+    if data["seed"] != seed:
+        raise CheckpointError(f"checkpoint {path}: trained with --seed {data['seed']}, not {seed}")
+    va = VirtualAgent(brain.trainable(), cfg.train.lr, cfg.train.momentum)
+    try:
+        va.load_state({"params": brain.trainable(), "velocity": data["velocity"], "version": data["version"]})
+    except ValueError as exc:
+        raise CheckpointError(f"checkpoint {path}: {exc}") from exc
+    return brain, va, int(data["round"])
+
+
+def policy(path: str | Path, method: str | None = None) -> LearnedPolicy:
+    brain, variant, _ = restore(path, method)
+    return LearnedPolicy(brain, variant)
