@@ -1,0 +1,211 @@
+"""One swarm member as its own process.
+
+Step t, as seen by an agent (docs/distributed.md):
+  1. `tick` t gives every placed agent's cell: the agent finds its own, its 3x3 block of
+     agent ids (rules.around) and its labeled bit (the shape comes from the world's `info`);
+  2. it queries the pheromone server for its candidate window of step t, then
+     world.simulator.perceive and policy.decide give its attractor, priority and action;
+  3. it publishes its priority on `coord/<row>/<col>` of its cell and waits for the
+     priorities of the neighbours it saw in its block (policy's neighbourhood; never for one
+     that `left`, at most `coord_timeout` s for one that froze); rules.outranks says if it acts;
+  4. it sends its `intent` (its action if it won, else STOP) to the world.
+
+Subscriptions to coord cells follow the agent: before sending an intent to move it also
+subscribes to the cells around its target, so the subscriptions are in place before any
+neighbour can publish for the next step. An agent whose neighbourhood was not subscribed
+before its tick arrived (it just joined) publishes its priority but stays put that step.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+
+import numpy as np
+from pydantic import Field
+
+from deploy import bus, wire
+from deploy.methods import make_policy
+from world import rules
+from world.config import SirlConfig
+from world.simulator import Policy, View, perceive, random_start
+
+log = logging.getLogger("sirl.agent")
+
+
+class AgentLogic:
+    """An agent's side of the step protocol, free of any transport (tested in-process)."""
+
+    def __init__(self, agent: int, info: wire.Info, policy: Policy):
+        self.id, self.policy = agent, policy
+        self.labeled = info.labeled_map()
+        self.cfg = SirlConfig.model_validate(info.config)
+        self.seeds = np.array([info.seed], dtype=np.uint64)
+        self.ids = np.array([agent], dtype=np.int64)
+        self.offsets = rules.NEIGHBOURHOODS[policy.neighbourhood]
+        self.start = tuple(random_start(self.labeled, info.agents, info.seed)[agent]) if agent < info.agents else None
+        self.t = -1
+        self.pos: tuple[int, int] | None = None
+        self.block = np.empty(0)
+        self.gone: set[int] = set()
+        self.heard: dict[tuple[int, int], float] = {}   # (step, id) -> priority
+        self.waiting: list[int] = []
+        self.priority, self.action = 0.0, rules.STOP
+
+    def ring(self, cell) -> set[tuple[int, int]]:
+        """The coord cells this agent listens to when it stands on `cell`."""
+        h, w = self.labeled.shape
+        r, c = cell
+        return {(r + dr, c + dc) for dr, dc in self.offsets if 0 <= r + dr < h and 0 <= c + dc < w}
+
+    def on_tick(self, tick: wire.Tick) -> bool:
+        """Take a tick; True when this agent acts on it (it is placed and the run goes on)."""
+        ids, pos = tick.arrays()
+        mine = np.flatnonzero(ids == self.id)
+        self.t = tick.step
+        self.heard = {k: p for k, p in self.heard.items() if k[0] >= tick.step}
+        if mine.size == 0 or tick.done:
+            self.pos = None
+            return False
+        self.pos = tuple(int(x) for x in pos[mine[0]])
+        alive = np.ones((1, len(ids)), dtype=bool)
+        index = rules.occupancy(pos[None], alive, self.labeled.shape)
+        occ = np.where(index != rules.EMPTY, ids[np.maximum(index, 0)], rules.EMPTY)
+        self.block = rules.around(occ, np.array([[self.pos]]))  # agent ids, (1, 1, 9)
+        return True
+
+    def decide(self, window: np.ndarray, coordinated: bool) -> wire.Coord:
+        """Sense, pick an attractor, decide; the priority to publish. With `coordinated`
+        False the agent will not wait for its neighbours and stays put this step."""
+        pos = np.array([[self.pos]], dtype=np.int64)
+        alive = np.ones((1, 1), dtype=bool)
+        inside = rules.on_labeled(self.labeled, pos)
+        target, has, nbrs, state = perceive(self.t, self.seeds, self.ids, pos, alive, self.block, inside,
+                                            window[None, None], self.cfg)
+        view = View(self.t, self.seeds, self.ids, pos, alive, None, self.block, None, None, target, has,
+                    nbrs, inside, state, self.cfg.sensing.radius)
+        priority, action = self.policy.decide(view)
+        self.priority, self.action = float(priority[0, 0]), int(action[0, 0])
+        block = self.block[0, 0].reshape(3, 3)
+        self.waiting = [int(block[dr + 1, dc + 1]) for dr, dc in self.offsets if block[dr + 1, dc + 1] != rules.EMPTY]
+        if not coordinated:
+            self.waiting, self.action = [], rules.STOP
+        return wire.Coord(step=self.t, id=self.id, priority=self.priority)
+
+    def hear(self, msg: wire.Coord) -> None:
+        if msg.step >= self.t:
+            self.heard[(msg.step, msg.id)] = msg.priority
+
+    def forget(self, agent: int) -> None:
+        self.gone.add(agent)
+
+    def missing(self) -> list[int]:
+        return [i for i in self.waiting if (self.t, i) not in self.heard and i not in self.gone]
+
+    def intent(self) -> wire.Intent:
+        """Conflict avoidance over the priorities heard (a silent neighbour counts as absent)."""
+        heard = [i for i in self.waiting if (self.t, i) in self.heard]
+        their_p = np.array([self.heard[(self.t, i)] for i in heard], dtype=np.float64)
+        wins = rules.outranks(self.priority, self.id, their_p, np.array(heard, dtype=np.int64),
+                              np.ones(len(heard), dtype=bool))
+        return wire.Intent(step=self.t, id=self.id, action=self.action if wins else rules.STOP,
+                           priority=self.priority)
+
+    def target(self, action: int) -> tuple[int, int]:
+        dr, dc = rules.MOVES[action]
+        return self.pos[0] + int(dr), self.pos[1] + int(dc)
+
+
+class AgentConfig(bus.BusConfig):
+    id: int = Field(ge=0, description="agent id: never reused within a swarm (drives draws and tie-breaks)")
+    method: str = Field("dc", description="policy, by deploy.methods.make_policy")
+    coord_timeout: float = Field(2.0, gt=0, description="seconds to wait for a silent neighbour's priority")
+    sense_timeout: float = Field(5.0, gt=0, description="seconds to wait for the pheromone server")
+
+
+class Listening:
+    """The coord subscriptions of one agent, one per cell."""
+
+    def __init__(self, node: bus.Node):
+        self.node, self.subs = node, {}
+
+    def covers(self, cells: set) -> bool:
+        return cells <= set(self.subs)
+
+    def add(self, cells: set) -> None:
+        for cell in cells - set(self.subs):
+            self.subs[cell] = self.node.listen(self.node.keys.coord(*cell), "coord", wire.Coord)
+
+    def keep(self, cells: set) -> None:
+        self.add(cells)
+        for cell in set(self.subs) - cells:
+            self.subs.pop(cell).undeclare()
+
+
+def serve(cfg: AgentConfig, node: bus.Node) -> None:
+    info = node.fetch_info()
+    policy = make_policy(cfg.method)
+    logic = AgentLogic(cfg.id, info, policy)
+    keys = node.keys
+    exchange = bool(logic.offsets)
+    if hasattr(policy, "load_parameters"):  # a policy with nets takes the virtual agent's weights
+        while not (latest := node.get(keys.weights_latest(), wire.Empty(), wire.Weights, timeout=2.0)):
+            pass
+        policy.load_parameters(latest[0].tensors(), latest[0].version)
+        node.listen(keys.weights(), "weights", wire.Weights)
+    node.listen(keys.tick(), "tick", wire.Tick)
+    node.listen(keys.event(), "event", wire.Event)
+    node.serve(keys.kill(cfg.id), "kill", wire.Empty)
+    listening = Listening(node)
+    if logic.start is not None:
+        listening.add(logic.ring(logic.start))
+    token = node.token(keys.alive_agent(cfg.id, os.getpid()))
+    deadline = None
+    try:
+        while True:
+            item = node.recv(None if deadline is None else max(0.0, deadline - time.monotonic()))
+            if item is not None:
+                tag, msg = item
+                if tag == "tick" and logic.on_tick(msg):
+                    ring = logic.ring(logic.pos)
+                    coordinated = listening.covers(ring)
+                    listening.keep(ring)
+                    replies = node.get(keys.sense(), wire.SenseQuery(step=logic.t, id=cfg.id), wire.Window,
+                                       timeout=cfg.sense_timeout)
+                    if not replies:
+                        log.warning("agent %d: no pheromone window for step %d", cfg.id, logic.t)
+                    side = 2 * logic.cfg.sensing.radius + 1
+                    window = replies[0].array() if replies else np.zeros((side, side), np.float32)
+                    coord = logic.decide(window, coordinated)
+                    if exchange:
+                        node.put(keys.coord(*logic.pos), coord)
+                    deadline = time.monotonic() + cfg.coord_timeout
+                elif tag == "coord":
+                    logic.hear(msg)
+                elif tag == "event" and msg.kind == "left":
+                    logic.forget(msg.id)
+                elif tag == "weights":
+                    policy.load_parameters(msg.tensors(), msg.version)
+                elif tag == "kill":
+                    node.reply(msg[0], keys.kill(cfg.id), wire.Killed(id=cfg.id, pid=os.getpid()))
+                    return
+            if deadline is not None and (item is None or not logic.missing()):
+                if item is None:
+                    log.warning("agent %d: no priority from %s at step %d", cfg.id, logic.missing(), logic.t)
+                intent = logic.intent()
+                if intent.action != rules.STOP:
+                    listening.add(logic.ring(logic.target(intent.action)))
+                node.put(keys.intent(), intent)
+                deadline = None
+    finally:
+        token.undeclare()
+
+
+def main(argv: list[str] | None = None) -> int:
+    cfg = bus.parse_config(AgentConfig, argv, "python -m agent", __doc__.split("\n\n")[0])
+    return run(cfg)
+
+
+def run(cfg: AgentConfig) -> int:
+    return bus.run_node(f"agent-{cfg.id}", cfg, lambda node: serve(cfg, node))

@@ -1,0 +1,244 @@
+"""Zenoh sessions for every process of the distributed backend: router and client configs,
+the endpoint file of a local swarm, the `Node` each process talks through, and the thin
+command-line wrapper every service shares.
+
+Each process is a zenoh *client* of one router (peer mode builds a full TCP mesh that does
+not scale to a swarm). All zenoh callbacks only put into one queue, the node's inbox; the
+process's main thread decodes (deploy.wire), handles and publishes, so the counters and the
+service state have one writer. Every node answers load queries and obeys `ctl/stop`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import gc
+import importlib
+import json
+import logging
+import os
+import queue
+import signal
+import socket
+import sys
+import tempfile
+from pathlib import Path
+from typing import Callable, TypeVar
+
+import zenoh
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from deploy import wire
+
+log = logging.getLogger("sirl.bus")
+BLOCK = zenoh.CongestionControl.BLOCK
+
+
+class BusConfig(BaseModel):
+    """What every process needs to join a swarm."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    connect: str | None = Field(None, description="zenoh endpoint of a router, e.g. tcp/10.0.0.1:7447 "
+                                                  "(default: the endpoint file a local run_swarm wrote)")
+    swarm: str = Field("swarm", description="swarm name: the key namespace sirl/<swarm>/...")
+
+    def endpoint(self) -> str:
+        return self.connect or read_endpoint(self.swarm)
+
+
+def router_config(host: str, port: int) -> zenoh.Config:
+    return zenoh.Config.from_json5(json.dumps({
+        "mode": "router",
+        "listen": {"endpoints": [f"tcp/{host}:{port}"]},
+        "scouting": {"multicast": {"enabled": False}},
+    }))
+
+
+def client_config(endpoint: str) -> zenoh.Config:
+    """A client that waits for its router however late it starts (timeout_ms -1)."""
+    return zenoh.Config.from_json5(json.dumps({
+        "mode": "client",
+        "connect": {"endpoints": [endpoint], "timeout_ms": -1},
+        "scouting": {"multicast": {"enabled": False}},
+    }))
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def endpoint_file(swarm: str) -> Path:
+    return Path(tempfile.gettempdir()) / "sirl" / f"{swarm}.endpoint"
+
+
+def read_endpoint(swarm: str) -> str:
+    path = endpoint_file(swarm)
+    try:
+        return path.read_text().strip()
+    except OSError:
+        raise SystemExit(f"swarm {swarm!r}: no --connect given and no {path} (is run_swarm.py running?)")
+
+
+def die_with_parent() -> None:
+    """SIGTERM this process when its parent dies (Linux), so a killed launcher leaves no orphans."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        return
+    if os.getppid() == 1:
+        raise SystemExit(0)
+
+
+def child(entry: str, argv: list[str]) -> None:
+    """Body of a process the launcher forks: `entry` is "module:function" taking argv."""
+    die_with_parent()
+    gc.freeze()  # the forkserver's preloaded objects: never scanned, so never copied on write
+    module, func = entry.split(":")
+    sys.exit(getattr(importlib.import_module(module), func)(argv))
+
+
+class Stopped(Exception):
+    """A `ctl/stop` message arrived: the process ends cleanly."""
+
+
+def _terminate(signum, frame):
+    raise SystemExit(0)
+
+
+class Node:
+    """One process's zenoh session, inbox and counters."""
+
+    def __init__(self, name: str, swarm: str, endpoint: str | None = None, session: zenoh.Session | None = None):
+        self.name, self.keys = name, wire.Keys(swarm)
+        self.counters = wire.Counters(name)
+        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self._own = session is None
+        self.session = zenoh.open(client_config(endpoint)) if session is None else session
+        self._load = self.session.declare_queryable(self.keys.load(name), zenoh.handlers.Callback(
+            self._answer_load, indirect=False))
+        self.listen(self.keys.stop(), "stop", wire.Empty)
+
+    def _answer_load(self, query: zenoh.Query) -> None:
+        with query:
+            query.reply(self.keys.load(self.name), wire.encode(self.counters.snapshot()))
+
+    def listen(self, key: str, tag: str, model: type[wire.Message]) -> zenoh.Subscriber:
+        cls, put = wire.key_class(key), self.inbox.put
+        return self.session.declare_subscriber(key, zenoh.handlers.Callback(
+            lambda s: put((tag, model, cls, s.payload.to_bytes(), None)), indirect=False))
+
+    def serve(self, key: str, tag: str, model: type[wire.Message]) -> zenoh.Queryable:
+        """Queries on `key` arrive in the inbox as (query, message); answer with `reply`."""
+        cls, put = wire.key_class(key), self.inbox.put
+
+        def on_query(q: zenoh.Query) -> None:
+            put((tag, model, cls, q.payload.to_bytes() if q.payload is not None else b"", q))
+        return self.session.declare_queryable(key, zenoh.handlers.Callback(on_query, indirect=False))
+
+    def watch(self, key: str, tag: str) -> zenoh.Subscriber:
+        """Liveliness changes of tokens matching `key`: (appeared, key) in the inbox."""
+        put = self.inbox.put
+        return self.session.liveliness().declare_subscriber(key, zenoh.handlers.Callback(
+            lambda s: put((tag, None, None, (s.kind == zenoh.SampleKind.PUT, str(s.key_expr)), None)),
+            indirect=False), history=True)
+
+    def token(self, key: str) -> zenoh.LivelinessToken:
+        return self.session.liveliness().declare_token(key)
+
+    def recv(self, timeout: float | None = None):
+        """The next valid (tag, message) of the inbox, (tag, (query, message)) for queries,
+        or None when `timeout` seconds pass. Bad payloads are dropped and counted here."""
+        while True:
+            try:
+                tag, model, cls, raw, query = self.inbox.get(timeout=timeout)
+            except queue.Empty:
+                return None
+            if model is None:
+                return tag, raw
+            msg = wire.decode(model, raw, cls, self.counters)
+            if msg is None:
+                if query is not None:
+                    query.drop()
+                continue
+            if tag == "stop":
+                raise Stopped
+            return tag, (msg if query is None else (query, msg))
+
+    def put(self, key: str, msg: wire.Message) -> None:
+        payload = wire.encode(msg)
+        self.counters.sent(wire.key_class(key), len(payload))
+        self.session.put(key, payload, congestion_control=BLOCK, express=True)
+
+    def reply(self, query: zenoh.Query, key: str, msg: wire.Message) -> None:
+        payload = wire.encode(msg)
+        self.counters.sent(wire.key_class(key), len(payload))
+        with query:
+            query.reply(key, payload)
+
+    def get(self, key: str, msg: wire.Message, model: type[M], timeout: float = 5.0) -> list[M]:
+        """Every valid reply to a query on `key` carrying `msg`."""
+        payload = wire.encode(msg)
+        cls = wire.key_class(key)
+        self.counters.sent(cls, len(payload))
+        out = []
+        for reply in self.session.get(key, payload=payload, timeout=timeout, congestion_control=BLOCK):
+            if reply.ok is not None:
+                m = wire.decode(model, reply.ok.payload.to_bytes(), cls, self.counters)
+                if m is not None:
+                    out.append(m)
+        return out
+
+    def fetch_info(self) -> wire.Info:
+        """The swarm's description from the world, waiting for the world to come up."""
+        while True:
+            replies = self.get(self.keys.info(), wire.Empty(), wire.Info, timeout=2.0)
+            if replies:
+                return replies[0]
+
+    def close(self) -> None:
+        if self._own and not self.session.is_closed():
+            self.session.close()
+
+
+M = TypeVar("M", bound=wire.Message)
+C = TypeVar("C", bound=BaseModel)
+
+
+def parse_config(model: type[C], argv: list[str] | None, prog: str, doc: str) -> C:
+    """Command line -> pydantic config: one option per field (`--field-name`), help from the
+    field's description; a bad value exits with the validation message."""
+    ap = argparse.ArgumentParser(prog=prog, description=doc)
+    for name, field in model.model_fields.items():
+        flag = "--" + name.replace("_", "-")
+        if field.annotation is bool:
+            ap.add_argument(flag, action="store_true", help=field.description)
+        else:
+            default = None if field.is_required() else field.default
+            ap.add_argument(flag, required=field.is_required(), default=default,
+                            help=f"{field.description or ''} (default: {default})")
+    args = {k: v for k, v in vars(ap.parse_args(argv)).items() if v is not None}
+    try:
+        return model.model_validate(args)
+    except ValidationError as exc:
+        ap.error(str(exc))
+
+
+def run_node(name: str, bus: BusConfig, body: Callable[[Node], None]) -> int:
+    """Open a node, run `body` until it returns, a stop message, SIGINT or SIGTERM, then
+    close the session (a zenoh callback thread otherwise keeps the interpreter alive)."""
+    logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {name} %(levelname)s %(message)s",
+                        stream=sys.stderr)
+    zenoh.init_log_from_env_or("off")  # RUST_LOG=zenoh=warn shows zenoh's own log
+    signal.signal(signal.SIGTERM, _terminate)
+    node = None
+    try:
+        node = Node(name, bus.swarm, bus.endpoint())
+        body(node)
+    except (Stopped, KeyboardInterrupt):
+        pass
+    finally:
+        if node is not None:
+            node.close()
+    return 0

@@ -1,0 +1,320 @@
+"""Run a swarm as one process per agent over Zenoh, with the world, pheromone server and
+virtual agent services, showing the grid and SI live; a JSON report and a PNG at the end.
+
+  python deploy/run_swarm.py --shape 4 --steps 200 --seed 0
+  python deploy/run_swarm.py --connect tcp/10.0.0.1:7447 --swarm lab ...   (join a network)
+
+With no --connect it starts an embedded zenoh router on 127.0.0.1 and a free port, and writes
+that endpoint where deploy.swarmctl and deploy.load find it. Agents and services are forked
+from a forkserver that imported torch and zenoh but never opened a session (copy-on-write
+memory); each opens its own session after the fork.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import multiprocessing
+import multiprocessing.forkserver
+import os
+import sys
+import time
+from pathlib import Path
+
+if __package__ in (None, ""):  # run as a script: make the repository importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+import zenoh  # noqa: E402
+from pydantic import Field  # noqa: E402
+from rich.console import Console  # noqa: E402
+from rich.live import Live  # noqa: E402
+from rich.text import Text  # noqa: E402
+
+from deploy import bus, load, wire  # noqa: E402
+from deploy.methods import MethodError, make_policy  # noqa: E402
+from world.shapes import ShapeError, load_shape  # noqa: E402
+
+PRELOAD = ["numpy", "torch", "zenoh", "deploy.bus", "agent.process", "world.service",
+           "pheromone_server.service", "virtual_agent.service"]
+SERVICES = {"world": "world.service:main", "pheromone_server": "pheromone_server.service:main",
+            "virtual_agent": "virtual_agent.service:main"}
+AGENT = "agent.process:main"
+GRACE_S = 3.0
+
+
+class RunConfig(bus.BusConfig):
+    shape: str = Field("4", description="4 | mnist:<index> | png:PATH | txt:PATH")
+    mnist_dir: str | None = Field(None, description="directory of the t10k IDX files")
+    seed: int = Field(0, ge=0, description="run seed")
+    steps: int = Field(400, ge=1, description="steps to run")
+    agents: int | None = Field(None, ge=1, description="initial swarm size (default: the shape's cells)")
+    method: str = Field("dc", description="policy of every agent (deploy.methods.make_policy)")
+    checkpoint: str | None = Field(None, description="virtual agent checkpoint file")
+    config: str | None = Field(None, description="JSON file overriding world.config.SirlConfig")
+    report: str = Field("out/run_swarm.json", description="JSON report; the PNG goes next to it")
+    record: bool = Field(False, description="put the positions of every step in the report")
+    quiet: bool = Field(False, description="no live grid: one line every --every steps")
+    every: int = Field(50, ge=1, description="steps between lines with --quiet")
+    measure_load: bool = Field(False, description="show the message load live")
+
+
+class Children:
+    """The processes this launcher forked (through the forkserver), by name."""
+
+    def __init__(self, ctx, endpoint: str, swarm: str):
+        self.ctx, self.common = ctx, ["--connect", endpoint, "--swarm", swarm]
+        self.procs: dict[str, multiprocessing.Process] = {}
+
+    def start(self, name: str, entry: str, argv: list[str]) -> None:
+        p = self.ctx.Process(target=bus.child, args=(entry, self.common + argv), name=name, daemon=False)
+        p.start()
+        self.procs[name] = p
+
+    def agents(self) -> dict[str, multiprocessing.Process]:
+        return {k: p for k, p in self.procs.items() if k.startswith("agent-")}
+
+    def stop(self) -> None:
+        """SIGTERM whoever is left, wait a little, SIGKILL the rest, reap all."""
+        deadline = time.monotonic() + GRACE_S
+        for p in self.procs.values():
+            if p.is_alive():
+                p.terminate()
+        for p in self.procs.values():
+            p.join(max(0.0, deadline - time.monotonic()))
+        for p in self.procs.values():
+            if p.is_alive():
+                p.kill()
+                p.join(1.0)
+
+
+def pss_mb(pid: int) -> float | None:
+    try:
+        for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
+            if line.startswith("Pss:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        return None
+    return None
+
+
+def cpu_s(pid: int) -> float | None:
+    """User + system CPU seconds of a process so far."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def stats(values: list[float]) -> dict | None:
+    return {"mean": float(np.mean(values)), "max": float(np.max(values)), "n": len(values)} if values else None
+
+
+def render(labeled: np.ndarray, tick: wire.Tick | None, line: str) -> Text:
+    occupied = np.zeros(labeled.shape, dtype=bool)
+    if tick is not None:
+        _, pos = tick.arrays()
+        occupied[pos[:, 0], pos[:, 1]] = True
+    text = Text()
+    for r in range(labeled.shape[0]):
+        for c in range(labeled.shape[1]):
+            if occupied[r, c]:
+                text.append("● ", style="green" if labeled[r, c] else "red")
+            else:
+                text.append("· " if labeled[r, c] else "  ", style="yellow")
+        text.append("\n")
+    text.append(line)
+    return text
+
+
+def write_png(path: Path, labeled: np.ndarray, pos: np.ndarray, scale: int = 12) -> None:
+    from PIL import Image
+
+    img = np.full((*labeled.shape, 3), 255, dtype=np.uint8)
+    img[labeled] = (255, 230, 150)
+    if len(pos):
+        inside = labeled[pos[:, 0], pos[:, 1]]
+        img[pos[inside, 0], pos[inside, 1]] = (30, 140, 60)
+        img[pos[~inside, 0], pos[~inside, 1]] = (200, 40, 40)
+    Image.fromarray(img.repeat(scale, 0).repeat(scale, 1)).save(path)
+
+
+class Run:
+    """What the launcher sees of the run, from the ticks, for the display and the report."""
+
+    def __init__(self, steps: int):
+        self.steps = steps
+        self.si: list[float] = []
+        self.moves = 0
+        self.agent_steps = 0
+        self.positions: list[list[list[int]]] = []
+        self.last: wire.Tick | None = None
+        self.t0 = self.t_end = None
+
+    def tick(self, tick: wire.Tick, record: bool) -> None:
+        if self.last is not None and tick.step <= self.last.step:
+            return
+        if tick.step == 0:
+            self.t0 = time.monotonic()
+        if tick.si is not None:
+            self.si.append(tick.si)
+            self.moves += tick.moves
+        if not tick.done:
+            self.agent_steps += tick.agents
+        else:
+            self.t_end = time.monotonic()
+        if record:
+            ids, pos = tick.arrays()
+            self.positions.append([[int(i), int(r), int(c)] for i, (r, c) in zip(ids, pos)])
+        self.last = tick
+
+    @property
+    def done(self) -> bool:
+        return self.last is not None and self.last.done
+
+    def rate(self) -> float:
+        if self.t0 is None or self.last is None or self.last.step == 0:
+            return 0.0
+        return self.last.step / ((self.t_end or time.monotonic()) - self.t0)
+
+    def line(self) -> str:
+        t = self.last
+        if t is None:
+            return "waiting for the world's first tick..."
+        si = f"{t.si:.3f}" if t.si is not None else "-"
+        return f"step {t.step}/{self.steps}  SI {si}  moves {self.moves}  agents {t.agents}  {self.rate():.1f} steps/s"
+
+
+def launch(cfg: RunConfig, console: Console) -> dict:
+    shape = load_shape(cfg.shape, cfg.mnist_dir)
+    make_policy(cfg.method)
+    agents = cfg.agents or shape.agents
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(PRELOAD)
+    multiprocessing.forkserver.ensure_running()  # before any zenoh session exists in this process
+    started = time.monotonic()
+    if cfg.connect:
+        endpoint, session = cfg.connect, zenoh.open(bus.client_config(cfg.connect))
+    else:
+        port = bus.free_port()
+        endpoint = f"tcp/127.0.0.1:{port}"
+        session = zenoh.open(bus.router_config("127.0.0.1", port))
+        bus.endpoint_file(cfg.swarm).parent.mkdir(parents=True, exist_ok=True)
+        bus.endpoint_file(cfg.swarm).write_text(endpoint)
+    node = bus.Node("tap-launcher", cfg.swarm, session=session)
+    children = Children(ctx, endpoint, cfg.swarm)
+    run = Run(cfg.steps)
+    keys = node.keys
+    report: dict = {}
+    next_id = agents
+    try:
+        node.listen(keys.tick(), "tick", wire.Tick)
+        node.serve(keys.add(), "add", wire.AddRequest)
+        world_argv = ["--shape", cfg.shape, "--seed", str(cfg.seed), "--steps", str(cfg.steps),
+                      "--agents", str(agents)]
+        world_argv += ["--mnist-dir", cfg.mnist_dir] if cfg.mnist_dir else []
+        world_argv += ["--config", cfg.config] if cfg.config else []
+        children.start("world", SERVICES["world"], world_argv)
+        children.start("pheromone_server", SERVICES["pheromone_server"], [])
+        children.start("virtual_agent", SERVICES["virtual_agent"],
+                       ["--checkpoint", cfg.checkpoint] if cfg.checkpoint else [])
+        for i in range(agents):
+            children.start(f"agent-{i}", AGENT, ["--id", str(i), "--method", cfg.method])
+        memory: dict = {}
+        before_load = None
+        live = None if cfg.quiet else Live(render(shape.labeled, None, run.line()), console=console,
+                                           auto_refresh=False, transient=False)
+        shown = 0.0
+        with live or contextlib.nullcontext():
+            while not run.done:
+                item = node.recv(timeout=0.5)
+                if not children.procs["world"].is_alive():
+                    raise RuntimeError(f"the world process exited (code {children.procs['world'].exitcode})")
+                if item is None:
+                    continue
+                tag, msg = item
+                if tag == "add":
+                    query, req = msg
+                    ids = list(range(next_id, next_id + req.count))
+                    next_id += req.count
+                    for i in ids:
+                        children.start(f"agent-{i}", AGENT, ["--id", str(i), "--method", cfg.method])
+                    node.reply(query, keys.add(), wire.Added(ids=ids))
+                    continue
+                run.tick(msg, cfg.record)
+                if msg.step == cfg.steps // 2 and not memory:
+                    memory = {"agent_pss_mb": stats([m for p in children.agents().values()
+                                                     if (m := pss_mb(p.pid)) is not None]),
+                              "service_pss_mb": {n: pss_mb(children.procs[n].pid) for n in SERVICES}}
+                if cfg.quiet:
+                    if msg.step % cfg.every == 0 or msg.done:
+                        console.print(run.line(), highlight=False)
+                elif time.monotonic() - shown > 0.1 or msg.done:
+                    line = run.line()
+                    if cfg.measure_load:
+                        now = load.totals(load.collect(node, timeout=0.5))
+                        if before_load is not None:
+                            lp = load.per_agent_step(load.difference(now, before_load[0]),
+                                                     run.agent_steps - before_load[1], 0)
+                            line += (f"\nload: {lp['messages_per_agent_step']:.2f} msgs, "
+                                     f"{lp['bytes_per_agent_step']:.0f} B per agent-step")
+                        before_load = (now, run.agent_steps)
+                    live.update(render(shape.labeled, msg, line), refresh=True)
+                    shown = time.monotonic()
+        loads = load.collect(node)
+        cpu = [c for p in children.agents().values() if (c := cpu_s(p.pid)) is not None]
+        report = {
+            "shape": shape.name, "method": cfg.method, "seed": cfg.seed, "steps": cfg.steps,
+            "agents": agents, "final_agents": run.last.agents,
+            "final_si": run.si[-1] if run.si else None, "si": run.si, "total_moves": run.moves,
+            "steps_per_s": run.rate(), "wall_s": time.monotonic() - started, "endpoint": endpoint,
+            "message_load": load.per_agent_step(load.totals(loads), run.agent_steps, len(loads)),
+            "memory": memory,
+            "cpu_ms_per_agent_step": 1000 * sum(cpu) / max(run.agent_steps, 1),
+            "cpu_s": {"agents": sum(cpu), "launcher": cpu_s(os.getpid()),
+                      **{n: cpu_s(children.procs[n].pid) for n in SERVICES}},
+            "final_positions": [[int(i), int(r), int(c)] for i, (r, c) in zip(*run.last.arrays())],
+        }
+        if cfg.record:
+            report["positions"] = run.positions
+    except KeyboardInterrupt:
+        console.print("interrupted: stopping every process", style="bold yellow")
+    finally:
+        try:
+            node.put(keys.stop(), wire.Empty())
+        except zenoh.ZError:
+            pass
+        children.stop()
+        node.close()
+        session.close()
+        if not cfg.connect:
+            bus.endpoint_file(cfg.swarm).unlink(missing_ok=True)
+    return report
+
+
+def main(argv: list[str] | None = None) -> int:
+    cfg = bus.parse_config(RunConfig, argv, "deploy/run_swarm.py", __doc__.split("\n\n")[0])
+    console = Console(stderr=cfg.quiet)
+    try:
+        report = launch(cfg, console)
+    except (ShapeError, MethodError, RuntimeError) as exc:
+        console.print(f"error: {exc}", style="bold red", highlight=False)
+        return 2
+    if not report:
+        return 130
+    path = Path(cfg.report)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(report, indent=1))
+    shape = load_shape(cfg.shape, cfg.mnist_dir)
+    pos = np.array([p[1:] for p in report["final_positions"]], dtype=np.int64).reshape(-1, 2)
+    write_png(path.with_suffix(".png"), shape.labeled, pos)
+    ml = report["message_load"]
+    console.print(f"final SI {report['final_si']:.4f}, {report['total_moves']} moves, {report['steps_per_s']:.1f} steps/s, "
+                  f"{ml['messages_per_agent_step']:.2f} msgs and {ml['bytes_per_agent_step']:.0f} B per agent-step; "
+                  f"wrote {path} and {path.with_suffix('.png')}", highlight=False)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,344 @@
+"""The wire layer of the distributed backend: key expressions, message schemas, encoding,
+and the per-process message counters. Every process talks through this module only.
+
+Keys live under one namespace per swarm, `sirl/<swarm>/<class>/...`; the segment after the
+swarm name is the message's *key class*, the unit of the load figures. Payloads are msgpack
+maps validated by a pydantic model with a version field `v`; a payload that fails to decode
+or validate is dropped, counted and logged (at most one line per class every few seconds)
+and never raises.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import defaultdict
+from typing import Literal, TypeVar
+
+import msgpack
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+log = logging.getLogger("sirl.wire")
+ROOT = "sirl"
+LOG_EVERY_S = 5.0
+
+
+class Keys:
+    """Every key expression of one swarm."""
+
+    def __init__(self, swarm: str):
+        if not swarm or any(c in swarm for c in "/*$?#"):
+            raise ValueError(f"swarm name {swarm!r}: must be non-empty without / * $ ? #")
+        self.base = f"{ROOT}/{swarm}"
+
+    # data plane, one step
+    def tick(self) -> str:
+        return f"{self.base}/tick"
+
+    def sense(self) -> str:
+        return f"{self.base}/sense"
+
+    def coord(self, row: int, col: int) -> str:
+        return f"{self.base}/coord/{row}/{col}"
+
+    def intent(self) -> str:
+        return f"{self.base}/intent"
+
+    def event(self) -> str:
+        return f"{self.base}/event"
+
+    # swarm description and weights
+    def info(self) -> str:
+        return f"{self.base}/info"
+
+    def weights(self) -> str:
+        return f"{self.base}/weights"
+
+    def weights_latest(self) -> str:
+        return f"{self.base}/weights/latest"
+
+    # liveliness tokens: agents carry their id and pid, services their name
+    def alive_agent(self, agent: int, pid: int) -> str:
+        return f"{self.base}/alive/agent/{agent}/{pid}"
+
+    def alive_agents(self) -> str:
+        return f"{self.base}/alive/agent/*/*"
+
+    def alive_service(self, name: str) -> str:
+        return f"{self.base}/alive/service/{name}"
+
+    # control and measurement
+    def add(self) -> str:
+        return f"{self.base}/ctl/add"
+
+    def kill(self, agent: int | str) -> str:
+        return f"{self.base}/ctl/kill/{agent}"
+
+    def stop(self) -> str:
+        return f"{self.base}/ctl/stop"
+
+    def load(self, process: str) -> str:
+        return f"{self.base}/load/{process}"
+
+    def load_all(self) -> str:
+        return f"{self.base}/load/*"
+
+    def agent_of_token(self, key: str) -> tuple[int, int] | None:
+        """(id, pid) of an agent liveliness key, None if it is not one."""
+        parts = str(key).split("/")
+        if len(parts) != 6 or "/".join(parts[:4]) != f"{self.base}/alive/agent":
+            return None
+        try:
+            return int(parts[4]), int(parts[5])
+        except ValueError:
+            return None
+
+
+def key_class(key: str) -> str:
+    """The class of a key: the segment after `sirl/<swarm>/`."""
+    parts = str(key).split("/", 3)
+    return parts[2] if len(parts) > 2 else "?"
+
+
+# ---------------------------------------------------------------- schemas
+
+class Message(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+def array_bytes(a: np.ndarray, dtype) -> bytes:
+    return np.ascontiguousarray(a, dtype=dtype).tobytes()
+
+
+def _sized(data: bytes, dtype, count: int, what: str) -> None:
+    if len(data) != count * np.dtype(dtype).itemsize:
+        raise ValueError(f"{what}: {len(data)} bytes, expected {count} x {np.dtype(dtype).name}")
+
+
+class Info(Message):
+    """The swarm's description, served by the world to every late joiner (agents and the
+    pheromone server read the shape, seed and config from it)."""
+
+    v: Literal[1] = 1
+    shape: str
+    rows: int = Field(gt=0, le=4096)
+    cols: int = Field(gt=0, le=4096)
+    labeled: bytes                     # np.packbits of the (rows, cols) bool map
+    seed: int = Field(ge=0)
+    agents: int = Field(ge=0)          # initial swarm size: ids 0..agents-1 start at random_start
+    steps: int = Field(ge=1)
+    config: dict                       # world.config.SirlConfig.model_dump()
+
+    @model_validator(mode="after")
+    def _check(self):
+        _sized(self.labeled, np.uint8, (self.rows * self.cols + 7) // 8, "labeled")
+        return self
+
+    def labeled_map(self) -> np.ndarray:
+        bits = np.unpackbits(np.frombuffer(self.labeled, np.uint8))[: self.rows * self.cols]
+        return bits.reshape(self.rows, self.cols).astype(bool)
+
+
+POS = np.int16
+IDS = np.int32
+
+
+class Tick(Message):
+    """Start of step `step` and result of step - 1: the ids and cells of all agents placed."""
+
+    v: Literal[1] = 1
+    step: int = Field(ge=0)
+    ids: bytes            # int32, ascending
+    pos: bytes            # int16 (n, 2) row, col in the order of ids
+    si: float | None = None      # SI after step - 1
+    moves: int = Field(0, ge=0)  # successful moves of step - 1
+    done: bool = False           # the run is over: nobody acts on this tick
+
+    @model_validator(mode="after")
+    def _check(self):
+        n = len(self.ids) // np.dtype(IDS).itemsize
+        _sized(self.ids, IDS, n, "ids")
+        _sized(self.pos, POS, 2 * n, "pos")
+        return self
+
+    @property
+    def agents(self) -> int:
+        return len(self.ids) // np.dtype(IDS).itemsize
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        ids = np.frombuffer(self.ids, IDS).astype(np.int64)
+        return ids, np.frombuffer(self.pos, POS).reshape(-1, 2).astype(np.int64)
+
+
+class SenseQuery(Message):
+    v: Literal[1] = 1
+    step: int = Field(ge=0)
+    id: int = Field(ge=0)
+
+
+class Window(Message):
+    """An agent's candidate pheromone window (medium.candidates), float32 row-major."""
+
+    v: Literal[1] = 1
+    step: int = Field(ge=0)
+    side: int = Field(ge=1, le=25)
+    data: bytes
+
+    @model_validator(mode="after")
+    def _check(self):
+        _sized(self.data, np.float32, self.side * self.side, "window")
+        return self
+
+    def array(self) -> np.ndarray:
+        return np.frombuffer(self.data, np.float32).reshape(self.side, self.side)
+
+
+class Coord(Message):
+    """An agent's action priority of one step, published on the key of its cell."""
+
+    v: Literal[1] = 1
+    step: int = Field(ge=0)
+    id: int = Field(ge=0)
+    priority: float
+
+
+class Intent(Message):
+    """What an agent does this step: STOP unless it won conflict avoidance."""
+
+    v: Literal[1] = 1
+    step: int = Field(ge=0)
+    id: int = Field(ge=0)
+    action: int = Field(ge=0, le=4)
+    priority: float
+
+
+class Event(Message):
+    """A change of membership: `joined` (placed at a cell from `step`) or `left` (cell freed)."""
+
+    v: Literal[1] = 1
+    kind: Literal["joined", "left"]
+    id: int = Field(ge=0)
+    step: int = Field(ge=0)
+    row: int = Field(ge=0)
+    col: int = Field(ge=0)
+
+
+class Tensor(Message):
+    shape: list[int]
+    data: bytes           # float32, C order
+
+    @model_validator(mode="after")
+    def _check(self):
+        _sized(self.data, np.float32, int(np.prod(self.shape, dtype=np.int64)), "tensor")
+        return self
+
+
+class Weights(Message):
+    """The virtual agent's parameters, versioned: broadcast on change, served to joiners."""
+
+    v: Literal[1] = 1
+    version: int = Field(ge=0)
+    params: dict[str, Tensor]
+
+    @classmethod
+    def of(cls, params: dict, version: int) -> "Weights":
+        return cls(version=version, params={
+            k: Tensor(shape=list(t.shape), data=array_bytes(t.detach().cpu().numpy(), np.float32))
+            for k, t in params.items()})
+
+    def tensors(self) -> dict:
+        import torch
+
+        return {k: torch.from_numpy(np.frombuffer(t.data, np.float32).reshape(t.shape).copy())
+                for k, t in self.params.items()}
+
+
+class Empty(Message):
+    v: Literal[1] = 1
+
+
+class AddRequest(Message):
+    v: Literal[1] = 1
+    count: int = Field(ge=1, le=1000)
+
+
+class Added(Message):
+    v: Literal[1] = 1
+    ids: list[int]
+
+
+class Killed(Message):
+    v: Literal[1] = 1
+    id: int
+    pid: int
+
+
+class Load(Message):
+    """One process's counters: class -> [sent msgs, sent bytes, received msgs, received bytes, dropped]."""
+
+    v: Literal[1] = 1
+    process: str
+    counters: dict[str, list[int]]
+
+
+M = TypeVar("M", bound=Message)
+
+
+def encode(msg: Message) -> bytes:
+    return msgpack.packb(msg.model_dump(), use_bin_type=True)
+
+
+# ---------------------------------------------------------------- counters
+
+SENT_MSGS, SENT_BYTES, RECV_MSGS, RECV_BYTES, DROPPED = range(5)
+
+
+class Counters:
+    """Messages and payload bytes per key class, sent and received, and dropped messages.
+
+    Written by the process's main thread; read (copied) by the load queryable's thread.
+    """
+
+    def __init__(self, process: str):
+        self.process = process
+        self.table: dict[str, list[int]] = defaultdict(lambda: [0, 0, 0, 0, 0])
+        self._last_log: dict[str, float] = {}
+        self._lock = threading.Lock()
+
+    def sent(self, cls: str, nbytes: int) -> None:
+        row = self.table[cls]
+        row[SENT_MSGS] += 1
+        row[SENT_BYTES] += nbytes
+
+    def received(self, cls: str, nbytes: int) -> None:
+        row = self.table[cls]
+        row[RECV_MSGS] += 1
+        row[RECV_BYTES] += nbytes
+
+    def dropped(self, cls: str, why: str) -> None:
+        with self._lock:
+            self.table[cls][DROPPED] += 1
+            now = time.monotonic()
+            if now - self._last_log.get(cls, -LOG_EVERY_S) >= LOG_EVERY_S:
+                self._last_log[cls] = now
+                log.warning("%s: dropped a bad %r message (%d so far): %s",
+                            self.process, cls, self.table[cls][DROPPED], why[:200])
+
+    def snapshot(self) -> Load:
+        return Load(process=self.process, counters={k: list(v) for k, v in list(self.table.items())})
+
+
+def decode(model: type[M], raw: bytes | None, cls: str, counters: Counters) -> M | None:
+    """The message in `raw`, or None (dropped, counted, logged) if it is not a valid `model`."""
+    raw = raw or b""
+    counters.received(cls, len(raw))
+    try:
+        data = msgpack.unpackb(raw, raw=False)
+        if not isinstance(data, dict):
+            raise ValueError(f"payload is a {type(data).__name__}, not a map")
+        return model.model_validate(data)
+    except Exception as exc:  # noqa: BLE001 - garbage of any kind is dropped, never raised
+        counters.dropped(cls, f"{type(exc).__name__}: {exc}")
+        return None

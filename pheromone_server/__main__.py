@@ -1,0 +1,5 @@
+import sys
+
+from pheromone_server.service import main
+
+sys.exit(main())

@@ -1,0 +1,100 @@
+"""The pheromone server: owns the digital pheromone map (the medium) of a swarm.
+
+It reads the shape and config from the world (`info`), starts from medium.initial_map, and on
+every tick t >= 1 applies medium.update once with the cells of that tick (the positions after
+the moves of step t - 1): deposits, diffusion, decay. It then answers the sensing queries of
+step t with each agent's candidate window, world.grid.windows(medium.candidates(...)); a
+query for the next step, whose tick has not arrived yet, waits for it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from deploy import bus, wire
+from pheromone_server import medium
+from world import rules
+from world.config import SirlConfig
+from world.grid import windows
+
+
+class Medium:
+    """The map and the windows of the current step, free of any transport."""
+
+    def __init__(self, labeled: np.ndarray, cfg: SirlConfig):
+        self.labeled, self.cfg = labeled, cfg
+        self.map = medium.initial_map(labeled, 1, cfg.medium)
+        self.step = -1
+        self.windows: dict[int, np.ndarray] = {}
+
+    def apply(self, tick: wire.Tick) -> bool:
+        """Take the tick of a new step; False for a stale or repeated one."""
+        if tick.step <= self.step:
+            return False
+        ids, pos = tick.arrays()
+        if len(pos) and (pos.min() < 0 or (pos >= self.labeled.shape).any()):
+            raise ValueError(f"tick {tick.step}: a position lies off the {self.labeled.shape} grid")
+        alive = np.ones((1, len(ids)), dtype=bool)
+        occupied = rules.occupancy(pos[None], alive, self.labeled.shape) != rules.EMPTY
+        if tick.step >= 1:
+            self.map = medium.update(self.map, occupied, self.labeled, self.cfg.medium)
+        cand = medium.candidates(self.map, occupied)
+        win = windows(cand, pos[None], self.cfg.sensing.radius)[0]
+        self.windows = {int(i): w for i, w in zip(ids, win)}
+        self.step = tick.step
+        return True
+
+    def window(self, query: wire.SenseQuery) -> wire.Window | None:
+        """The reply to a query of the current step; None for an unknown agent or step."""
+        w = self.windows.get(query.id) if query.step == self.step else None
+        if w is None:
+            return None
+        return wire.Window(step=self.step, side=w.shape[-1], data=wire.array_bytes(w, np.float32))
+
+
+class PheromoneConfig(bus.BusConfig):
+    pass
+
+
+def serve(node: bus.Node) -> None:
+    info = node.fetch_info()
+    state = Medium(info.labeled_map(), SirlConfig.model_validate(info.config))
+    keys = node.keys
+    node.listen(keys.tick(), "tick", wire.Tick)
+    node.serve(keys.sense(), "sense", wire.SenseQuery)
+    token = node.token(keys.alive_service("pheromone_server"))
+    parked = []   # (query, message) of steps not reached yet
+    try:
+        while True:
+            tag, msg = node.recv()
+            if tag == "tick":
+                try:
+                    fresh = state.apply(msg)
+                except ValueError as exc:
+                    node.counters.dropped("tick", str(exc))
+                    continue
+                if fresh:
+                    early, parked = parked, []
+                    for item in early:
+                        answer(node, state, parked, *item)
+            else:
+                answer(node, state, parked, *msg)
+    finally:
+        token.undeclare()
+
+
+def answer(node: bus.Node, state: Medium, parked: list, query, msg: wire.SenseQuery) -> None:
+    if msg.step == state.step + 1:  # the tick of that step is on its way
+        parked.append((query, msg))
+        return
+    window = state.window(msg)
+    if window is None:
+        node.counters.dropped("sense", f"no window for agent {msg.id} at step {msg.step} (now {state.step})")
+        query.drop()
+    else:
+        node.reply(query, node.keys.sense(), window)
+
+
+def main(argv: list[str] | None = None) -> int:
+    cfg = bus.parse_config(PheromoneConfig, argv, "python -m pheromone_server", __doc__.split("\n\n")[0])
+    return bus.run_node("pheromone_server", cfg, serve)

@@ -1,0 +1,212 @@
+"""The distributed backend over real processes and a real zenoh router on 127.0.0.1.
+
+Each test starts deploy/run_swarm.py in its own session (process group) and kills that whole
+session on the way out, so a failing test leaves nothing behind. The pytest process itself
+never opens a zenoh session (a fork after one is open crashes the parent): it talks to the
+swarm through the CLI tools, and a separate process sprays garbage.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agent.handset import DC
+from world.config import SirlConfig
+from world.shapes import load_shape
+from world.simulator import Simulator
+
+ROOT = Path(__file__).resolve().parents[1]
+PY = sys.executable
+SMALL = "\n".join(["..........", "..####....", "..#..#....", "..#..#....", "..####....",
+                   ".....#....", ".....#....", "..####....", "..........", ".........."])
+
+
+class Swarm:
+    """run_swarm.py in its own session, with its --quiet progress lines read as they come."""
+
+    def __init__(self, tmp: Path, steps: int, *extra: str, every: int = 5):
+        (tmp / "small.txt").write_text(SMALL)
+        self.name = f"t{uuid.uuid4().hex[:8]}"
+        self.shape = f"txt:{tmp / 'small.txt'}"
+        self.report = tmp / "report.json"
+        self.proc = subprocess.Popen(
+            [PY, str(ROOT / "deploy/run_swarm.py"), "--swarm", self.name, "--shape", self.shape,
+             "--steps", str(steps), "--quiet", "--every", str(every), "--report", str(self.report), *extra],
+            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+        self.step, self.lines = -1, []
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self):
+        for line in self.proc.stderr:
+            self.lines.append(line)
+            if m := re.match(r"step (\d+)/", line):
+                self.step = int(m.group(1))
+
+    def wait_step(self, step: int, timeout: float = 60.0) -> None:
+        deadline = time.monotonic() + timeout
+        while self.step < step:
+            assert self.proc.poll() is None, "".join(self.lines[-20:])
+            assert time.monotonic() < deadline, f"step {step} not reached: {''.join(self.lines[-20:])}"
+            time.sleep(0.05)
+
+    def ctl(self, *args: str) -> str:
+        out = subprocess.run([PY, "-m", "deploy.swarmctl", "--swarm", self.name, *args], cwd=ROOT,
+                             capture_output=True, text=True, timeout=30)
+        assert out.returncode == 0, out.stderr
+        return out.stdout
+
+    def agents(self) -> dict[int, int]:
+        return {int(a): int(p) for a, p in re.findall(r"agent (\d+) pid (\d+)", self.ctl("ls"))}
+
+    def finish(self, timeout: float = 90.0) -> dict:
+        assert self.proc.wait(timeout) == 0, "".join(self.lines[-30:])
+        return json.loads(self.report.read_text())
+
+    def session_processes(self) -> list[int]:
+        """Every process still in this swarm's session."""
+        out = []
+        for stat in Path("/proc").glob("[0-9]*/stat"):
+            try:
+                fields = stat.read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[3]) == self.proc.pid:  # field 6 of stat: the session id
+                out.append(int(stat.parent.name))
+        return out
+
+    def kill_all(self) -> None:
+        try:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        self.proc.wait(10)
+
+
+@pytest.fixture
+def swarm(tmp_path):
+    made = []
+
+    def start(steps, *extra, every=5):
+        made.append(Swarm(tmp_path, steps, *extra, every=every))
+        return made[-1]
+    yield start
+    for s in made:
+        s.kill_all()
+
+
+def simulated(shape: str, seed: int, steps: int):
+    sim = Simulator(load_shape(shape), SirlConfig(), [seed])
+    return sim.run(DC(), steps, record=True)
+
+
+def frames_of(report: dict) -> list[np.ndarray]:
+    return [np.array([p[1:] for p in step]).reshape(-1, 2) for step in report["positions"]]
+
+
+def test_conformance_with_the_simulator(swarm):
+    s = swarm(40, "--record", "--seed", "2")
+    report = s.finish()
+    traj = simulated(s.shape, 2, 40)
+    frames = frames_of(report)
+    assert len(frames) == 41
+    for t, f in enumerate(frames):
+        np.testing.assert_array_equal(f, traj.frames[0, t], err_msg=f"step {t}")
+    assert report["final_si"] == traj.si[0, -1] and report["total_moves"] == traj.moves[0]
+    load = report["message_load"]
+    assert load["dropped"] == 0 and 3 <= load["messages_per_agent_step"] <= 8
+    assert {"tick", "sense", "coord", "intent"} <= set(load["by_key_class"])
+
+
+def test_kill_and_add_agents_mid_run(swarm):
+    s = swarm(400, "--record")
+    s.wait_step(30)
+    pids = s.agents()
+    assert sorted(pids) == list(range(18))
+    os.kill(pids[3], signal.SIGKILL)
+    os.kill(pids[11], signal.SIGKILL)
+    assert "killed agent 7" in s.ctl("kill", "7")
+    assert s.ctl("add", "2").split() == ["added", "18", "19"]
+    deadline = time.monotonic() + 10
+    while sorted(s.agents()) != sorted(set(range(20)) - {3, 7, 11}):
+        assert time.monotonic() < deadline, s.agents()
+        time.sleep(0.2)
+    report = s.finish()
+    assert report["final_agents"] == 17
+    ids_per_step = [[p[0] for p in step] for step in report["positions"]]
+    assert sorted(ids_per_step[-1]) == sorted(set(range(20)) - {3, 7, 11})
+    for step, ids in zip(report["positions"], ids_per_step):
+        assert len(set(ids)) == len(ids)                                  # nobody duplicated
+        assert len({(r, c) for _, r, c in step}) == len(step)             # one agent per cell
+    last_seen = {i: max(t for t, ids in enumerate(ids_per_step) if i in ids) for i in (3, 7, 11)}
+    assert all(t < len(ids_per_step) - 1 for t in last_seen.values())
+    assert report["final_si"] > 0.5
+
+
+def spray(swarm_name: str, rows: int, cols: int) -> None:
+    """Publish garbage on every key the services and agents listen to, and query every
+    queryable with garbage (run in its own process)."""
+    import msgpack
+    import zenoh
+
+    from deploy import bus, wire
+
+    keys = wire.Keys(swarm_name)
+    garbage = [b"", b"\xff\x00garbage", msgpack.packb([1, 2]), msgpack.packb({"v": 9}),
+               msgpack.packb({"v": 1, "step": -4, "id": "x"}), os.urandom(3000)]
+    session = zenoh.open(bus.client_config(bus.read_endpoint(swarm_name)))
+    try:
+        subs = [keys.tick(), keys.intent(), keys.event(), keys.weights(), keys.stop()]
+        subs += [keys.coord(r, c) for r in range(rows) for c in range(cols)]
+        queries = [keys.sense(), keys.info(), keys.weights_latest(), keys.add(), keys.kill(0), keys.kill(5)]
+        for _ in range(3):
+            for raw in garbage:
+                for key in subs:
+                    session.put(key, raw)
+                for key in queries:
+                    session.get(key, zenoh.handlers.Callback(lambda r: None), payload=raw, timeout=0.5)
+            time.sleep(0.3)
+        time.sleep(1.0)
+    finally:
+        session.close()
+
+
+def test_garbage_on_every_key_is_dropped(swarm):
+    s = swarm(300, "--record", "--seed", "1")
+    s.wait_step(10)
+    out = subprocess.run([PY, "-c", f"import sys; sys.path.insert(0, {str(ROOT / 'tests')!r}); "
+                                    f"from test_distributed import spray; spray({s.name!r}, 10, 10)"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert s.proc.poll() is None and len(s.agents()) == 18
+    report = s.finish()
+    by = report["message_load"]["by_key_class"]
+    for cls in ("tick", "intent", "coord", "sense", "info", "weights", "ctl"):
+        assert by[cls]["dropped"] > 0, (cls, by.get(cls))
+    traj = simulated(s.shape, 1, 300)  # garbage changed nothing
+    np.testing.assert_array_equal(frames_of(report)[-1], traj.frames[0, -1])
+
+
+def test_sigint_stops_every_process(swarm):
+    s = swarm(100000, every=10)
+    s.wait_step(20)
+    assert len(s.session_processes()) >= 18 + 4
+    t0 = time.monotonic()
+    os.killpg(s.proc.pid, signal.SIGINT)  # what Ctrl-C in the terminal does
+    assert s.proc.wait(15) == 130
+    deadline = time.monotonic() + 5
+    while s.session_processes():
+        assert time.monotonic() < deadline, s.session_processes()
+        time.sleep(0.1)
+    assert time.monotonic() - t0 < 10

@@ -1,0 +1,176 @@
+"""The wire layer and the transport-free logic of the distributed services, in-process."""
+
+from __future__ import annotations
+
+import msgpack
+import numpy as np
+import pytest
+import torch
+
+from agent.handset import DC
+from agent.process import AgentLogic
+from deploy import wire
+from deploy.load import difference, per_agent_step, totals
+from pheromone_server.service import Medium
+from virtual_agent.service import WeightStore
+from world import rules
+from world.config import SirlConfig
+from world.service import World
+from world.shapes import Shape
+from world.simulator import Simulator
+
+SMALL = np.array([[c == "#" for c in row] for row in [
+    "..........", "..####....", "..#..#....", "..#..#....", "..####....",
+    ".....#....", ".....#....", "..####....", "..........", ".........."]])
+
+GARBAGE = [b"", b"\xff\x00garbage", b"\xc1", msgpack.packb([1, 2, 3]), msgpack.packb({"v": 2}),
+           msgpack.packb({"v": 1, "step": "x", "id": -1}), msgpack.packb({"v": 1, "bogus": 1}),
+           bytes(range(256)) * 40]
+
+
+def info(labeled=SMALL, seed=0, steps=10) -> wire.Info:
+    return wire.Info(shape="small", rows=labeled.shape[0], cols=labeled.shape[1],
+                     labeled=np.packbits(labeled).tobytes(), seed=seed, agents=int(labeled.sum()),
+                     steps=steps, config=SirlConfig().model_dump())
+
+
+def test_keys_are_spatial_and_namespaced():
+    k = wire.Keys("s1")
+    assert k.coord(3, 4) == "sirl/s1/coord/3/4"
+    assert wire.key_class(k.coord(3, 4)) == "coord" and wire.key_class(k.tick()) == "tick"
+    assert k.agent_of_token(k.alive_agent(17, 4242)) == (17, 4242)
+    assert k.agent_of_token("sirl/s1/alive/agent/x/1") is None
+    with pytest.raises(ValueError):
+        wire.Keys("a/b")
+
+
+@pytest.mark.parametrize("model", [wire.Tick, wire.Intent, wire.Coord, wire.SenseQuery, wire.Window, wire.Info,
+                                   wire.Event, wire.Weights, wire.AddRequest, wire.Empty, wire.Load])
+def test_garbage_is_dropped_and_counted(model):
+    c = wire.Counters("p")
+    for raw in GARBAGE:
+        if model is wire.Empty and raw == msgpack.packb({"v": 1, "bogus": 1}):
+            continue
+        assert wire.decode(model, raw, "x", c) is None or model is wire.Empty
+    assert c.table["x"][wire.DROPPED] >= len(GARBAGE) - 3
+    assert c.table["x"][wire.RECV_MSGS] == len(GARBAGE) - (model is wire.Empty)
+
+
+def test_messages_round_trip_with_versions():
+    c = wire.Counters("p")
+    ids, pos = np.array([0, 4, 9]), np.array([[1, 2], [3, 4], [5, 6]])
+    tick = wire.Tick(step=3, ids=wire.array_bytes(ids, wire.IDS), pos=wire.array_bytes(pos, wire.POS), si=0.5)
+    back = wire.decode(wire.Tick, wire.encode(tick), "tick", c)
+    assert back == tick and back.agents == 3
+    np.testing.assert_array_equal(back.arrays()[1], pos)
+    assert wire.decode(wire.Tick, msgpack.packb({**tick.model_dump(), "v": 2}), "tick", c) is None
+    bad = {**tick.model_dump(), "pos": b"\x00" * 5}
+    assert wire.decode(wire.Tick, msgpack.packb(bad), "tick", c) is None
+    params = {"a": torch.randn(3, 2), "b": torch.zeros(4)}
+    w = wire.decode(wire.Weights, wire.encode(wire.Weights.of(params, 7)), "weights", c)
+    assert w.version == 7 and all(torch.equal(w.tensors()[k], params[k]) for k in params)
+
+
+def test_load_figures_per_agent_step():
+    a = wire.Load(process="agent-1", counters={"coord": [2, 60, 8, 240, 1]})
+    b = wire.Load(process="world", counters={"tick": [2, 400, 0, 0, 0], "coord": [0, 0, 0, 0, 0]})
+    t = totals([a, b])
+    assert t["coord"] == [2, 60, 8, 240, 1]
+    fig = per_agent_step(difference(t, {"coord": [1, 30, 4, 120, 0]}), agent_steps=2, processes=2)
+    assert fig["by_key_class"]["coord"]["messages"] == 0.5 and fig["messages_per_agent_step"] == 1.5
+    assert fig["dropped"] == 1
+
+
+def run_in_process(labeled, seed, steps, policy_factory=DC):
+    """The distributed protocol without transport: world, medium and one AgentLogic per agent."""
+    inf = info(labeled, seed, steps)
+    world = World(labeled, seed, inf.agents, steps)
+    medium = Medium(labeled, SirlConfig())
+    agents = {i: AgentLogic(i, inf, policy_factory()) for i in range(inf.agents)}
+    for i in agents:
+        world.join(i)
+    frames = []
+    tick, _ = world.next_tick()
+    while not tick.done:
+        frames.append(tick.arrays()[1])
+        medium.apply(tick)
+        coords = []
+        for i, a in agents.items():
+            assert a.on_tick(tick)
+            win = medium.window(wire.SenseQuery(step=tick.step, id=i)).array()
+            coords.append(a.decide(win, coordinated=True))
+        for a in agents.values():
+            for c in coords:
+                a.hear(c)
+            assert not a.missing()
+            world.intent(a.intent())
+        assert world.step_complete()
+        world.resolve()
+        tick, _ = world.next_tick()
+    frames.append(tick.arrays()[1])
+    return np.stack(frames), world
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_protocol_equals_simulator_in_process(seed):
+    steps = 40
+    frames, world = run_in_process(SMALL, seed, steps)
+    sim = Simulator(Shape("small", SMALL), SirlConfig(), [seed])
+    traj = sim.run(DC(), steps, record=True)
+    np.testing.assert_array_equal(frames, traj.frames[0])
+    np.testing.assert_allclose(world.si, traj.si[0])
+    assert sum(world.moves) == traj.moves[0]
+
+
+def test_world_frees_cells_and_places_joiners_on_free_cells():
+    w = World(SMALL, 0, 3, 10)
+    for i in range(3):
+        w.join(i)
+    tick, events = w.next_tick()
+    assert [e.id for e in events] == [0, 1, 2] and w.expected == {0, 1, 2}
+    ev = w.leave(1)
+    assert ev.kind == "left" and (ev.row, ev.col) == tuple(w.start[1]) and w.expected == {0, 2}
+    w.join(7)
+    for i in (0, 2):
+        w.intent(wire.Intent(step=0, id=i, action=rules.STOP, priority=0.0))
+    assert w.step_complete()
+    w.resolve()
+    tick, events = w.next_tick()
+    ids, pos = tick.arrays()
+    assert list(ids) == [0, 2, 7] and [e.id for e in events] == [7]
+    assert len({tuple(p) for p in pos}) == 3
+    w.intent(wire.Intent(step=0, id=0, action=rules.UP, priority=1.0))  # stale step: ignored
+    assert not w.intents
+
+
+def test_medium_parks_nothing_and_rejects_bad_ticks():
+    m = Medium(SMALL, SirlConfig())
+    tick = wire.Tick(step=0, ids=wire.array_bytes([0], wire.IDS), pos=wire.array_bytes([[50, 0]], wire.POS))
+    with pytest.raises(ValueError):
+        m.apply(tick)
+    good = wire.Tick(step=0, ids=wire.array_bytes([0], wire.IDS), pos=wire.array_bytes([[1, 1]], wire.POS))
+    assert m.apply(good) and not m.apply(good)
+    assert m.window(wire.SenseQuery(step=0, id=5)) is None
+    assert m.window(wire.SenseQuery(step=0, id=0)).array().shape == (11, 11)
+
+
+def test_newcomer_stays_put_on_its_first_step():
+    inf = info()
+    a = AgentLogic(40, inf, DC())
+    assert a.start is None
+    tick = wire.Tick(step=5, ids=wire.array_bytes([40], wire.IDS), pos=wire.array_bytes([[8, 8]], wire.POS))
+    assert a.on_tick(tick)
+    a.decide(np.ones((11, 11), np.float32), coordinated=False)
+    assert a.intent().action == rules.STOP and not a.missing()
+
+
+def test_weight_store_versions_and_checkpoints(tmp_path):
+    cfg = SirlConfig()
+    path = tmp_path / "va.pt"
+    store = WeightStore(cfg, 7, 0, path)
+    first = store.message()
+    grads = [{k: torch.ones_like(v) for k, v in store.va.params.items()}]
+    second = store.update(grads)
+    assert second.version == first.version + 1 and path.exists()
+    again = WeightStore(cfg, 7, 0, path)
+    assert again.message() == second

@@ -1,0 +1,5 @@
+import sys
+
+from virtual_agent.service import main
+
+sys.exit(main())
