@@ -16,19 +16,21 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from deploy.methods import MethodError, make_policy
+from deploy.methods import MethodError, make_policy, names
+from virtual_agent.checkpoint import CheckpointError
 from world.bounds import lower_bounds
 from world.config import ConfigError, SirlConfig
 from world.shapes import Shape, ShapeError, load_shape
 from world.simulator import Simulator
 
 
-def evaluate(method: str, shape: Shape, runs: int, steps: int, seed: int, cfg: SirlConfig) -> dict:
+def evaluate(method: str, shape: Shape, runs: int, steps: int, seed: int, cfg: SirlConfig,
+             checkpoint: str | None = None) -> dict:
     """The report of `runs` runs seeded seed, seed + 1, ...: deterministic in its arguments."""
     seeds = np.arange(seed, seed + runs)
     sim = Simulator(shape, cfg, seeds)
     start = sim.pos.copy()
-    traj = sim.run(make_policy(method), steps)
+    traj = sim.run(make_policy(method, checkpoint), steps)
     bounds = [lower_bounds(p, shape.labeled) for p in start]
     s95, s99 = traj.steps_to(0.95), traj.steps_to(0.99)
     return {
@@ -75,7 +77,8 @@ def summary_table(report: dict, wall_s: float) -> Table:
 
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m deploy.evaluate", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--method", required=True, help="dc, cs, oracle, random (learned: see docs)")
+    ap.add_argument("--method", required=True, help=f"one of {', '.join(names())}")
+    ap.add_argument("--checkpoint", help="weights of a learned method (default for sirl: the bundled one)")
     ap.add_argument("--shape", default="4", help="4 | mnist:<index> | png:PATH | txt:PATH")
     ap.add_argument("--mnist-dir", help="directory with the t10k IDX files, for mnist:<index> not shipped")
     ap.add_argument("--runs", type=int, default=5)
@@ -95,11 +98,11 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("--runs and --steps must be >= 1 and --seed >= 0")
         cfg = SirlConfig.load(args.config) if args.config else SirlConfig()
         shape = load_shape(args.shape, args.mnist_dir)
-        make_policy(args.method)
+        make_policy(args.method, args.checkpoint)
         t0 = time.perf_counter()
-        report = evaluate(args.method, shape, args.runs, args.steps or cfg.steps, args.seed, cfg)
+        report = evaluate(args.method, shape, args.runs, args.steps or cfg.steps, args.seed, cfg, args.checkpoint)
         wall = time.perf_counter() - t0
-    except (ShapeError, ConfigError, MethodError, ValueError) as exc:
+    except (ShapeError, ConfigError, MethodError, CheckpointError, ValueError) as exc:
         console.print(f"error: {exc}", style="bold red", highlight=False, markup=False, soft_wrap=True)
         return 2
     Console().print(summary_table(report, wall))

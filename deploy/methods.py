@@ -1,25 +1,49 @@
-"""Every method of the paper behind one name, so that one harness runs them all."""
+"""Every method of the paper behind one name, so that one harness runs them all.
+
+Hand-set methods need nothing; learned ones load a checkpoint: `--checkpoint FILE`, or for
+SIRL the checkpoint bundled with the project (agent/data/sirl.pt, see docs/learning.md).
+"""
 
 from __future__ import annotations
 
+from importlib import resources
+from pathlib import Path
+
 from agent.handset import DC, RandomWalk
+from agent.learned import VARIANTS
+from virtual_agent import checkpoint
 from world.central import CS, Oracle
 from world.simulator import Policy
 
 HANDSET = {"dc": DC, "cs": CS, "oracle": Oracle, "random": RandomWalk}
+BUNDLED = {"sirl": "data/sirl.pt"}
 
 
 class MethodError(ValueError):
-    """An unknown method, or a checkpoint that does not fit it."""
+    """An unknown method, or a learned method with no checkpoint to load."""
 
 
 def names() -> list[str]:
-    return sorted(HANDSET)
+    return sorted(HANDSET) + sorted(VARIANTS)
 
 
-def make_policy(name: str) -> Policy:
+def default_checkpoint(name: str) -> Path | None:
+    if name not in BUNDLED:
+        return None
+    return Path(str(resources.files("agent").joinpath(BUNDLED[name])))
+
+
+def make_policy(name: str, checkpoint_path: str | Path | None = None) -> Policy:
     """A fresh policy for one evaluation (some keep per-run plans, like the Oracle)."""
     key = name.lower()
     if key in HANDSET:
+        if checkpoint_path is not None:
+            raise MethodError(f"--method {name}: a hand-set method takes no --checkpoint")
         return HANDSET[key]()
-    raise MethodError(f"--method {name!r}: unknown; choose from {', '.join(names())}")
+    if key not in VARIANTS:
+        raise MethodError(f"--method {name!r}: unknown; choose from {', '.join(names())}")
+    path = checkpoint_path or default_checkpoint(key)
+    if path is None:
+        raise MethodError(f"--method {name}: no bundled checkpoint; train one (python -m deploy.train "
+                          f"--method {key} --out DIR) and pass --checkpoint DIR/checkpoint.pt")
+    return checkpoint.policy(path, key)

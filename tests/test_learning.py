@@ -1,0 +1,147 @@
+"""Federal update, checkpoints, learned policies and a short seeded training run."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from agent.learned import VARIANTS, LearnedPolicy, inputs
+from agent.nets import Brain
+from agent.training import Trainer
+from deploy import samples as sample_set
+from deploy.methods import MethodError, make_policy
+from virtual_agent import checkpoint
+from virtual_agent.federal import VirtualAgent
+from world.config import NetConfig, SirlConfig
+from world.shapes import Shape, load_shape
+from world.simulator import Simulator
+
+
+def test_federal_update_is_the_hand_computed_momentum_step():
+    va = VirtualAgent({"w": torch.tensor([1.0, -2.0]), "b": torch.tensor([0.5])}, lr=0.1, momentum=0.9)
+    grads = [{"w": torch.tensor([1.0, 3.0]), "b": torch.tensor([2.0])},
+             {"w": torch.tensor([3.0, -1.0]), "b": torch.tensor([0.0])}]
+    va.apply(grads)  # mean g: w (2, 1), b (1); v = -0.1 g; theta += v
+    assert torch.allclose(va.params["w"], torch.tensor([0.8, -2.1]))
+    assert torch.allclose(va.params["b"], torch.tensor([0.4]))
+    va.apply(grads)  # v = 0.9 * v - 0.1 g = (-0.38, -0.19), (-0.19)
+    assert torch.allclose(va.params["w"], torch.tensor([0.42, -2.29]))
+    assert torch.allclose(va.params["b"], torch.tensor([0.21]))
+    assert va.version == 2
+
+
+def test_federal_update_rejects_bad_gradients():
+    va = VirtualAgent({"w": torch.zeros(2)}, lr=0.1, momentum=0.9)
+    with pytest.raises(ValueError, match="at least one"):
+        va.apply([])
+    with pytest.raises(ValueError, match="lacks parameter 'w'"):
+        va.apply([{"v": torch.zeros(2)}])
+    with pytest.raises(ValueError, match="shape"):
+        va.apply([{"w": torch.zeros(3)}])
+    assert va.version == 0 and torch.equal(va.params["w"], torch.zeros(2))
+
+
+def test_mean_of_per_agent_gradients_equals_one_backward_pass():
+    """What the trainer computes in one pass is what the virtual agent would average."""
+    torch.manual_seed(0)
+    brain = Brain(7, NetConfig(hidden=8, layers=1))
+    x = torch.randn(5, 7)
+    target = torch.randn(5)
+    per_agent = []
+    for i in range(5):
+        brain.zero_grad()
+        ((brain.v_e(x[i]).squeeze() - target[i]) ** 2).backward()
+        per_agent.append({k: p.grad.clone() for k, p in brain.trainable().items() if p.grad is not None})
+    brain.zero_grad()
+    ((brain.v_e(x).squeeze(-1) - target) ** 2).mean().backward()
+    for k, p in brain.trainable().items():
+        if p.grad is not None:
+            assert torch.allclose(p.grad, torch.stack([g[k] for g in per_agent]).mean(0), atol=1e-6)
+
+
+def small_trainer(tmp_path, method="sirl", seed=0) -> Trainer:
+    cfg = SirlConfig.model_validate({"train": {"runs": 4, "t_max": 10}, "net": {"hidden": 32}})
+    shape = load_shape("1")
+    path = tmp_path / "samples.npz"
+    if not path.exists():
+        sample_set.save(sample_set.generate(0, cfg, shape="1", runs=8, steps=120, every=4), path, 0)
+    return Trainer(VARIANTS[method], cfg, sample_set.load(path), shape, seed)
+
+
+def save(tr: Trainer, path):
+    checkpoint.save(path, method=tr.variant.name, cfg=tr.cfg, brain=tr.brain, va=tr.va, round=tr.round,
+                    seed=tr.seed, command="test")
+
+
+def test_checkpoint_round_trip_and_resume_equals_uninterrupted(tmp_path):
+    a = small_trainer(tmp_path)
+    for _ in range(6):
+        a.play_round()
+    b = small_trainer(tmp_path)
+    for _ in range(3):
+        b.play_round()
+    save(b, tmp_path / "ck.pt")
+    c = small_trainer(tmp_path)
+    c.brain, c.va, c.round = checkpoint.resume(tmp_path / "ck.pt", "sirl", c.cfg, 0)
+    assert c.va.version == b.va.version and c.round == 3
+    for _ in range(3):
+        c.play_round()
+    for (k, p), q in zip(a.brain.state_dict().items(), c.brain.state_dict().values()):
+        assert torch.equal(p, q), k
+    assert all(torch.equal(a.va.velocity[k], c.va.velocity[k]) for k in a.va.velocity)
+
+
+def test_bad_checkpoints_are_refused_with_the_reason(tmp_path):
+    tr = small_trainer(tmp_path)
+    save(tr, tmp_path / "ok.pt")
+    with pytest.raises(checkpoint.CheckpointError, match="no such file"):
+        checkpoint.read(tmp_path / "missing.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(checkpoint.CheckpointError, match="junk.pt: not a readable"):
+        checkpoint.read(tmp_path / "junk.pt")
+    torch.save({"format": 1}, tmp_path / "partial.pt")
+    with pytest.raises(checkpoint.CheckpointError, match="missing"):
+        checkpoint.read(tmp_path / "partial.pt")
+    with pytest.raises(checkpoint.CheckpointError, match="trained for 'sirl', not 'irl'"):
+        checkpoint.restore(tmp_path / "ok.pt", "irl")
+    other = SirlConfig.model_validate({**tr.cfg.model_dump(), "train": {**tr.cfg.train.model_dump(), "lr": 0.5}})
+    with pytest.raises(checkpoint.CheckpointError, match="another config"):
+        checkpoint.resume(tmp_path / "ok.pt", "sirl", other, 0)
+    with pytest.raises(checkpoint.CheckpointError, match="--seed 0, not 1"):
+        checkpoint.resume(tmp_path / "ok.pt", "sirl", tr.cfg, 1)
+    data = torch.load(tmp_path / "ok.pt", weights_only=True)
+    data["brain"]["v_e.0.weight"] = torch.zeros(3, 3)
+    torch.save(data, tmp_path / "shapes.pt")
+    with pytest.raises(checkpoint.CheckpointError, match="nets do not fit"):
+        checkpoint.restore(tmp_path / "shapes.pt")
+
+
+def test_short_training_improves_si_over_the_untrained_policy(tmp_path):
+    tr = small_trainer(tmp_path)
+    before = tr.test(runs=4, steps=80)
+    for _ in range(80):
+        tr.play_round()
+    after = tr.test(runs=4, steps=80)
+    assert after > before + 0.15, (before, after)
+
+
+def test_learned_policy_is_deterministic_and_inputs_have_the_variant_size(tmp_path):
+    shape = Shape("t", np.pad(np.ones((3, 3), bool), 3))
+    for name, variant in VARIANTS.items():
+        torch.manual_seed(0)
+        policy = LearnedPolicy(Brain(variant.input_size, NetConfig(hidden=8)), variant, greedy=False)
+        runs = [Simulator(shape, SirlConfig(), [3, 4]).run(policy, 15, record=True) for _ in range(2)]
+        assert np.array_equal(runs[0].frames, runs[1].frames), name
+        view = Simulator(shape, SirlConfig(), [3]).sense()
+        assert inputs(view, variant).shape == (1, 9, variant.input_size)
+
+
+def test_methods_need_a_checkpoint_for_unbundled_learned_ones(tmp_path):
+    with pytest.raises(MethodError, match="no bundled checkpoint"):
+        make_policy("irl")
+    with pytest.raises(MethodError, match="takes no --checkpoint"):
+        make_policy("dc", tmp_path / "x.pt")
+    tr = small_trainer(tmp_path, "irl")
+    save(tr, tmp_path / "irl.pt")
+    assert make_policy("irl", tmp_path / "irl.pt").variant.name == "irl"
