@@ -155,7 +155,7 @@ def serve(cfg: AgentConfig, node: bus.Node) -> None:
         policy.load_parameters(latest[0].tensors(), latest[0].version)
         node.listen(keys.weights(), "weights", wire.Weights)
     node.listen(keys.tick(), "tick", wire.Tick)
-    node.listen(keys.event(), "event", wire.Event)
+    node.listen(keys.event("left"), "event", wire.Event)
     node.serve(keys.kill(cfg.id), "kill", wire.Empty)
     listening = Listening(node)
     if logic.start is not None:
@@ -183,7 +183,7 @@ def serve(cfg: AgentConfig, node: bus.Node) -> None:
                     deadline = time.monotonic() + cfg.coord_timeout
                 elif tag == "coord":
                     logic.hear(msg)
-                elif tag == "event" and msg.kind == "left":
+                elif tag == "event":
                     logic.forget(msg.id)
                 elif tag == "weights":
                     policy.load_parameters(msg.tensors(), msg.version)

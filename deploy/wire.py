@@ -46,8 +46,9 @@ class Keys:
     def intent(self) -> str:
         return f"{self.base}/intent"
 
-    def event(self) -> str:
-        return f"{self.base}/event"
+    def event(self, kind: str) -> str:
+        """Membership events by kind (`joined`, `left`): agents listen to `left` only."""
+        return f"{self.base}/event/{kind}"
 
     # swarm description and weights
     def info(self) -> str:

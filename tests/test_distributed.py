@@ -130,7 +130,7 @@ def test_conformance_with_the_simulator(swarm):
 
 
 def test_kill_and_add_agents_mid_run(swarm):
-    s = swarm(400, "--record")
+    s = swarm(1000, "--record", every=10)
     s.wait_step(30)
     pids = s.agents()
     assert sorted(pids) == list(range(18))
@@ -167,7 +167,7 @@ def spray(swarm_name: str, rows: int, cols: int) -> None:
                msgpack.packb({"v": 1, "step": -4, "id": "x"}), os.urandom(3000)]
     session = zenoh.open(bus.client_config(bus.read_endpoint(swarm_name)))
     try:
-        subs = [keys.tick(), keys.intent(), keys.event(), keys.weights(), keys.stop()]
+        subs = [keys.tick(), keys.intent(), keys.event("left"), keys.event("joined"), keys.weights(), keys.stop()]
         subs += [keys.coord(r, c) for r in range(rows) for c in range(cols)]
         queries = [keys.sense(), keys.info(), keys.weights_latest(), keys.add(), keys.kill(0), keys.kill(5)]
         for _ in range(3):
@@ -183,7 +183,7 @@ def spray(swarm_name: str, rows: int, cols: int) -> None:
 
 
 def test_garbage_on_every_key_is_dropped(swarm):
-    s = swarm(300, "--record", "--seed", "1")
+    s = swarm(600, "--record", "--seed", "1", every=10)
     s.wait_step(10)
     out = subprocess.run([PY, "-c", f"import sys; sys.path.insert(0, {str(ROOT / 'tests')!r}); "
                                     f"from test_distributed import spray; spray({s.name!r}, 10, 10)"],
@@ -194,7 +194,7 @@ def test_garbage_on_every_key_is_dropped(swarm):
     by = report["message_load"]["by_key_class"]
     for cls in ("tick", "intent", "coord", "sense", "info", "weights", "ctl"):
         assert by[cls]["dropped"] > 0, (cls, by.get(cls))
-    traj = simulated(s.shape, 1, 300)  # garbage changed nothing
+    traj = simulated(s.shape, 1, 600)  # garbage changed nothing
     np.testing.assert_array_equal(frames_of(report)[-1], traj.frames[0, -1])
 
 

@@ -141,7 +141,7 @@ def serve(cfg: WorldConfig, node: bus.Node) -> None:
     def publish_tick() -> None:
         tick, events = world.next_tick()
         for ev in events:
-            node.put(keys.event(), ev)
+            node.put(keys.event(ev.kind), ev)
         node.put(keys.tick(), tick)
 
     try:
@@ -164,7 +164,7 @@ def serve(cfg: WorldConfig, node: bus.Node) -> None:
                 else:
                     ev = world.leave(who[0])
                     if ev is not None:
-                        node.put(keys.event(), ev)
+                        node.put(keys.event(ev.kind), ev)
             elif tag == "intent":
                 world.intent(msg)
             if world.step_complete():
