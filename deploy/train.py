@@ -3,8 +3,10 @@
   python -m deploy.train --method sirl --seed 0 --out runs/sirl
 
 Writes OUT/log.jsonl (one line per round; every --test-every rounds also `test_si`, the
-greedy swarm's final SI from held-out random starts: the paper's Fig. 5a curve) and
-OUT/checkpoint.pt (every --test-every rounds and at the end). `--resume` continues from
+greedy swarm's final SI from held-out random starts: the paper's Fig. 5a curve),
+OUT/checkpoint.pt (every --test-every rounds and at the end) and OUT/best.pt (the
+checkpoint of the best test SI so far: online A2C is noisy from round to round, and the
+held-out starts never overlap the seeds deploy.evaluate tests on). `--resume` continues from
 OUT/checkpoint.pt and gives the same result as an uninterrupted run with the same seed.
 The sample set is made on first use (deploy.samples) and reused from --samples.
 """
@@ -66,7 +68,7 @@ def train(args, console: Console) -> Path:
     torch.set_num_threads(1)  # tiny nets: threads cost more than they give
     cfg = configure(args)
     out = Path(args.out)
-    ckpt, log_path = out / "checkpoint.pt", out / "log.jsonl"
+    ckpt, best, log_path = out / "checkpoint.pt", out / "best.pt", out / "log.jsonl"
     trainer = Trainer(VARIANTS[args.method], cfg, load_samples(args.samples, cfg, console), load_shape("4"), args.seed)
     if args.resume:
         trainer.brain, trainer.va, trainer.round = checkpoint.resume(ckpt, args.method, cfg, args.seed)
@@ -82,12 +84,17 @@ def train(args, console: Console) -> Path:
     with Progress(*columns, console=console, disable=args.quiet) as bar, log_path.open("a") as log:
         task = bar.add_task(f"train {args.method}", total=rounds, completed=trainer.round, status="")
         test_si = None
+        best_si = max((r["test_si"] for r in map(json.loads, log_path.read_text().splitlines()) if "test_si" in r),
+                      default=-1.0)
         while trainer.round < rounds:
             row = trainer.play_round()
             if trainer.round % args.test_every == 0 or trainer.round == rounds:
                 row["test_si"] = test_si = trainer.test()
-                checkpoint.save(ckpt, method=args.method, cfg=cfg, brain=trainer.brain, va=trainer.va,
-                                round=trainer.round, seed=args.seed, command=command)
+                targets = [ckpt] + ([best] if test_si > best_si else [])
+                best_si = max(best_si, test_si)
+                for path in targets:
+                    checkpoint.save(path, method=args.method, cfg=cfg, brain=trainer.brain, va=trainer.va,
+                                    round=trainer.round, seed=args.seed, command=command)
             row["wall_s"] = round(time.perf_counter() - start, 2)
             log.write(json.dumps(row) + "\n")
             log.flush()
@@ -96,8 +103,8 @@ def train(args, console: Console) -> Path:
                        status=f"{losses} test SI={test_si:.3f}" if test_si is not None else losses)
     if test_si is None:  # resumed a finished run
         test_si = trainer.test()
-    console.print(f"{args.method}: {rounds} rounds, last test SI {test_si:.3f}, "
-                  f"{time.perf_counter() - start:.0f} s this run; checkpoint {ckpt}")
+    console.print(f"{args.method}: {rounds} rounds, last test SI {test_si:.3f}, best {best_si:.3f}, "
+                  f"{time.perf_counter() - start:.0f} s this run; checkpoints {ckpt}, {best}")
     return ckpt
 
 
