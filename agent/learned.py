@@ -75,6 +75,13 @@ class LearnedPolicy:
         self.brain, self.variant, self.greedy = brain, variant, greedy
         self.neighbourhood = variant.neighbourhood
 
+    def load_parameters(self, params: dict[str, torch.Tensor], version: int) -> None:
+        """Take the virtual agent's weights (an agent process, on every broadcast)."""
+        with torch.no_grad():
+            for name, p in self.brain.trainable().items():
+                p.copy_(params[name])
+        self.version = version
+
     def decide(self, view: View):
         x = torch.from_numpy(inputs(view, self.variant))
         priority, logits = self.brain.priority_and_logits(x)

@@ -26,7 +26,7 @@ import numpy as np
 from pydantic import Field
 
 from deploy import bus, wire
-from deploy.methods import make_policy
+from deploy.methods import make_agent_policy
 from world import rules
 from world.config import SirlConfig
 from world.simulator import Policy, View, perceive, random_start
@@ -145,7 +145,7 @@ class Listening:
 
 def serve(cfg: AgentConfig, node: bus.Node) -> None:
     info = node.fetch_info()
-    policy = make_policy(cfg.method)
+    policy = make_agent_policy(cfg.method, SirlConfig.model_validate(info.config).net)
     logic = AgentLogic(cfg.id, info, policy)
     keys = node.keys
     exchange = bool(logic.offsets)

@@ -10,9 +10,11 @@ from importlib import resources
 from pathlib import Path
 
 from agent.handset import DC, RandomWalk
-from agent.learned import VARIANTS
+from agent.learned import VARIANTS, LearnedPolicy
+from agent.nets import Brain
 from virtual_agent import checkpoint
 from world.central import CS, Oracle
+from world.config import NetConfig
 from world.simulator import Policy
 
 HANDSET = {"dc": DC, "cs": CS, "oracle": Oracle, "random": RandomWalk}
@@ -47,3 +49,16 @@ def make_policy(name: str, checkpoint_path: str | Path | None = None) -> Policy:
         raise MethodError(f"--method {name}: no bundled checkpoint; train one (python -m deploy.train "
                           f"--method {key} --out DIR) and pass --checkpoint DIR/checkpoint.pt")
     return checkpoint.policy(path, key)
+
+
+def make_agent_policy(name: str, net: NetConfig) -> Policy:
+    """The policy of one agent process: a learned one starts from fresh nets and takes its
+    weights from the virtual agent; methods that need more than the agent's own
+    neighbourhood (central ones, JL's neighbour states) cannot run as separate agents."""
+    key = name.lower()
+    if key in ("cs", "oracle") or (key in VARIANTS and VARIANTS[key].block):
+        raise MethodError(f"--method {name}: needs more than one agent can sense; it runs in-process only "
+                          f"(python -m deploy.evaluate)")
+    if key in VARIANTS:
+        return LearnedPolicy(Brain(VARIANTS[key].input_size, net), VARIANTS[key])
+    return make_policy(key)

@@ -32,7 +32,10 @@ from rich.live import Live  # noqa: E402
 from rich.text import Text  # noqa: E402
 
 from deploy import bus, load, wire  # noqa: E402
-from deploy.methods import MethodError, make_policy  # noqa: E402
+from agent.learned import VARIANTS  # noqa: E402
+from deploy.methods import MethodError, default_checkpoint, make_agent_policy  # noqa: E402
+from virtual_agent.checkpoint import CheckpointError, restore  # noqa: E402
+from world.config import NetConfig  # noqa: E402
 from world.shapes import ShapeError, load_shape  # noqa: E402
 
 PRELOAD = ["numpy", "torch", "zenoh", "deploy.bus", "agent.process", "world.service",
@@ -49,8 +52,8 @@ class RunConfig(bus.BusConfig):
     seed: int = Field(0, ge=0, description="run seed")
     steps: int = Field(400, ge=1, description="steps to run")
     agents: int | None = Field(None, ge=1, description="initial swarm size (default: the shape's cells)")
-    method: str = Field("dc", description="policy of every agent (deploy.methods.make_policy)")
-    checkpoint: str | None = Field(None, description="virtual agent checkpoint file")
+    method: str = Field("sirl", description="policy of every agent (deploy.methods.make_agent_policy)")
+    checkpoint: str | None = Field(None, description="weights the virtual agent serves (default for sirl: the bundled checkpoint)")
     config: str | None = Field(None, description="JSON file overriding world.config.SirlConfig")
     report: str = Field("out/run_swarm.json", description="JSON report; the PNG goes next to it")
     record: bool = Field(False, description="put the positions of every step in the report")
@@ -188,7 +191,12 @@ class Run:
 
 def launch(cfg: RunConfig, console: Console) -> dict:
     shape = load_shape(cfg.shape, cfg.mnist_dir)
-    make_policy(cfg.method)
+    make_agent_policy(cfg.method, NetConfig())  # refuses a method no single agent can run
+    ckpt = cfg.checkpoint or default_checkpoint(cfg.method.lower())
+    if cfg.method.lower() in VARIANTS:
+        if ckpt is None:
+            raise MethodError(f"--method {cfg.method}: no bundled checkpoint; pass --checkpoint FILE")
+        restore(ckpt, cfg.method.lower())  # a bad checkpoint fails here, before any process starts
     agents = cfg.agents or shape.agents
     ctx = multiprocessing.get_context("forkserver")
     ctx.set_forkserver_preload(PRELOAD)
@@ -218,7 +226,7 @@ def launch(cfg: RunConfig, console: Console) -> dict:
         children.start("world", SERVICES["world"], world_argv)
         children.start("pheromone_server", SERVICES["pheromone_server"], [])
         children.start("virtual_agent", SERVICES["virtual_agent"],
-                       ["--checkpoint", cfg.checkpoint] if cfg.checkpoint else [])
+                       ["--method", cfg.method.lower()] + (["--checkpoint", str(ckpt)] if ckpt else []))
         for i in range(agents):
             children.start(f"agent-{i}", AGENT, ["--id", str(i), "--method", cfg.method])
         memory: dict = {}
@@ -298,7 +306,7 @@ def main(argv: list[str] | None = None) -> int:
     console = Console(stderr=cfg.quiet)
     try:
         report = launch(cfg, console)
-    except (ShapeError, MethodError, RuntimeError) as exc:
+    except (ShapeError, MethodError, CheckpointError, RuntimeError) as exc:
         console.print(f"error: {exc}", style="bold red", highlight=False)
         return 2
     if not report:

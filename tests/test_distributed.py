@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent.handset import DC
+from deploy.methods import make_policy
 from world.config import SirlConfig
 from world.shapes import load_shape
 from world.simulator import Simulator
@@ -43,7 +43,8 @@ class Swarm:
         self.report = tmp / "report.json"
         self.proc = subprocess.Popen(
             [PY, str(ROOT / "deploy/run_swarm.py"), "--swarm", self.name, "--shape", self.shape,
-             "--steps", str(steps), "--quiet", "--every", str(every), "--report", str(self.report), *extra],
+             "--steps", str(steps), "--quiet", "--every", str(every), "--report", str(self.report),
+             "--method", "dc", *extra],  # a later --method in extra wins
             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
         self.step, self.lines = -1, []
         threading.Thread(target=self._read, daemon=True).start()
@@ -106,19 +107,22 @@ def swarm(tmp_path):
         s.kill_all()
 
 
-def simulated(shape: str, seed: int, steps: int):
+def simulated(shape: str, seed: int, steps: int, method: str = "dc"):
     sim = Simulator(load_shape(shape), SirlConfig(), [seed])
-    return sim.run(DC(), steps, record=True)
+    return sim.run(make_policy(method), steps, record=True)
 
 
 def frames_of(report: dict) -> list[np.ndarray]:
     return [np.array([p[1:] for p in step]).reshape(-1, 2) for step in report["positions"]]
 
 
-def test_conformance_with_the_simulator(swarm):
-    s = swarm(40, "--record", "--seed", "2")
+@pytest.mark.parametrize("method", ["dc", "sirl"])
+def test_conformance_with_the_simulator(swarm, method):
+    """Same shape, seed and weights: the same positions at every step (sirl: the bundled
+    checkpoint, served by the virtual agent over the bus)."""
+    s = swarm(40, "--record", "--seed", "2", "--method", method)
     report = s.finish()
-    traj = simulated(s.shape, 2, 40)
+    traj = simulated(s.shape, 2, 40, method)
     frames = frames_of(report)
     assert len(frames) == 41
     for t, f in enumerate(frames):
@@ -183,7 +187,7 @@ def spray(swarm_name: str, rows: int, cols: int) -> None:
 
 
 def test_garbage_on_every_key_is_dropped(swarm):
-    s = swarm(600, "--record", "--seed", "1", every=10)
+    s = swarm(1500, "--record", "--seed", "1", every=10)  # long enough to outlive the spray
     s.wait_step(10)
     out = subprocess.run([PY, "-c", f"import sys; sys.path.insert(0, {str(ROOT / 'tests')!r}); "
                                     f"from test_distributed import spray; spray({s.name!r}, 10, 10)"],
@@ -194,7 +198,7 @@ def test_garbage_on_every_key_is_dropped(swarm):
     by = report["message_load"]["by_key_class"]
     for cls in ("tick", "intent", "coord", "sense", "info", "weights", "ctl"):
         assert by[cls]["dropped"] > 0, (cls, by.get(cls))
-    traj = simulated(s.shape, 1, 600)  # garbage changed nothing
+    traj = simulated(s.shape, 1, 1500)  # garbage changed nothing
     np.testing.assert_array_equal(frames_of(report)[-1], traj.frames[0, -1])
 
 

@@ -167,10 +167,10 @@ def test_newcomer_stays_put_on_its_first_step():
 def test_weight_store_versions_and_checkpoints(tmp_path):
     cfg = SirlConfig()
     path = tmp_path / "va.pt"
-    store = WeightStore(cfg, 7, 0, path)
+    store = WeightStore(cfg, "sirl", 0, path)
     first = store.message()
     grads = [{k: torch.ones_like(v) for k, v in store.va.params.items()}]
     second = store.update(grads)
     assert second.version == first.version + 1 and path.exists()
-    again = WeightStore(cfg, 7, 0, path)
+    again = WeightStore(cfg, "sirl", 0, path)
     assert again.message() == second

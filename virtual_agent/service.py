@@ -2,34 +2,44 @@
 
 It serves the latest weights on `weights/latest` (late joiners ask there) and broadcasts them
 on `weights` whenever they change. Weights travel as a dict name -> float32 array bytes with
-its shape, plus the version (deploy.wire.Weights). A checkpoint is torch.save of
-VirtualAgent.state(); it is loaded with weights_only=True.
+its shape, plus the version (deploy.wire.Weights). Checkpoints are the project's one format
+(virtual_agent.checkpoint), read at start and written after an update, never on exit: a
+served, unchanged checkpoint (the bundled one) is never rewritten.
 """
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import torch
 from pydantic import Field
 
 from agent.nets import Brain
-from agent.state import SIZE
+from agent.learned import VARIANTS
 from deploy import bus, wire
+from virtual_agent import checkpoint
 from virtual_agent.federal import VirtualAgent
 from world.config import SirlConfig
 
 
 class WeightStore:
-    """A VirtualAgent with its checkpoint file, free of any transport."""
+    """A VirtualAgent with its checkpoint file (virtual_agent.checkpoint), free of any transport."""
 
-    def __init__(self, cfg: SirlConfig, inputs: int, seed: int, checkpoint: Path | None):
+    def __init__(self, cfg: SirlConfig, method: str, seed: int, checkpoint_path: Path | None):
+        self.cfg, self.method, self.seed, self.path = cfg, method, seed, checkpoint_path
+        variant = VARIANTS.get(method, VARIANTS["sirl"])  # hand-set methods: nets nobody reads
         torch.manual_seed(seed)
-        self.va = VirtualAgent(Brain(inputs, cfg.net).trainable(), cfg.train.lr, cfg.train.momentum)
-        self.checkpoint = checkpoint
-        if checkpoint is not None and checkpoint.exists():
-            self.va.load_state(torch.load(checkpoint, weights_only=True))
+        self.brain = Brain(variant.input_size, cfg.net)
+        velocity, version = None, 0
+        if checkpoint_path is not None and checkpoint_path.exists():
+            self.brain, _, data = checkpoint.restore(checkpoint_path, method)
+            if data["config"].net != cfg.net:
+                raise checkpoint.CheckpointError(f"checkpoint {checkpoint_path}: nets {data['config'].net}, "
+                                                 f"this swarm's config has {cfg.net}")
+            velocity, version = data["velocity"], data["version"]
+        self.va = VirtualAgent(self.brain.trainable(), cfg.train.lr, cfg.train.momentum)
+        if velocity is not None:
+            self.va.load_state({"params": self.brain.trainable(), "velocity": velocity, "version": version})
 
     def message(self) -> wire.Weights:
         return wire.Weights.of(self.va.params, self.va.version)
@@ -41,22 +51,23 @@ class WeightStore:
         return self.message()
 
     def save(self) -> None:
-        if self.checkpoint is None:
+        if self.path is None:
             return
-        self.checkpoint.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.checkpoint.with_suffix(self.checkpoint.suffix + ".tmp")
-        torch.save(self.va.state(), tmp)
-        os.replace(tmp, self.checkpoint)
+        with torch.no_grad():
+            for name, p in self.brain.trainable().items():
+                p.copy_(self.va.params[name])
+        checkpoint.save(self.path, method=self.method, cfg=self.cfg, brain=self.brain, va=self.va, round=0,
+                        seed=self.seed, command="python -m virtual_agent")
 
 
 class VirtualAgentConfig(bus.BusConfig):
-    checkpoint: str | None = Field(None, description="checkpoint file: loaded at start if present, written on change")
-    inputs: int = Field(SIZE, ge=1, description="state size the nets take (7: own state; 63: JL)")
+    checkpoint: str | None = Field(None, description="checkpoint file: loaded at start if present, written on update")
+    method: str = Field("sirl", description="the learned method whose nets are served")
 
 
 def serve(cfg: VirtualAgentConfig, node: bus.Node) -> None:
     info = node.fetch_info()
-    store = WeightStore(SirlConfig.model_validate(info.config), cfg.inputs, info.seed,
+    store = WeightStore(SirlConfig.model_validate(info.config), cfg.method, info.seed,
                         Path(cfg.checkpoint) if cfg.checkpoint else None)
     keys = node.keys
     node.serve(keys.weights_latest(), "latest", wire.Empty)
@@ -69,7 +80,6 @@ def serve(cfg: VirtualAgentConfig, node: bus.Node) -> None:
             node.reply(query, keys.weights_latest(), latest)
     finally:
         token.undeclare()
-        store.save()
 
 
 def main(argv: list[str] | None = None) -> int:
