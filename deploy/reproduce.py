@@ -31,7 +31,7 @@ from world.shapes import PAPER_ORDER, load_shape  # noqa: E402
 
 LEARNED = ["sirl", "sirl-a", "sirl-ws", "irl", "jl", "irl-o", "jl-o"]
 HANDSET = ["dc", "cs", "oracle", "random"]
-GAMMA2 = [0.0, 0.5, 0.9]
+GAMMA2 = [0.0, 0.9]
 # Paper's Table III, final SI in %, by shape digit
 PAPER = {
     "sirl": {1: 96.6, 4: 97.5, 2: 97.5, 0: 95.1, 6: 96.0, 8: 96.4},
