@@ -36,6 +36,7 @@ from agent.learned import VARIANTS  # noqa: E402
 from deploy.methods import MethodError, default_checkpoint, make_agent_policy  # noqa: E402
 from virtual_agent.checkpoint import CheckpointError, restore  # noqa: E402
 from world.config import NetConfig  # noqa: E402
+from world.service import SwarmSpec  # noqa: E402
 from world.shapes import ShapeError, load_shape  # noqa: E402
 
 PRELOAD = ["numpy", "torch", "zenoh", "deploy.bus", "agent.process", "world.service",
@@ -46,15 +47,9 @@ AGENT = "agent.process:main"
 GRACE_S = 3.0
 
 
-class RunConfig(bus.BusConfig):
-    shape: str = Field("4", description="4 | mnist:<index> | png:PATH | txt:PATH")
-    mnist_dir: str | None = Field(None, description="directory of the t10k IDX files")
-    seed: int = Field(0, ge=0, description="run seed")
-    steps: int = Field(400, ge=1, description="steps to run")
-    agents: int | None = Field(None, ge=1, description="initial swarm size (default: the shape's cells)")
+class RunConfig(SwarmSpec):
     method: str = Field("sirl", description="policy of every agent (deploy.methods.make_agent_policy)")
     checkpoint: str | None = Field(None, description="weights the virtual agent serves (default for sirl: the bundled checkpoint)")
-    config: str | None = Field(None, description="JSON file overriding world.config.SirlConfig")
     report: str = Field("out/run_swarm.json", description="JSON report; the PNG goes next to it")
     record: bool = Field(False, description="put the positions of every step in the report")
     quiet: bool = Field(False, description="no live grid: one line every --every steps")

@@ -114,13 +114,18 @@ class World:
         self.si.append(float(rules.similarity(self.labeled, new_pos, alive)[0]))
 
 
-class WorldConfig(bus.BusConfig):
+class SwarmSpec(bus.BusConfig):
+    """What defines a swarm run: the world takes it, and run_swarm.py passes it on."""
+
     shape: str = Field("4", description="4 | mnist:<index> | png:PATH | txt:PATH (world.shapes)")
     mnist_dir: str | None = Field(None, description="directory of the t10k IDX files")
     seed: int = Field(0, ge=0, description="run seed")
     steps: int = Field(400, ge=1, description="steps to run")
     agents: int | None = Field(None, ge=1, description="initial swarm size (default: the shape's cells)")
     config: str | None = Field(None, description="JSON file overriding world.config.SirlConfig")
+
+
+class WorldConfig(SwarmSpec):
     start_timeout: float = Field(120.0, gt=0, description="seconds to wait for the initial agents")
 
 
