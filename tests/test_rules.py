@@ -77,8 +77,6 @@ def test_occupancy_around_and_counts() -> None:
     np.testing.assert_array_equal(block[0, 0], [EMPTY, EMPTY, EMPTY, EMPTY, 0, 1, EMPTY, EMPTY, 2])
     assert rules.neighbours(block)[0, 0].tolist() == [False, True, False, False]  # U R D L
     assert rules.neighbours(block)[0, 2].tolist() == [True, False, False, False]
-    assert rules.moore_count(block)[0, :3].tolist() == [2, 2, 2]
-    assert rules.moore_count(block)[0, 3] == 1  # a dead agent sees the alive one at (1,1)
 
 
 # ---- move resolution ------------------------------------------------------------------

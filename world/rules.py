@@ -48,11 +48,6 @@ def neighbours(block: np.ndarray) -> np.ndarray:
     return block[..., _FOUR] != EMPTY
 
 
-def moore_count(block: np.ndarray) -> np.ndarray:
-    """(R, N) number of agents in each agent's Moore neighbourhood."""
-    return (block[..., _BLOCK["moore"]] != EMPTY).sum(axis=-1)
-
-
 def on_labeled(labeled: np.ndarray, pos: np.ndarray) -> np.ndarray:
     return labeled[pos[..., 0], pos[..., 1]]
 
