@@ -57,12 +57,11 @@ def play(brain: Brain, variant: Variant, shape: Shape, cfg: SirlConfig, seeds, s
     sim = Simulator(shape, cfg, seeds, start=start, pheromone=pheromone)
     policy = LearnedPolicy(brain, variant, greedy=evaluation)
     neighbourhood = "none" if evaluation else variant.neighbourhood
-    si0 = sim.si()
+    si0 = prev_si = sim.si()
     done = np.zeros(len(sim.seeds), dtype=bool)
     view = sim.sense()
     x = inputs(view, variant)
     for _ in range(cfg.train.t_max):
-        prev_si = sim.si()
         priority, action = policy.decide(view)
         out = sim.advance(view, priority, action, neighbourhood)
         if variant.stigmergy:
@@ -76,6 +75,7 @@ def play(brain: Brain, variant: Variant, shape: Shape, cfg: SirlConfig, seeds, s
         yield Step(torch.from_numpy(x), torch.from_numpy(action).long(), torch.from_numpy(reward).float(),
                    torch.from_numpy(x_next), torch.from_numpy(out.acted & ~done[:, None]).float())
         done |= out.si - si0 > 0
+        prev_si = out.si
         x = x_next
         if done.all():
             return
