@@ -8,6 +8,8 @@ underflows (a tiny c1), that window is redone in the log domain shifted by its m
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 from world.grid import window_offsets
@@ -16,11 +18,23 @@ from world.config import SensingConfig
 NONE = -1
 
 
+@lru_cache(maxsize=None)
 def log_kernel(cfg: SensingConfig) -> np.ndarray:
-    """log D(d) for every offset of the window: constant, since d depends on the offset only."""
+    """log D(d) for every offset of the window: constant, since d depends on the offset only
+    (cached, read-only)."""
     off = window_offsets(cfg.radius)
     d = np.hypot(off[:, 0], off[:, 1]) / cfg.radius
-    return np.log(cfg.a2) - (d - cfg.b2) ** 2 / (2 * cfg.c1**2)
+    out = np.log(cfg.a2) - (d - cfg.b2) ** 2 / (2 * cfg.c1**2)
+    out.flags.writeable = False
+    return out
+
+
+@lru_cache(maxsize=None)
+def _kernel(cfg: SensingConfig, dtype: np.dtype) -> np.ndarray:
+    side = 2 * cfg.radius + 1
+    out = np.exp(log_kernel(cfg)).astype(dtype).reshape(side, side)
+    out.flags.writeable = False
+    return out
 
 
 def choose(window: np.ndarray, u: np.ndarray, cfg: SensingConfig) -> np.ndarray:
@@ -33,8 +47,8 @@ def choose(window: np.ndarray, u: np.ndarray, cfg: SensingConfig) -> np.ndarray:
     cost.
     """
     side = window.shape[-1]
-    kernel = np.exp(log_kernel(cfg)).astype(window.dtype).reshape(side, side)
-    row_w = np.einsum("...ij,ij->...i", window, kernel, optimize=True)
+    kernel = _kernel(cfg, window.dtype)
+    row_w = np.einsum("...ij,ij->...i", window, kernel)  # unplanned: a plan costs more than one row
     row_cum = np.cumsum(row_w, axis=-1)
     total = row_cum[..., -1]
     x = (u * total).astype(window.dtype)

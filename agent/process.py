@@ -3,8 +3,9 @@
 Step t, as seen by an agent (docs/distributed.md):
   1. `tick` t gives every placed agent's cell: the agent finds its own, its 3x3 block of
      agent ids (rules.around) and its labeled bit (the shape comes from the world's `info`);
-  2. it queries the pheromone server for its candidate window of step t, then
-     world.simulator.perceive and policy.decide give its attractor, priority and action;
+  2. with its candidate window of step t, which the pheromone server pushes to `sense/<id>`
+     (it may arrive before the tick), world.simulator.perceive and policy.decide give its
+     attractor, priority and action;
   3. it publishes its priority on `coord/<row>/<col>` of its cell and waits for the
      priorities of the neighbours it saw in its block (policy's neighbourhood; never for one
      that `left`, at most `coord_timeout` s for one that froze); rules.outranks says if it acts;
@@ -155,32 +156,30 @@ def serve(cfg: AgentConfig, node: bus.Node) -> None:
         policy.load_parameters(latest[0].tensors(), latest[0].version)
         node.listen(keys.weights(), "weights", wire.Weights)
     node.listen(keys.tick(), "tick", wire.Tick)
+    node.listen(keys.sense(cfg.id), "window", wire.Window)
     node.listen(keys.event("left"), "event", wire.Event)
     node.serve(keys.kill(cfg.id), "kill", wire.Empty)
     listening = Listening(node)
     if logic.start is not None:
         listening.add(logic.ring(logic.start))
     token = node.token(keys.alive_agent(cfg.id, os.getpid()))
-    deadline = None
+    windows: dict[int, np.ndarray] = {}   # step -> window, of this step or the next
+    sensing = deadline = None             # waiting for the window / for the neighbours until
     try:
         while True:
-            item = node.recv(None if deadline is None else max(0.0, deadline - time.monotonic()))
+            wait = min((d for d in (sensing, deadline) if d is not None), default=None)
+            item = node.recv(None if wait is None else max(0.0, wait - time.monotonic()))
             if item is not None:
                 tag, msg = item
                 if tag == "tick" and logic.on_tick(msg):
                     ring = logic.ring(logic.pos)
                     coordinated = listening.covers(ring)
                     listening.keep(ring)
-                    replies = node.get(keys.sense(), wire.SenseQuery(step=logic.t, id=cfg.id), wire.Window,
-                                       timeout=cfg.sense_timeout)
-                    if not replies:
-                        log.warning("agent %d: no pheromone window for step %d", cfg.id, logic.t)
-                    side = 2 * logic.cfg.sensing.radius + 1
-                    window = replies[0].array() if replies else np.zeros((side, side), np.float32)
-                    coord = logic.decide(window, coordinated)
-                    if exchange:
-                        node.put(keys.coord(*logic.pos), coord)
-                    deadline = time.monotonic() + cfg.coord_timeout
+                    sensing = time.monotonic() + cfg.sense_timeout
+                elif tag == "window" and msg.id == cfg.id and msg.step >= logic.t:
+                    windows[msg.step] = msg.array()
+                    if len(windows) > 2:
+                        del windows[min(windows)]
                 elif tag == "coord":
                     logic.hear(msg)
                 elif tag == "event":
@@ -190,6 +189,14 @@ def serve(cfg: AgentConfig, node: bus.Node) -> None:
                 elif tag == "kill":
                     node.reply(msg[0], keys.kill(cfg.id), wire.Killed(id=cfg.id, pid=os.getpid()))
                     return
+            if sensing is not None and (logic.t in windows or time.monotonic() >= sensing):
+                if logic.t not in windows:
+                    log.warning("agent %d: no pheromone window for step %d", cfg.id, logic.t)
+                side = 2 * logic.cfg.sensing.radius + 1
+                coord = logic.decide(windows.pop(logic.t, np.zeros((side, side), np.float32)), coordinated)
+                if exchange:
+                    node.put(keys.coord(*logic.pos), coord)
+                sensing, deadline = None, time.monotonic() + cfg.coord_timeout
             if deadline is not None and (item is None or not logic.missing()):
                 if item is None:
                     log.warning("agent %d: no priority from %s at step %d", cfg.id, logic.missing(), logic.t)

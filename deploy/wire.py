@@ -37,8 +37,9 @@ class Keys:
     def tick(self) -> str:
         return f"{self.base}/tick"
 
-    def sense(self) -> str:
-        return f"{self.base}/sense"
+    def sense(self, agent: int | str) -> str:
+        """An agent's pheromone window, pushed by the pheromone server after each tick."""
+        return f"{self.base}/sense/{agent}"
 
     def coord(self, row: int, col: int) -> str:
         return f"{self.base}/coord/{row}/{col}"
@@ -173,17 +174,13 @@ class Tick(Message):
         return ids, np.frombuffer(self.pos, POS).reshape(-1, 2).astype(np.int64)
 
 
-class SenseQuery(Message):
-    v: Literal[1] = 1
+class Window(Message):
+    """An agent's candidate pheromone window (medium.candidates) of one step, float32
+    row-major. v2: pushed to `sense/<id>` (v1 answered a query)."""
+
+    v: Literal[2] = 2
     step: int = Field(ge=0)
     id: int = Field(ge=0)
-
-
-class Window(Message):
-    """An agent's candidate pheromone window (medium.candidates), float32 row-major."""
-
-    v: Literal[1] = 1
-    step: int = Field(ge=0)
     side: int = Field(ge=1, le=25)
     data: bytes
 

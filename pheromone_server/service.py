@@ -2,9 +2,9 @@
 
 It reads the shape and config from the world (`info`), starts from medium.initial_map, and on
 every tick t >= 1 applies medium.update once with the cells of that tick (the positions after
-the moves of step t - 1): deposits, diffusion, decay. It then answers the sensing queries of
-step t with each agent's candidate window, world.grid.windows(medium.candidates(...)); a
-query for the next step, whose tick has not arrived yet, waits for it.
+the moves of step t - 1): deposits, diffusion, decay. It then pushes to every agent of the
+tick its candidate window of step t, world.grid.windows(medium.candidates(...)), on
+`sense/<id>`: one message per agent and step, where a query and its reply were two.
 """
 
 from __future__ import annotations
@@ -44,12 +44,12 @@ class Medium:
         self.step = tick.step
         return True
 
-    def window(self, query: wire.SenseQuery) -> wire.Window | None:
-        """The reply to a query of the current step; None for an unknown agent or step."""
-        w = self.windows.get(query.id) if query.step == self.step else None
+    def window(self, agent: int) -> wire.Window | None:
+        """An agent's window of the current step; None for an agent not in its tick."""
+        w = self.windows.get(agent)
         if w is None:
             return None
-        return wire.Window(step=self.step, side=w.shape[-1], data=wire.array_bytes(w, np.float32))
+        return wire.Window(step=self.step, id=agent, side=w.shape[-1], data=wire.array_bytes(w, np.float32))
 
 
 class PheromoneConfig(bus.BusConfig):
@@ -61,38 +61,20 @@ def serve(node: bus.Node) -> None:
     state = Medium(info.labeled_map(), SirlConfig.model_validate(info.config))
     keys = node.keys
     node.listen(keys.tick(), "tick", wire.Tick)
-    node.serve(keys.sense(), "sense", wire.SenseQuery)
     token = node.token(keys.alive_service("pheromone_server"))
-    parked = []   # (query, message) of steps not reached yet
     try:
         while True:
-            tag, msg = node.recv()
-            if tag == "tick":
-                try:
-                    fresh = state.apply(msg)
-                except ValueError as exc:
-                    node.counters.dropped("tick", str(exc))
-                    continue
-                if fresh:
-                    early, parked = parked, []
-                    for item in early:
-                        answer(node, state, parked, *item)
-            else:
-                answer(node, state, parked, *msg)
+            _, tick = node.recv()
+            try:
+                fresh = state.apply(tick)
+            except ValueError as exc:
+                node.counters.dropped("tick", str(exc))
+                continue
+            if fresh and not tick.done:
+                for agent in state.windows:
+                    node.put(keys.sense(agent), state.window(agent))
     finally:
         token.undeclare()
-
-
-def answer(node: bus.Node, state: Medium, parked: list, query, msg: wire.SenseQuery) -> None:
-    if msg.step == state.step + 1:  # the tick of that step is on its way
-        parked.append((query, msg))
-        return
-    window = state.window(msg)
-    if window is None:
-        node.counters.dropped("sense", f"no window for agent {msg.id} at step {msg.step} (now {state.step})")
-        query.drop()
-    else:
-        node.reply(query, node.keys.sense(), window)
 
 
 def main(argv: list[str] | None = None) -> int:

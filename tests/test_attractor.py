@@ -107,6 +107,18 @@ def test_choose_never_picks_zero_weight_random_windows() -> None:
     assert (window.reshape(n, -1)[has, pick[has]] > 0).all()
 
 
+def test_choose_batched_equals_one_agent_at_a_time() -> None:
+    """The simulator draws for (R, N) windows at once, an agent process for one: same picks."""
+    gen = np.random.default_rng(5)
+    cfg = SensingConfig()
+    window = (gen.random((4, 300, 11, 11)) * (gen.random((4, 300, 11, 11)) < 0.2))
+    u = gen.random((4, 300))
+    batched = attr.choose(window, u, cfg)
+    one = np.array([[attr.choose(window[r, n][None, None], u[r, n][None, None], cfg)[0, 0] for n in range(300)]
+                    for r in range(4)])
+    assert (batched == one).all()
+
+
 def test_choose_none_without_candidates() -> None:
     assert attr.choose(np.zeros((2, 5, 5), np.float32), np.array([0.3, 0.9]), R2).tolist() == [attr.NONE] * 2
 

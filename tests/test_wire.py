@@ -44,7 +44,7 @@ def test_keys_are_spatial_and_namespaced():
         wire.Keys("a/b")
 
 
-@pytest.mark.parametrize("model", [wire.Tick, wire.Intent, wire.Coord, wire.SenseQuery, wire.Window, wire.Info,
+@pytest.mark.parametrize("model", [wire.Tick, wire.Intent, wire.Coord, wire.Window, wire.Info,
                                    wire.Event, wire.Weights, wire.AddRequest, wire.Empty, wire.Load])
 def test_garbage_is_dropped_and_counted(model):
     c = wire.Counters("p")
@@ -97,7 +97,7 @@ def run_in_process(labeled, seed, steps, policy_factory=DC):
         coords = []
         for i, a in agents.items():
             assert a.on_tick(tick)
-            win = medium.window(wire.SenseQuery(step=tick.step, id=i)).array()
+            win = medium.window(i).array()
             coords.append(a.decide(win, coordinated=True))
         for a in agents.values():
             for c in coords:
@@ -150,8 +150,8 @@ def test_medium_parks_nothing_and_rejects_bad_ticks():
         m.apply(tick)
     good = wire.Tick(step=0, ids=wire.array_bytes([0], wire.IDS), pos=wire.array_bytes([[1, 1]], wire.POS))
     assert m.apply(good) and not m.apply(good)
-    assert m.window(wire.SenseQuery(step=0, id=5)) is None
-    assert m.window(wire.SenseQuery(step=0, id=0)).array().shape == (11, 11)
+    assert m.window(5) is None
+    assert m.window(0).array().shape == (11, 11) and m.window(0).id == 0
 
 
 def test_newcomer_stays_put_on_its_first_step():
