@@ -22,10 +22,12 @@ from __future__ import annotations
 import logging
 import os
 import time
+from collections import deque
 
 import numpy as np
 from pydantic import Field
 
+from agent.training import Learner, syncs_targets
 from deploy import bus, wire
 from deploy.methods import make_agent_policy
 from world import rules
@@ -42,17 +44,27 @@ class AgentLogic:
         self.id, self.policy = agent, policy
         self.labeled = info.labeled_map()
         self.cfg = SirlConfig.model_validate(info.config)
-        self.seeds = np.array([info.seed], dtype=np.uint64)
+        self.seed = info.seed
         self.ids = np.array([agent], dtype=np.int64)
         self.offsets = rules.NEIGHBOURHOODS[policy.neighbourhood]
         self.start = tuple(random_start(self.labeled, info.agents, info.seed)[agent]) if agent < info.agents else None
         self.t = -1
+        self.tick: wire.Tick | None = None
         self.pos: tuple[int, int] | None = None
         self.block = np.empty(0)
         self.gone: set[int] = set()
         self.heard: dict[tuple[int, int], float] = {}   # (step, id) -> priority
         self.waiting: list[int] = []
-        self.priority, self.action = 0.0, rules.STOP
+        self.priority, self.action, self.won = 0.0, rules.STOP, False
+
+    @property
+    def session(self) -> wire.Session | None:
+        return self.tick.session if self.tick is not None else None
+
+    @property
+    def exchanges(self) -> bool:
+        """Priorities are exchanged this step (never in an Evaluation session: every agent acts)."""
+        return bool(self.offsets) and not (self.session is not None and self.session.kind == "evaluation")
 
     def ring(self, cell) -> set[tuple[int, int]]:
         """The coord cells this agent listens to when it stands on `cell`."""
@@ -61,10 +73,10 @@ class AgentLogic:
         return {(r + dr, c + dc) for dr, dc in self.offsets if 0 <= r + dr < h and 0 <= c + dc < w}
 
     def on_tick(self, tick: wire.Tick) -> bool:
-        """Take a tick; True when this agent acts on it (it is placed and the run goes on)."""
+        """Take a tick; True when this agent is placed on it and the run goes on."""
         ids, pos = tick.arrays()
         mine = np.flatnonzero(ids == self.id)
-        self.t = tick.step
+        self.t, self.tick = tick.step, tick
         self.heard = {k: p for k, p in self.heard.items() if k[0] >= tick.step}
         if mine.size == 0 or tick.done:
             self.pos = None
@@ -76,22 +88,30 @@ class AgentLogic:
         self.block = rules.around(occ, np.array([[self.pos]]))  # agent ids, (1, 1, 9)
         return True
 
-    def decide(self, window: np.ndarray, coordinated: bool) -> wire.Coord:
-        """Sense, pick an attractor, decide; the priority to publish. With `coordinated`
-        False the agent will not wait for its neighbours and stays put this step."""
+    def perceive(self, window: np.ndarray) -> View:
+        """What the agent knows this step: attractor, neighbours, state (world.simulator.perceive).
+        Draws use (seed, id, step), or in a training session (its seed, id, its t)."""
+        seed, step = (self.seed, self.t) if self.session is None else (self.session.seed, self.session.t)
+        seeds = np.array([seed], dtype=np.uint64)
         pos = np.array([[self.pos]], dtype=np.int64)
         alive = np.ones((1, 1), dtype=bool)
         inside = rules.on_labeled(self.labeled, pos)
-        target, has, nbrs, state = perceive(self.t, self.seeds, self.ids, pos, alive, self.block, inside,
+        target, has, nbrs, state = perceive(step, seeds, self.ids, pos, alive, self.block, inside,
                                             window[None, None], self.cfg)
-        view = View(self.t, self.seeds, self.ids, pos, alive, None, self.block, None, None, target, has,
+        return View(step, seeds, self.ids, pos, alive, None, self.block, None, None, target, has,
                     nbrs, inside, state, self.cfg.sensing.radius)
+
+    def decide(self, view: View, coordinated: bool) -> wire.Coord:
+        """Priority and action; the priority to publish. With `coordinated` False the agent
+        will not wait for its neighbours and stays put this step."""
         priority, action = self.policy.decide(view)
         self.priority, self.action = float(priority[0, 0]), int(action[0, 0])
         block = self.block[0, 0].reshape(3, 3)
-        self.waiting = [int(block[dr + 1, dc + 1]) for dr, dc in self.offsets if block[dr + 1, dc + 1] != rules.EMPTY]
+        offsets = self.offsets if self.exchanges else []
+        self.waiting = [int(block[dr + 1, dc + 1]) for dr, dc in offsets if block[dr + 1, dc + 1] != rules.EMPTY]
+        self.coordinated = coordinated
         if not coordinated:
-            self.waiting, self.action = [], rules.STOP
+            self.waiting = []
         return wire.Coord(step=self.t, id=self.id, priority=self.priority)
 
     def hear(self, msg: wire.Coord) -> None:
@@ -108,9 +128,10 @@ class AgentLogic:
         """Conflict avoidance over the priorities heard (a silent neighbour counts as absent)."""
         heard = [i for i in self.waiting if (self.t, i) in self.heard]
         their_p = np.array([self.heard[(self.t, i)] for i in heard], dtype=np.float64)
-        wins = rules.outranks(self.priority, self.id, their_p, np.array(heard, dtype=np.int64),
-                              np.ones(len(heard), dtype=bool))
-        return wire.Intent(step=self.t, id=self.id, action=self.action if wins else rules.STOP,
+        self.won = self.coordinated and bool(rules.outranks(self.priority, self.id, their_p,
+                                                            np.array(heard, dtype=np.int64),
+                                                            np.ones(len(heard), dtype=bool)))
+        return wire.Intent(step=self.t, id=self.id, action=self.action if self.won else rules.STOP,
                            priority=self.priority)
 
     def target(self, action: int) -> tuple[int, int]:
@@ -149,11 +170,13 @@ def serve(cfg: AgentConfig, node: bus.Node) -> None:
     policy = make_agent_policy(cfg.method, SirlConfig.model_validate(info.config).net)
     logic = AgentLogic(cfg.id, info, policy)
     keys = node.keys
-    exchange = bool(logic.offsets)
+    learner = None
     if hasattr(policy, "load_parameters"):  # a policy with nets takes the virtual agent's weights
         while not (latest := node.get(keys.weights_latest(), wire.Empty(), wire.Weights, timeout=2.0)):
             pass
         policy.load_parameters(latest[0].tensors(), latest[0].version)
+        policy.brain.sync_targets()  # the target nets start as the weights served, as in process
+        learner = Learner(policy.brain, policy.variant, logic.cfg)
         node.listen(keys.weights(), "weights", wire.Weights)
     node.listen(keys.tick(), "tick", wire.Tick)
     node.listen(keys.sense(cfg.id), "window", wire.Window)
@@ -163,19 +186,21 @@ def serve(cfg: AgentConfig, node: bus.Node) -> None:
     if logic.start is not None:
         listening.add(logic.ring(logic.start))
     token = node.token(keys.alive_agent(cfg.id, os.getpid()))
+    side = 2 * logic.cfg.sensing.radius + 1
     windows: dict[int, np.ndarray] = {}   # step -> window, of this step or the next
     sensing = deadline = None             # waiting for the window / for the neighbours until
+    view = decided = took = None          # perceived, not yet decided / deciding / to learn from
+    need, synced_round = 0, 0             # training: weights version to decide with; targets' round
+    ticks: deque[wire.Tick] = deque()     # a tick waits until the step before it is done
     try:
         while True:
-            wait = min((d for d in (sensing, deadline) if d is not None), default=None)
+            idle = sensing is None and view is None and deadline is None
+            wait = 0.0 if idle and ticks else min((d for d in (sensing, deadline) if d is not None), default=None)
             item = node.recv(None if wait is None else max(0.0, wait - time.monotonic()))
             if item is not None:
                 tag, msg = item
-                if tag == "tick" and logic.on_tick(msg):
-                    ring = logic.ring(logic.pos)
-                    coordinated = listening.covers(ring)
-                    listening.keep(ring)
-                    sensing = time.monotonic() + cfg.sense_timeout
+                if tag == "tick":
+                    ticks.append(msg)
                 elif tag == "window" and msg.id == cfg.id and msg.step >= logic.t:
                     windows[msg.step] = msg.array()
                     if len(windows) > 2:
@@ -184,26 +209,49 @@ def serve(cfg: AgentConfig, node: bus.Node) -> None:
                     logic.hear(msg)
                 elif tag == "event":
                     logic.forget(msg.id)
-                elif tag == "weights":
+                elif tag == "weights" and msg.version > policy.version:
                     policy.load_parameters(msg.tensors(), msg.version)
                 elif tag == "kill":
                     node.reply(msg[0], keys.kill(cfg.id), wire.Killed(id=cfg.id, pid=os.getpid()))
                     return
+            if idle and ticks and logic.on_tick(ticks.popleft()):
+                ring = logic.ring(logic.pos)
+                coordinated = listening.covers(ring)
+                listening.keep(ring)
+                if logic.session is not None and logic.session.phase == "place":
+                    node.put(keys.intent(), wire.Intent(step=logic.t, id=cfg.id, action=rules.STOP, priority=0.0))
+                else:
+                    sensing = time.monotonic() + cfg.sense_timeout
             if sensing is not None and (logic.t in windows or time.monotonic() >= sensing):
                 if logic.t not in windows:
                     log.warning("agent %d: no pheromone window for step %d", cfg.id, logic.t)
-                side = 2 * logic.cfg.sensing.radius + 1
-                coord = logic.decide(windows.pop(logic.t, np.zeros((side, side), np.float32)), coordinated)
-                if exchange:
+                view, sensing = logic.perceive(windows.pop(logic.t, np.zeros((side, side), np.float32))), None
+                if took is not None:  # the result of the step it took: its gradient to the virtual agent
+                    grads = learner.gradient(took, view, logic.tick.si)
+                    node.put(keys.grad(), wire.Grad.of(took.step, cfg.id, policy.version, grads))
+                    need, took = policy.version + 1, None
+                if logic.session is not None and logic.session.phase == "learn":
+                    view = None
+            if view is not None and (learner is None or policy.version >= need):
+                session = logic.session
+                if session is not None:  # Evaluation session: Behavior greedy; Behavior session: sampled
+                    policy.greedy = session.kind == "evaluation"
+                    if syncs_targets(session.round, logic.cfg.train.target_period) and session.round > synced_round:
+                        policy.brain.sync_targets()
+                        synced_round = session.round
+                coord = logic.decide(view, coordinated)
+                if logic.exchanges:
                     node.put(keys.coord(*logic.pos), coord)
-                sensing, deadline = None, time.monotonic() + cfg.coord_timeout
-            if deadline is not None and (item is None or not logic.missing()):
-                if item is None:
+                decided, view, deadline = view, None, time.monotonic() + cfg.coord_timeout
+            if deadline is not None and (time.monotonic() >= deadline or not logic.missing()):
+                if logic.missing():
                     log.warning("agent %d: no priority from %s at step %d", cfg.id, logic.missing(), logic.t)
                 intent = logic.intent()
                 if intent.action != rules.STOP:
                     listening.add(logic.ring(logic.target(intent.action)))
                 node.put(keys.intent(), intent)
+                if logic.session is not None:
+                    took = learner.took(logic.t, logic.session.kind, decided, logic.action, logic.won, logic.tick.si)
                 deadline = None
     finally:
         token.undeclare()

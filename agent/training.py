@@ -16,7 +16,8 @@ A run's session ends at t_max steps or as soon as its global reward (dSI since t
 the session) is positive. Learning is online: after every step, the agents that acted in it
 each compute the gradient of their loss; the mean of those gradients, which the virtual
 agent applies with momentum (eqs. 10-11), is the gradient of the mean of their losses,
-computed here in one backward pass.
+computed here in one backward pass. Over the bus (deploy/run_swarm.py --train) the same
+functions run in each agent process and the virtual agent averages what they send.
 """
 
 from __future__ import annotations
@@ -64,12 +65,7 @@ def play(brain: Brain, variant: Variant, shape: Shape, cfg: SirlConfig, seeds, s
     for _ in range(cfg.train.t_max):
         priority, action = policy.decide(view)
         out = sim.advance(view, priority, action, neighbourhood)
-        if variant.stigmergy:
-            approach = rules.approach_reward(out.prev_pos, out.pos, view.attractor, view.has_attractor,
-                                             view.radius, cfg.reward)
-            reward = approach + cfg.reward.si_weight * rules.si_share(out.was_in, out.now_in)
-        else:
-            reward = rules.table2_reward(out.was_in, out.now_in, out.si - prev_si, cfg.reward)
+        reward = step_reward(variant, cfg, view, out.pos, out.now_in, out.si - prev_si)
         view = sim.sense()
         x_next = inputs(view, variant)
         yield Step(torch.from_numpy(x), torch.from_numpy(action).long(), torch.from_numpy(reward).float(),
@@ -79,6 +75,43 @@ def play(brain: Brain, variant: Variant, shape: Shape, cfg: SirlConfig, seeds, s
         x = x_next
         if done.all():
             return
+
+
+def step_reward(variant: Variant, cfg: SirlConfig, view, pos, now_in, dsi) -> np.ndarray:
+    """Each agent's reward for the step it took from `view` to `pos` (see the module
+    docstring); `dsi` (R,) is the step's change of SI, which only Table II reads."""
+    if variant.stigmergy:
+        approach = rules.approach_reward(view.pos, pos, view.attractor, view.has_attractor, view.radius, cfg.reward)
+        return approach + cfg.reward.si_weight * rules.si_share(view.inside, now_in)
+    return rules.table2_reward(view.inside, now_in, np.asarray(dsi, dtype=np.float64).reshape(-1), cfg.reward)
+
+
+def round_draw(seed: int, round: int, samples: int, runs: int) -> tuple[np.ndarray, np.ndarray]:
+    """The samples a round plays (indices) and the run seed of each: fixed by (seed, round)."""
+    draw = np.random.default_rng([seed, round])
+    return draw.choice(samples, size=runs, replace=False), draw.integers(0, TEST_SEED, size=runs)
+
+
+def sessions(variant: Variant, seed: int, rounds: int) -> Iterator[tuple[int, str]]:
+    """(round, kind) of every session of Algorithm 1, in order."""
+    kinds = (["evaluation"] if variant.evaluation else []) + ["behavior"]
+    for k in range(rounds):
+        for kind in kinds:
+            yield k, kind
+
+
+def syncs_targets(round: int, period: int) -> bool:
+    """Target nets are copied when round `round` starts (after period rounds, and so on)."""
+    return round > 0 and round % period == 0
+
+
+def gradients(brain: Brain, loss: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The gradient of `loss` for every trainable parameter that has one."""
+    params = brain.trainable()
+    for p in params.values():
+        p.grad = None
+    loss.backward()
+    return {k: p.grad.detach().clone() for k, p in params.items() if p.grad is not None}
 
 
 def mean_over_agents(loss: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -108,12 +141,9 @@ def behavior_loss(brain: Brain, s: Step, gamma: float, entropy: float) -> torch.
 def federal_step(brain: Brain, va: VirtualAgent, loss: torch.Tensor) -> None:
     """Average the agents' gradients (one backward pass) and apply the virtual agent's step;
     every agent then holds the new parameters."""
+    grads = gradients(brain, loss)
     params = brain.trainable()
-    for p in params.values():
-        p.grad = None
-    loss.backward()
-    mean = {k: (p.grad if p.grad is not None else torch.zeros_like(p)).detach() for k, p in params.items()}
-    new = va.step(mean)
+    new = va.step({k: grads.get(k, torch.zeros_like(p)) for k, p in params.items()})
     with torch.no_grad():
         for k, p in params.items():
             p.copy_(new[k])
@@ -132,9 +162,7 @@ class Trainer:
 
     def play_round(self) -> dict:
         tc = self.cfg.train
-        draw = np.random.default_rng([self.seed, self.round])
-        idx = draw.choice(len(self.samples), size=tc.runs, replace=False)
-        seeds = draw.integers(0, TEST_SEED, size=tc.runs)
+        idx, seeds = round_draw(self.seed, self.round, len(self.samples), tc.runs)
         args = (self.shape, self.cfg, seeds, self.samples.pos[idx], self.samples.pheromone[idx])
         row = {"round": self.round}
         if self.variant.evaluation:
@@ -145,7 +173,7 @@ class Trainer:
                   for step in play(self.brain, self.variant, *args, evaluation=False)]
         row.update(behavior_loss=float(np.mean(losses)), behavior_steps=len(losses), version=self.va.version)
         self.round += 1
-        if self.round % tc.target_period == 0:
+        if syncs_targets(self.round, tc.target_period):
             self.brain.sync_targets()
         return row
 
@@ -157,3 +185,39 @@ class Trainer:
         """Mean final SI of the greedy swarm from held-out random starts of the training shape."""
         sim = Simulator(self.shape, self.cfg, TEST_SEED + np.arange(runs))
         return float(sim.run(LearnedPolicy(self.brain, self.variant), steps).si[:, -1].mean())
+
+
+@dataclass
+class Took:
+    """What an agent remembers of the step it just took, to learn from once it sees the result."""
+
+    step: int
+    kind: str
+    x: np.ndarray
+    view: object
+    action: int
+    acted: bool
+    si: float
+
+
+class Learner:
+    """One agent's side of federal training over the bus: from the step it took and the view
+    after it, the gradient of its own loss, the in-process trainer's loss for one agent of
+    one run (R = N = 1). An agent that did not act sends no gradient."""
+
+    def __init__(self, brain: Brain, variant: Variant, cfg: SirlConfig):
+        self.brain, self.variant, self.cfg = brain, variant, cfg
+
+    def took(self, step: int, kind: str, view, action: int, acted: bool, si: float) -> Took:
+        return Took(step, kind, inputs(view, self.variant), view, action, acted, si)
+
+    def gradient(self, took: Took, view, si: float) -> dict[str, torch.Tensor] | None:
+        if not took.acted:
+            return None
+        reward = step_reward(self.variant, self.cfg, took.view, view.pos, view.inside, np.array([si - took.si]))
+        s = Step(torch.from_numpy(took.x), torch.tensor([[took.action]]), torch.from_numpy(reward).float(),
+                 torch.from_numpy(inputs(view, self.variant)), torch.ones(1, 1))
+        tc = self.cfg.train
+        loss = (evaluation_loss(self.brain, s, tc.gamma2) if took.kind == "evaluation"
+                else behavior_loss(self.brain, s, tc.gamma, tc.entropy))
+        return gradients(self.brain, loss)

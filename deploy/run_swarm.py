@@ -3,6 +3,12 @@ virtual agent services, showing the grid and SI live; a JSON report and a PNG at
 
   python deploy/run_swarm.py --shape 4 --steps 200 --seed 0
   python deploy/run_swarm.py --connect tcp/10.0.0.1:7447 --swarm lab ...   (join a network)
+  python deploy/run_swarm.py --train --rounds 20 --out runs/bus-sirl          (federal training)
+
+With --train the swarm runs the paper's Algorithm 1 instead of one formation run: the world
+plays the sessions from the sample set, each agent computes the gradient of its own loss, and
+the virtual agent averages them and broadcasts the new weights after every step; its
+checkpoint (OUT/checkpoint.pt) is the project's format, for deploy.evaluate --checkpoint.
 
 With no --connect it starts an embedded zenoh router on 127.0.0.1 and a free port, and writes
 that endpoint where deploy.swarmctl and deploy.load find it. Agents and services are forked
@@ -35,8 +41,9 @@ from deploy import bus, load, wire  # noqa: E402
 from agent.learned import VARIANTS  # noqa: E402
 from deploy.methods import MethodError, default_checkpoint, make_agent_policy  # noqa: E402
 from virtual_agent.checkpoint import CheckpointError, restore  # noqa: E402
-from world.config import NetConfig  # noqa: E402
-from world.service import SwarmSpec  # noqa: E402
+from deploy import samples as sample_set  # noqa: E402
+from world.config import NetConfig, SirlConfig  # noqa: E402
+from world.service import SwarmSpec, WorldConfig, load_plan  # noqa: E402
 from world.shapes import ShapeError, load_shape  # noqa: E402
 
 PRELOAD = ["numpy", "torch", "zenoh", "deploy.bus", "agent.process", "world.service",
@@ -55,6 +62,10 @@ class RunConfig(SwarmSpec):
     quiet: bool = Field(False, description="no live grid: one line every --every steps")
     every: int = Field(50, ge=1, description="steps between lines with --quiet")
     measure_load: bool = Field(False, description="show the message load live")
+    train: bool = Field(False, description="federal training (Algorithm 1) over the bus instead of a formation run")
+    rounds: int = Field(10, ge=1, description="with --train: rounds of Algorithm 1")
+    samples: str | None = Field(None, description="with --train: sample set (default runs/samples-<shape>.npz, made if missing)")
+    out: str = Field("runs/bus-train", description="with --train: directory for the virtual agent's checkpoint.pt")
 
 
 class Children:
@@ -141,14 +152,15 @@ def write_png(path: Path, labeled: np.ndarray, pos: np.ndarray, scale: int = 12)
 class Run:
     """What the launcher sees of the run, from the ticks, for the display and the report."""
 
-    def __init__(self, steps: int):
-        self.steps = steps
+    def __init__(self, steps: int | None):
+        self.steps = steps  # None: training, as many as the sessions take
         self.si: list[float] = []
         self.moves = 0
         self.agent_steps = 0
         self.positions: list[list[list[int]]] = []
         self.last: wire.Tick | None = None
         self.t0 = self.t_end = None
+        self.training = {"sessions": 0, "updates": 0, "session_si": []}
 
     def tick(self, tick: wire.Tick, record: bool) -> None:
         if self.last is not None and tick.step <= self.last.step:
@@ -165,6 +177,14 @@ class Run:
         if record:
             ids, pos = tick.arrays()
             self.positions.append([[int(i), int(r), int(c)] for i, (r, c) in zip(ids, pos)])
+        s = tick.session
+        if s is not None and s.phase != "place":  # training: sessions, their steps and SI
+            if s.phase == "act" and s.t == 0:
+                self.training["sessions"] += 1
+                self.training["session_si"].append([tick.si])
+            elif self.training["session_si"]:
+                self.training["session_si"][-1].append(tick.si)
+            self.training["updates"] += s.phase == "act"
         self.last = tick
 
     @property
@@ -181,17 +201,55 @@ class Run:
         if t is None:
             return "waiting for the world's first tick..."
         si = f"{t.si:.3f}" if t.si is not None else "-"
-        return f"step {t.step}/{self.steps}  SI {si}  moves {self.moves}  agents {t.agents}  {self.rate():.1f} steps/s"
+        where = f"  round {t.session.round} {t.session.kind} {t.session.phase} t={t.session.t}" if t.session else ""
+        return (f"step {t.step}/{self.steps or '?'}{where}  SI {si}  moves {self.moves}  agents {t.agents}  "
+                f"{self.rate():.1f} steps/s")
+
+
+def training_files(cfg: RunConfig, shape, console: Console) -> tuple[str, Path]:
+    """The sample set (made if missing) and the checkpoint a --train run writes, checked
+    before any process starts."""
+    if cfg.method.lower() not in VARIANTS:
+        raise MethodError(f"--train: --method {cfg.method} has no nets to train; choose a learned method")
+    if cfg.checkpoint:
+        raise MethodError("--train starts from fresh nets (seeded by --seed); --checkpoint is for formation runs")
+    path = cfg.samples or f"runs/samples-{Path(shape.name).stem}.npz"
+    sirl = SirlConfig.load(cfg.config) if cfg.config else SirlConfig()
+    if not Path(path).exists():
+        console.print(f"making the sample set {path} (deploy.samples, seed 0, DC runs of this shape) ...")
+        sample_set.save(sample_set.generate(0, sirl, cfg.shape), path, 0)
+    try:
+        load_plan(WorldConfig(train=cfg.method.lower(), samples=path), sirl, shape.labeled, cfg.agents or shape.agents)
+    except ValueError as exc:
+        raise MethodError(str(exc)) from exc
+    ckpt = Path(cfg.out) / "checkpoint.pt"
+    if ckpt.exists():
+        raise MethodError(f"--train: {ckpt} exists; a bus run trains from scratch, choose another --out")
+    return path, ckpt
+
+
+def final_weights(node: bus.Node, version: int, timeout: float = 30.0) -> None:
+    """Wait until the virtual agent has applied the update of the last step (one per step)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        latest = node.get(node.keys.weights_latest(), wire.Empty(), wire.Weights, timeout=2.0)
+        if latest and latest[0].version >= version:
+            return
+        time.sleep(0.2)
+    raise RuntimeError(f"the virtual agent did not reach version {version} within {timeout:.0f} s")
 
 
 def launch(cfg: RunConfig, console: Console) -> dict:
     shape = load_shape(cfg.shape, cfg.mnist_dir)
     make_agent_policy(cfg.method, NetConfig())  # refuses a method no single agent can run
-    ckpt = cfg.checkpoint or default_checkpoint(cfg.method.lower())
-    if cfg.method.lower() in VARIANTS:
-        if ckpt is None:
-            raise MethodError(f"--method {cfg.method}: no bundled checkpoint; pass --checkpoint FILE")
-        restore(ckpt, cfg.method.lower())  # a bad checkpoint fails here, before any process starts
+    if cfg.train:
+        samples, ckpt = training_files(cfg, shape, console)
+    else:
+        ckpt = cfg.checkpoint or default_checkpoint(cfg.method.lower())
+        if cfg.method.lower() in VARIANTS:
+            if ckpt is None:
+                raise MethodError(f"--method {cfg.method}: no bundled checkpoint; pass --checkpoint FILE")
+            restore(ckpt, cfg.method.lower())  # a bad checkpoint fails here, before any process starts
     agents = cfg.agents or shape.agents
     ctx = multiprocessing.get_context("forkserver")
     ctx.set_forkserver_preload(PRELOAD)
@@ -207,7 +265,7 @@ def launch(cfg: RunConfig, console: Console) -> dict:
         bus.endpoint_file(cfg.swarm).write_text(endpoint)
     node = bus.Node("tap-launcher", cfg.swarm, session=session)
     children = Children(ctx, endpoint, cfg.swarm)
-    run = Run(cfg.steps)
+    run = Run(None if cfg.train else cfg.steps)
     keys = node.keys
     report: dict = {}
     next_id = agents
@@ -218,6 +276,7 @@ def launch(cfg: RunConfig, console: Console) -> dict:
                       "--agents", str(agents)]
         world_argv += ["--mnist-dir", cfg.mnist_dir] if cfg.mnist_dir else []
         world_argv += ["--config", cfg.config] if cfg.config else []
+        world_argv += ["--train", cfg.method.lower(), "--rounds", str(cfg.rounds), "--samples", samples] if cfg.train else []
         children.start("world", SERVICES["world"], world_argv)
         children.start("pheromone_server", SERVICES["pheromone_server"], [])
         children.start("virtual_agent", SERVICES["virtual_agent"],
@@ -246,7 +305,7 @@ def launch(cfg: RunConfig, console: Console) -> dict:
                     node.reply(query, keys.add(), wire.Added(ids=ids))
                     continue
                 run.tick(msg, cfg.record)
-                if msg.step == cfg.steps // 2 and not memory:
+                if msg.step == (20 if cfg.train else cfg.steps // 2) and not memory:
                     memory = {"agent_pss_mb": stats([m for p in children.agents().values()
                                                      if (m := pss_mb(p.pid)) is not None]),
                               "service_pss_mb": {n: pss_mb(children.procs[n].pid) for n in SERVICES}}
@@ -265,6 +324,8 @@ def launch(cfg: RunConfig, console: Console) -> dict:
                         before_load = (now, run.agent_steps)
                     live.update(render(shape.labeled, msg, line), refresh=True)
                     shown = time.monotonic()
+        if cfg.train:
+            final_weights(node, run.training["updates"])
         loads = load.collect(node)
         cpu = [c for p in children.agents().values() if (c := cpu_s(p.pid)) is not None]
         report = {
@@ -281,6 +342,8 @@ def launch(cfg: RunConfig, console: Console) -> dict:
         }
         if cfg.record:
             report["positions"] = run.positions
+        if cfg.train:
+            report["training"] = {"rounds": cfg.rounds, "checkpoint": str(ckpt), **run.training}
     except KeyboardInterrupt:
         console.print("interrupted: stopping every process", style="bold yellow")
     finally:

@@ -47,6 +47,10 @@ class Keys:
     def intent(self) -> str:
         return f"{self.base}/intent"
 
+    def grad(self) -> str:
+        """Training: each agent's gradient of one step, to the virtual agent."""
+        return f"{self.base}/grad"
+
     def event(self, kind: str) -> str:
         """Membership events by kind (`joined`, `left`): agents listen to `left` only."""
         return f"{self.base}/event/{kind}"
@@ -147,16 +151,33 @@ POS = np.int16
 IDS = np.int32
 
 
-class Tick(Message):
-    """Start of step `step` and result of step - 1: the ids and cells of all agents placed."""
+class Session(Message):
+    """Training (Algorithm 1): which session a tick belongs to, and its phase:
+      place: the session's configuration; agents subscribe where they now stand and answer
+             STOP (so that every coordination subscription is in place before anyone acts);
+      act:   step t of the session; draws use (seed, id, t) as the in-process trainer does;
+      learn: the session ended with the previous step; agents learn from it, nobody acts."""
 
-    v: Literal[1] = 1
+    kind: Literal["evaluation", "behavior"]
+    phase: Literal["place", "act", "learn"]
+    round: int = Field(ge=0)
+    seed: int = Field(ge=0)
+    t: int = Field(0, ge=0)
+
+
+class Tick(Message):
+    """Start of step `step` and result of step - 1: the ids and cells of all agents placed.
+    v2: `session` and `pheromone` (the medium a training session starts from)."""
+
+    v: Literal[2] = 2
     step: int = Field(ge=0)
     ids: bytes            # int32, ascending
     pos: bytes            # int16 (n, 2) row, col in the order of ids
-    si: float | None = None      # SI after step - 1
+    si: float | None = None      # SI after step - 1 (at a session's start: of its configuration)
     moves: int = Field(0, ge=0)  # successful moves of step - 1
     done: bool = False           # the run is over: nobody acts on this tick
+    session: Session | None = None
+    pheromone: bytes | None = None  # float64 (rows, cols): the medium restarts from this map
 
     @model_validator(mode="after")
     def _check(self):
@@ -164,6 +185,12 @@ class Tick(Message):
         _sized(self.ids, IDS, n, "ids")
         _sized(self.pos, POS, 2 * n, "pos")
         return self
+
+    def pheromone_map(self, grid: tuple[int, int]) -> np.ndarray | None:
+        if self.pheromone is None:
+            return None
+        _sized(self.pheromone, np.float64, grid[0] * grid[1], "pheromone")
+        return np.frombuffer(self.pheromone, np.float64).reshape(1, *grid).copy()
 
     @property
     def agents(self) -> int:
@@ -251,6 +278,27 @@ class Weights(Message):
 
         return {k: torch.from_numpy(np.frombuffer(t.data, np.float32).reshape(t.shape).copy())
                 for k, t in self.params.items()}
+
+
+class Grad(Message):
+    """An agent's gradient of its own loss for step `step`, taken at weights `version`; an
+    agent that did not act sends `acted` False and no tensors (the virtual agent averages over
+    the agents that acted and steps every training step, as in process)."""
+
+    v: Literal[1] = 1
+    step: int = Field(ge=0)
+    id: int = Field(ge=0)
+    version: int = Field(ge=0)
+    acted: bool
+    params: dict[str, Tensor] = {}
+
+    @classmethod
+    def of(cls, step: int, agent: int, version: int, grads: dict | None) -> "Grad":
+        return cls(step=step, id=agent, version=version, acted=grads is not None,
+                   params=Weights.of(grads or {}, version).params)
+
+    def tensors(self) -> dict:
+        return Weights(version=self.version, params=self.params).tensors()
 
 
 class Empty(Message):

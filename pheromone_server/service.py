@@ -4,7 +4,8 @@ It reads the shape and config from the world (`info`), starts from medium.initia
 every tick t >= 1 applies medium.update once with the cells of that tick (the positions after
 the moves of step t - 1): deposits, diffusion, decay. It then pushes to every agent of the
 tick its candidate window of step t, world.grid.windows(medium.candidates(...)), on
-`sense/<id>`: one message per agent and step, where a query and its reply were two.
+`sense/<id>`: one message per agent and step, where a query and its reply were two. A tick
+that carries a pheromone map (the start of a training session) replaces the map instead.
 """
 
 from __future__ import annotations
@@ -36,7 +37,10 @@ class Medium:
             raise ValueError(f"tick {tick.step}: a position lies off the {self.labeled.shape} grid")
         alive = np.ones((1, len(ids)), dtype=bool)
         occupied = rules.occupancy(pos[None], alive, self.labeled.shape) != rules.EMPTY
-        if tick.step >= 1:
+        restart = tick.pheromone_map(self.labeled.shape)
+        if restart is not None:
+            self.map = restart
+        elif tick.step >= 1:
             self.map = medium.update(self.map, occupied, self.labeled, self.cfg.medium)
         cand = medium.candidates(self.map, occupied)
         win = windows(cand, pos[None], self.cfg.sensing.radius)[0]
@@ -70,7 +74,7 @@ def serve(node: bus.Node) -> None:
             except ValueError as exc:
                 node.counters.dropped("tick", str(exc))
                 continue
-            if fresh and not tick.done:
+            if fresh and not tick.done and not (tick.session and tick.session.phase == "place"):
                 for agent in state.windows:
                     node.put(keys.sense(agent), state.window(agent))
     finally:

@@ -131,6 +131,37 @@ def test_conformance_with_the_simulator(swarm, method):
     load = report["message_load"]
     assert load["dropped"] == 0 and 3 <= load["messages_per_agent_step"] <= 8
     assert {"tick", "sense", "coord", "intent"} <= set(load["by_key_class"])
+    assert load["by_key_class"]["sense"]["messages"] == pytest.approx(1.0)  # one pushed window per agent-step
+
+
+def test_federal_training_over_the_bus_equals_in_process(swarm, tmp_path):
+    """run_swarm --train: agents compute their gradients, the virtual agent averages them; the
+    sessions play the same steps and the weights end where the in-process trainer's do."""
+    import torch
+
+    from agent.learned import VARIANTS
+    from agent.training import Trainer
+    from deploy import samples as sample_set
+    from virtual_agent import checkpoint
+
+    (tmp_path / "small.txt").write_text(SMALL)
+    cfg = SirlConfig.model_validate({"train": {"runs": 1, "t_max": 6}})
+    (tmp_path / "cfg.json").write_text(cfg.model_dump_json())
+    shape = load_shape(f"txt:{tmp_path / 'small.txt'}")
+    samples = sample_set.generate(0, cfg, shape.name, runs=2, steps=40, every=4)
+    sample_set.save(samples, tmp_path / "samples.npz", 0)
+    s = swarm(1, "--train", "--method", "sirl", "--rounds", "3", "--samples", str(tmp_path / "samples.npz"),
+              "--config", str(tmp_path / "cfg.json"), "--out", str(tmp_path / "out"), "--seed", "4")
+    report = s.finish()
+    trainer = Trainer(VARIANTS["sirl"], cfg, sample_set.load(tmp_path / "samples.npz"), shape, 4)
+    rows = [trainer.play_round() for _ in range(3)]
+    steps = [r[k] for r in rows for k in ("eval_steps", "behavior_steps")]
+    assert [len(si) - 1 for si in report["training"]["session_si"]] == steps
+    assert report["training"]["updates"] == sum(steps) == trainer.va.version
+    brain, _, data = checkpoint.restore(tmp_path / "out" / "checkpoint.pt", "sirl")
+    assert data["version"] == trainer.va.version
+    for name, p in trainer.brain.state_dict().items():
+        torch.testing.assert_close(brain.state_dict()[name], p, atol=1e-6, rtol=0, msg=name)
 
 
 def test_kill_and_add_agents_mid_run(swarm):
@@ -172,7 +203,7 @@ def spray(swarm_name: str, rows: int, cols: int) -> None:
     session = zenoh.open(bus.client_config(bus.read_endpoint(swarm_name)))
     try:
         subs = [keys.tick(), keys.intent(), keys.event("left"), keys.event("joined"), keys.weights(), keys.stop()]
-        subs += [keys.sense(i) for i in range(20)]
+        subs += [keys.sense(i) for i in range(20)] + [keys.grad()]
         subs += [keys.coord(r, c) for r in range(rows) for c in range(cols)]
         queries = [keys.info(), keys.weights_latest(), keys.add(), keys.kill(0), keys.kill(5)]
         for _ in range(3):
@@ -197,7 +228,7 @@ def test_garbage_on_every_key_is_dropped(swarm):
     assert s.proc.poll() is None and len(s.agents()) == 18
     report = s.finish()
     by = report["message_load"]["by_key_class"]
-    for cls in ("tick", "intent", "coord", "sense", "info", "weights", "ctl"):
+    for cls in ("tick", "intent", "coord", "sense", "info", "weights", "ctl", "grad"):
         assert by[cls]["dropped"] > 0, (cls, by.get(cls))
     traj = simulated(s.shape, 1, 1500)  # garbage changed nothing
     np.testing.assert_array_equal(frames_of(report)[-1], traj.frames[0, -1])

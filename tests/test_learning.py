@@ -32,14 +32,22 @@ def test_federal_update_is_the_hand_computed_momentum_step():
 
 
 def test_federal_update_rejects_bad_gradients():
-    va = VirtualAgent({"w": torch.zeros(2)}, lr=0.1, momentum=0.9)
-    with pytest.raises(ValueError, match="at least one"):
-        va.apply([])
-    with pytest.raises(ValueError, match="lacks parameter 'w'"):
+    va = VirtualAgent({"w": torch.zeros(2), "b": torch.zeros(1)}, lr=0.1, momentum=0.9)
+    with pytest.raises(ValueError, match="unknown parameter 'v'"):
         va.apply([{"v": torch.zeros(2)}])
+    with pytest.raises(ValueError, match="lacks parameter 'w'"):
+        va.apply([{"w": torch.zeros(2)}, {"b": torch.zeros(1)}])
     with pytest.raises(ValueError, match="shape"):
         va.apply([{"w": torch.zeros(3)}])
     assert va.version == 0 and torch.equal(va.params["w"], torch.zeros(2))
+
+
+def test_federal_update_without_a_module_or_an_agent_is_zero_there_and_keeps_momentum():
+    va = VirtualAgent({"w": torch.tensor([1.0]), "b": torch.tensor([1.0])}, lr=0.1, momentum=0.5)
+    va.apply([{"w": torch.tensor([2.0])}])  # b took no part: v_b = 0
+    assert torch.allclose(va.params["w"], torch.tensor([0.8])) and torch.equal(va.params["b"], torch.tensor([1.0]))
+    va.apply([])  # nobody acted: v = 0.5 v, theta += v
+    assert torch.allclose(va.params["w"], torch.tensor([0.7])) and va.version == 2
 
 
 def test_mean_of_per_agent_gradients_equals_one_backward_pass():

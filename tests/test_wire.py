@@ -63,7 +63,7 @@ def test_messages_round_trip_with_versions():
     back = wire.decode(wire.Tick, wire.encode(tick), "tick", c)
     assert back == tick and back.agents == 3
     np.testing.assert_array_equal(back.arrays()[1], pos)
-    assert wire.decode(wire.Tick, msgpack.packb({**tick.model_dump(), "v": 2}), "tick", c) is None
+    assert wire.decode(wire.Tick, msgpack.packb({**tick.model_dump(), "v": 1}), "tick", c) is None  # v1: no sessions
     bad = {**tick.model_dump(), "pos": b"\x00" * 5}
     assert wire.decode(wire.Tick, msgpack.packb(bad), "tick", c) is None
     params = {"a": torch.randn(3, 2), "b": torch.zeros(4)}
@@ -98,7 +98,7 @@ def run_in_process(labeled, seed, steps, policy_factory=DC):
         for i, a in agents.items():
             assert a.on_tick(tick)
             win = medium.window(i).array()
-            coords.append(a.decide(win, coordinated=True))
+            coords.append(a.decide(a.perceive(win), coordinated=True))
         for a in agents.values():
             for c in coords:
                 a.hear(c)
@@ -160,7 +160,7 @@ def test_newcomer_stays_put_on_its_first_step():
     assert a.start is None
     tick = wire.Tick(step=5, ids=wire.array_bytes([40], wire.IDS), pos=wire.array_bytes([[8, 8]], wire.POS))
     assert a.on_tick(tick)
-    a.decide(np.ones((11, 11), np.float32), coordinated=False)
+    a.decide(a.perceive(np.ones((11, 11), np.float32)), coordinated=False)
     assert a.intent().action == rules.STOP and not a.missing()
 
 

@@ -17,15 +17,21 @@ class VirtualAgent:
         self.lr, self.momentum, self.version = lr, momentum, version
 
     def apply(self, grads: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
-        """One federal update from the gradients of the participating agents."""
-        if not grads:
-            raise ValueError("a federal update needs the gradients of at least one agent")
+        """One federal update from the gradients of the participating agents. A parameter no
+        agent sent is one its loss does not reach (the Evaluation session trains V_e only): its
+        gradient is zero, and with no participant at all the whole mean is; momentum still
+        moves every parameter, as in the in-process trainer."""
+        for i, g in enumerate(grads):
+            if unknown := sorted(set(g) - set(self.params)):
+                raise ValueError(f"gradient of agent #{i} has unknown parameter {unknown[0]!r}")
+        names = {k for g in grads for k in g}
         mean = {}
         for name, theta in self.params.items():
             missing = [i for i, g in enumerate(grads) if name not in g]
-            if missing:
+            if name in names and missing:
                 raise ValueError(f"gradient of agent #{missing[0]} lacks parameter {name!r}")
-            mean[name] = torch.stack([g[name].to(theta.dtype) for g in grads]).mean(dim=0)
+            mean[name] = (torch.stack([g[name].to(theta.dtype) for g in grads]).mean(dim=0) if name in names
+                          else torch.zeros_like(theta))
         return self.step(mean)
 
     def step(self, mean: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

@@ -5,6 +5,12 @@ on `weights` whenever they change. Weights travel as a dict name -> float32 arra
 its shape, plus the version (deploy.wire.Weights). Checkpoints are the project's one format
 (virtual_agent.checkpoint), read at start and written after an update, never on exit: a
 served, unchanged checkpoint (the bundled one) is never rewritten.
+
+Training (deploy/run_swarm.py --train): every agent of an `act` tick owes one `grad` for that
+step (wire.Grad; no tensors if it did not act). When all are in, or their owners have left,
+the mean of the gradients of the agents that acted is one federal update, broadcast at once:
+the agents wait for it before their next decision, so the bus plays the in-process trainer's
+online updates step for step. Target nets are copied when a round starts, as in process.
 """
 
 from __future__ import annotations
@@ -16,6 +22,7 @@ from pydantic import Field
 
 from agent.nets import Brain
 from agent.learned import VARIANTS
+from agent.training import syncs_targets
 from deploy import bus, wire
 from virtual_agent import checkpoint
 from virtual_agent.federal import VirtualAgent
@@ -44,20 +51,85 @@ class WeightStore:
     def message(self) -> wire.Weights:
         return wire.Weights.of(self.va.params, self.va.version)
 
-    def update(self, grads: list[dict[str, torch.Tensor]]) -> wire.Weights:
+    def update(self, grads: list[dict[str, torch.Tensor]], round: int = 0) -> wire.Weights:
         """One federal update (eqs. 10-11), saved; the new weights to broadcast."""
         self.va.apply(grads)
-        self.save()
+        self.save(round)
         return self.message()
 
-    def save(self) -> None:
-        if self.path is None:
-            return
+    def _to_brain(self) -> None:
         with torch.no_grad():
             for name, p in self.brain.trainable().items():
                 p.copy_(self.va.params[name])
-        checkpoint.save(self.path, method=self.method, cfg=self.cfg, brain=self.brain, va=self.va, round=0,
+
+    def sync_targets(self) -> None:
+        self._to_brain()
+        self.brain.sync_targets()
+
+    def save(self, round: int = 0) -> None:
+        if self.path is None:
+            return
+        self._to_brain()
+        checkpoint.save(self.path, method=self.method, cfg=self.cfg, brain=self.brain, va=self.va, round=round,
                         seed=self.seed, command="python -m virtual_agent")
+
+
+class Federal:
+    """Who owes a gradient for which step, and the updates once they are in (transport-free)."""
+
+    def __init__(self, store: WeightStore):
+        self.store = store
+        self.owed: dict[int, set[int]] = {}        # act step -> agents whose gradient is due
+        self.grads: dict[int, dict[int, dict]] = {}  # act step -> agent -> gradient, of those that acted
+        self.round_of: dict[int, int] = {}
+        self.gone: set[int] = set()
+        self.synced = 0
+        self.updates = 0
+
+    def tick(self, tick: wire.Tick) -> None:
+        s = tick.session
+        if s is not None and s.phase == "act":
+            self.owed[tick.step] = {int(i) for i in tick.arrays()[0]} - self.gone
+            self.grads[tick.step], self.round_of[tick.step] = {}, s.round
+
+    def leave(self, agent: int) -> None:
+        self.gone.add(agent)
+        for owed in self.owed.values():
+            owed.discard(agent)
+
+    def grad(self, g: wire.Grad) -> str | None:
+        """Take one agent's gradient; the reason it is refused, if it is."""
+        if not self.owed:
+            return f"gradient of agent {g.id} for step {g.step}: no step is waiting for gradients"
+        step = min(self.owed)
+        if g.step != step or g.id not in self.owed[step]:
+            return f"gradient of agent {g.id} for step {g.step}: not owed (waiting for step {step})"
+        if g.version != self.store.va.version:
+            return f"gradient of agent {g.id}: taken at version {g.version}, the weights are at {self.store.va.version}"
+        tensors = g.tensors()
+        for name, t in tensors.items():
+            p = self.store.va.params.get(name)
+            if p is None or p.shape != t.shape:
+                return f"gradient of agent {g.id}: parameter {name!r} {tuple(t.shape)} does not fit the nets"
+        self.owed[step].discard(g.id)
+        if g.acted:
+            self.grads[step][g.id] = tensors
+        return None
+
+    def ready(self) -> list[wire.Weights]:
+        """The updates of every step whose gradients are all in, oldest first."""
+        out = []
+        while self.owed and not self.owed[min(self.owed)]:
+            step = min(self.owed)
+            del self.owed[step]
+            round = self.round_of.pop(step)
+            if syncs_targets(round, self.store.cfg.train.target_period) and round > self.synced:
+                self.store.sync_targets()
+                self.synced = round
+            grads = self.grads.pop(step)  # by agent id: the same sum whatever order they came in
+            out.append(self.store.update([grads[i] for i in sorted(grads)], round))
+            self.updates += 1
+        return out
 
 
 class VirtualAgentConfig(bus.BusConfig):
@@ -69,15 +141,28 @@ def serve(cfg: VirtualAgentConfig, node: bus.Node) -> None:
     info = node.fetch_info()
     store = WeightStore(SirlConfig.model_validate(info.config), cfg.method, info.seed,
                         Path(cfg.checkpoint) if cfg.checkpoint else None)
+    federal = Federal(store)
     keys = node.keys
     node.serve(keys.weights_latest(), "latest", wire.Empty)
+    node.listen(keys.tick(), "tick", wire.Tick)
+    node.listen(keys.grad(), "grad", wire.Grad)
+    node.listen(keys.event("left"), "event", wire.Event)
     token = node.token(keys.alive_service("virtual_agent"))
     latest = store.message()
     node.put(keys.weights(), latest)
     try:
         while True:
-            _, (query, _) = node.recv()
-            node.reply(query, keys.weights_latest(), latest)
+            tag, msg = node.recv()
+            if tag == "latest":
+                node.reply(msg[0], keys.weights_latest(), latest)
+            elif tag == "tick":
+                federal.tick(msg)
+            elif tag == "event":
+                federal.leave(msg.id)
+            elif tag == "grad" and (why := federal.grad(msg)) is not None:
+                node.counters.dropped("grad", why)
+            for latest in federal.ready():
+                node.put(keys.weights(), latest)
     finally:
         token.undeclare()
 

@@ -10,27 +10,50 @@ agent is removed at once, its cell freed and a `left` event published.
 Membership: ids 0..N-1 present at the start stand at world.simulator.random_start; any other
 agent (added later, or late) is placed at the next tick on the first free cell of a
 permutation drawn from (seed, START, id), and acts from that tick.
+
+Training (a `Plan`): the world plays the sessions of Algorithm 1 (agent.training.sessions),
+one recorded configuration per round drawn as the in-process trainer draws it
+(agent.training.round_draw with one run). Each session starts with a `place` tick with the
+sample's cells (ids 0..N-1; others on free cells), answered by STOP; then `act` ticks, the
+first carrying the sample's pheromone map, until t_max steps or until SI is above its start;
+then one `learn` tick gives the result of the last step, from which the agents learn
+without acting (wire.Session).
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
+from dataclasses import dataclass
 
 import numpy as np
 from pydantic import Field
 
+from agent.learned import VARIANTS
+from agent.training import round_draw, sessions
 from deploy import bus, wire
+from deploy import samples as sample_set
 from world import rng, rules
 from world.config import SirlConfig
 from world.shapes import load_shape
 from world.simulator import random_start
 
 
+@dataclass
+class Plan:
+    """What a training world plays: the sessions of Algorithm 1 from one sample each round."""
+
+    samples: sample_set.Samples
+    sessions: Iterator[tuple[int, str]]   # (round, kind), agent.training.sessions
+    seed: int
+    t_max: int
+
+
 class World:
     """The world's state machine, free of any transport (tested in-process)."""
 
-    def __init__(self, labeled: np.ndarray, seed: int, agents: int, steps: int):
-        self.labeled, self.seed, self.agents, self.steps = labeled, seed, agents, steps
+    def __init__(self, labeled: np.ndarray, seed: int, agents: int, steps: int, plan: Plan | None = None):
+        self.labeled, self.seed, self.agents, self.steps, self.plan = labeled, seed, agents, steps, plan
         self.start = random_start(labeled, agents, seed)
         self.pos: dict[int, tuple[int, int]] = {}
         self.waiting: set[int] = set()      # alive agents whose tokens appeared, not yet placed
@@ -39,10 +62,19 @@ class World:
         self.t = -1                          # no tick published yet
         self.si: list[float] = []
         self.moves: list[int] = []
+        self.session: wire.Session | None = None
+        self.si0 = 0.0            # SI at the start of the current session
+        self.sample_pheromone: bytes | None = None
+        self.finished = False
 
     @property
     def running(self) -> bool:
-        return 0 <= self.t < self.steps
+        return self.t >= 0 and not self.finished
+
+    @property
+    def acting(self) -> bool:
+        """Agents act on the current tick (not the learn-only end of a session)."""
+        return self.running and not (self.session is not None and self.session.phase == "learn")
 
     def join(self, agent: int) -> None:
         if agent not in self.pos:
@@ -61,14 +93,14 @@ class World:
     def ready_to_start(self) -> bool:
         return set(range(self.agents)) <= self.waiting
 
-    def _place(self) -> list[wire.Event]:
-        """Give every waiting agent a cell: its random_start cell at step 0, else the first
+    def _place(self, cells: dict[int, tuple[int, int]]) -> list[wire.Event]:
+        """Give every waiting agent a cell: its cell in `cells` if it has one, else the first
         free cell of its own permutation."""
         events = []
         taken = set(self.pos.values())
         for agent in sorted(self.waiting):
-            if self.t == 0 and agent < self.agents:
-                cell = tuple(int(x) for x in self.start[agent])
+            if agent in cells:
+                cell = cells[agent]
             else:
                 order = np.random.default_rng([self.seed, rng.START, agent]).permutation(self.labeled.size)
                 free = next(int(c) for c in order if divmod(int(c), self.labeled.shape[1]) not in taken)
@@ -82,22 +114,56 @@ class World:
     def next_tick(self) -> tuple[wire.Tick, list[wire.Event]]:
         """Advance the clock, place joiners, and the tick that starts the new step."""
         self.t += 1
-        events = self._place() if self.t < self.steps else []
+        pheromone, si = None, self.si[-1] if self.si else None
+        if self.plan is None:
+            self.finished = self.t >= self.steps
+            start = {i: tuple(int(x) for x in self.start[i]) for i in range(self.agents)} if self.t == 0 else {}
+            events = [] if self.finished else self._place(start)
+        elif self.session is None or self.session.phase == "learn":
+            events = self._start_session()
+            si = si if self.finished else self.si0
+        elif self.session.phase == "place":
+            self.session = self.session.model_copy(update={"phase": "act"})
+            pheromone, si = self.sample_pheromone, self.si0
+            events = self._place({})
+        else:
+            ended = self.si[-1] - self.si0 > 0 or self.session.t + 1 >= self.plan.t_max
+            self.session = self.session.model_copy(update={"t": self.session.t + 1,
+                                                           "phase": "learn" if ended else "act"})
+            events = self._place({})
         ids = np.array(sorted(self.pos), dtype=np.int64)
         pos = np.array([self.pos[i] for i in ids], dtype=np.int64).reshape(-1, 2)
-        self.expected = set(self.pos) if self.running else set()
+        self.expected = set(self.pos) if self.acting else set()
         self.intents = {}
         tick = wire.Tick(step=self.t, ids=wire.array_bytes(ids, wire.IDS), pos=wire.array_bytes(pos, wire.POS),
-                         si=self.si[-1] if self.si else None, moves=self.moves[-1] if self.moves else 0,
-                         done=not self.running)
+                         si=si, moves=self.moves[-1] if self.moves else 0, done=not self.running,
+                         session=self.session, pheromone=pheromone)
         return tick, events
+
+    def _start_session(self) -> list[wire.Event]:
+        """The next session of the plan: the round's sample (cells by id) and its pheromone."""
+        nxt = next(self.plan.sessions, None)
+        if nxt is None:
+            self.finished, self.session = True, None
+            return []
+        round, kind = nxt
+        idx, seeds = round_draw(self.plan.seed, round, len(self.plan.samples), 1)
+        sample = self.plan.samples.pos[idx[0]]
+        cells = {i: (int(r), int(c)) for i, (r, c) in enumerate(sample)}
+        placed, self.pos = self.pos, {i: cells[i] for i in self.pos if i in cells}
+        self.waiting |= set(placed) - set(self.pos)   # agents the sample has no cell for
+        events = self._place(cells)
+        self.session = wire.Session(kind=kind, phase="place", round=round, seed=int(seeds[0]))
+        self.si0 = self._si()
+        self.sample_pheromone = wire.array_bytes(self.plan.samples.pheromone[idx[0]], np.float64)
+        return events
 
     def intent(self, msg: wire.Intent) -> None:
         if msg.step == self.t and msg.id in self.expected:
             self.intents[msg.id] = msg
 
     def step_complete(self) -> bool:
-        return self.running and self.expected <= set(self.intents)
+        return self.acting and self.expected <= set(self.intents)
 
     def resolve(self) -> None:
         """All moves of the step at once, then SI."""
@@ -105,13 +171,20 @@ class World:
         n = len(ids)
         pos = np.array([self.pos[i] for i in ids], dtype=np.int64).reshape(1, n, 2)
         action = np.array([[self.intents[i].action for i in ids]], dtype=np.int64)
+        if self.session is not None and self.session.phase == "place":
+            action[:] = rules.STOP  # placing only: nobody moves
         priority = np.array([[self.intents[i].priority for i in ids]], dtype=np.float64)
         alive = np.ones((1, n), dtype=bool)
         occ = rules.occupancy(pos, alive, self.labeled.shape)
         new_pos, moved = rules.resolve_moves(pos, action, priority, ids, occ, alive)
         self.pos = {int(i): (int(r), int(c)) for i, (r, c) in zip(ids, new_pos[0])}
         self.moves.append(int(moved.sum()))
-        self.si.append(float(rules.similarity(self.labeled, new_pos, alive)[0]))
+        self.si.append(self._si())
+
+    def _si(self) -> float:
+        ids = sorted(self.pos)
+        pos = np.array([self.pos[i] for i in ids], dtype=np.int64).reshape(1, -1, 2)
+        return float(rules.similarity(self.labeled, pos, np.ones((1, len(ids)), dtype=bool))[0])
 
 
 class SwarmSpec(bus.BusConfig):
@@ -127,12 +200,28 @@ class SwarmSpec(bus.BusConfig):
 
 class WorldConfig(SwarmSpec):
     start_timeout: float = Field(120.0, gt=0, description="seconds to wait for the initial agents")
+    train: str | None = Field(None, description="train this learned method (Algorithm 1) instead of a formation run")
+    rounds: int = Field(1, ge=1, description="with --train: rounds of Algorithm 1")
+    samples: str | None = Field(None, description="with --train: the sample set (deploy.samples) of this shape")
+
+
+def load_plan(cfg: WorldConfig, sirl: SirlConfig, labeled: np.ndarray, agents: int) -> Plan:
+    """The training plan, refusing a sample set that does not fit the swarm."""
+    if cfg.train not in VARIANTS or cfg.samples is None:
+        raise ValueError(f"--train {cfg.train}: needs a learned method ({', '.join(VARIANTS)}) and --samples")
+    samples = sample_set.load(cfg.samples)
+    if samples.pos.shape[1] != agents or samples.pheromone.shape[1:] != labeled.shape:
+        raise ValueError(f"sample set {cfg.samples}: {samples.pos.shape[1]} agents on a "
+                         f"{samples.pheromone.shape[1:]} grid; this swarm has {agents} on {labeled.shape}")
+    return Plan(samples, sessions(VARIANTS[cfg.train], cfg.seed, cfg.rounds), cfg.seed, sirl.train.t_max)
 
 
 def serve(cfg: WorldConfig, node: bus.Node) -> None:
     shape = load_shape(cfg.shape, cfg.mnist_dir)
     sirl = SirlConfig.load(cfg.config) if cfg.config else SirlConfig()
-    world = World(shape.labeled, cfg.seed, cfg.agents or shape.agents, cfg.steps)
+    agents = cfg.agents or shape.agents
+    plan = load_plan(cfg, sirl, shape.labeled, agents) if cfg.train else None
+    world = World(shape.labeled, cfg.seed, agents, cfg.steps, plan)
     keys = node.keys
     info = wire.Info(shape=shape.name, rows=shape.grid[0], cols=shape.grid[1],
                      labeled=np.packbits(shape.labeled).tobytes(), seed=cfg.seed, agents=world.agents,
@@ -144,10 +233,14 @@ def serve(cfg: WorldConfig, node: bus.Node) -> None:
     deadline = time.monotonic() + cfg.start_timeout
 
     def publish_tick() -> None:
-        tick, events = world.next_tick()
-        for ev in events:
-            node.put(keys.event(ev.kind), ev)
-        node.put(keys.tick(), tick)
+        """The next tick; after a learn-only one (nobody acts), the one after it at once."""
+        while True:
+            tick, events = world.next_tick()
+            for ev in events:
+                node.put(keys.event(ev.kind), ev)
+            node.put(keys.tick(), tick)
+            if world.acting or not world.running:
+                return
 
     try:
         while True:
