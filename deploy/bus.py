@@ -46,10 +46,13 @@ class BusConfig(BaseModel):
         return self.connect or read_endpoint(self.swarm)
 
 
-def router_config(host: str, port: int) -> zenoh.Config:
+def router_config(listen: list[str], connect: list[str] = ()) -> zenoh.Config:
+    """A router on `listen`, joined to the routers of other hosts on `connect` (retrying
+    until they come up)."""
     return zenoh.Config.from_json5(json.dumps({
         "mode": "router",
-        "listen": {"endpoints": [f"tcp/{host}:{port}"]},
+        "listen": {"endpoints": list(listen)},
+        "connect": {"endpoints": list(connect), "timeout_ms": -1},
         "scouting": {"multicast": {"enabled": False}},
     }))
 

@@ -27,6 +27,25 @@ def collect(node: bus.Node, timeout: float = 3.0) -> list[wire.Load]:
             if not m.process.startswith(OBSERVER)]
 
 
+class Book:
+    """The latest counters of every process seen: a process killed during the run keeps the
+    figures of its last answer (taken every few seconds) instead of vanishing from the load.
+    `agent_steps`: the agent-steps seen when the latest answers were taken."""
+
+    def __init__(self, every_s: float = 5.0):
+        self.every_s, self.latest, self.taken, self.agent_steps = every_s, {}, -float("inf"), 0
+
+    def due(self) -> bool:
+        return time.monotonic() - self.taken >= self.every_s
+
+    def update(self, loads: list[wire.Load], agent_steps: int) -> None:
+        self.latest.update({m.process: m for m in loads})
+        self.taken, self.agent_steps = time.monotonic(), agent_steps
+
+    def all(self) -> list[wire.Load]:
+        return list(self.latest.values())
+
+
 def totals(loads: list[wire.Load]) -> dict[str, list[int]]:
     out: dict[str, list[int]] = {}
     for load in loads:

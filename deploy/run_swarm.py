@@ -3,6 +3,7 @@ virtual agent services, showing the grid and SI live; a JSON report and a PNG at
 
   python deploy/run_swarm.py --shape 4 --steps 200 --seed 0
   python deploy/run_swarm.py --connect tcp/10.0.0.1:7447 --swarm lab ...   (join a network)
+  python deploy/run_swarm.py --listen tcp/10.0.0.1:7447 ...                  (hosts join this one)
   python deploy/run_swarm.py --train --rounds 20 --out runs/bus-sirl          (federal training)
 
 With --train the swarm runs the paper's Algorithm 1 instead of one formation run: the world
@@ -57,6 +58,8 @@ GRACE_S = 3.0
 class RunConfig(SwarmSpec):
     method: str = Field("sirl", description="policy of every agent (deploy.methods.make_agent_policy)")
     checkpoint: str | None = Field(None, description="weights the virtual agent serves (default for sirl: the bundled checkpoint)")
+    listen: str | None = Field(None, description="also let the embedded router listen here for other hosts' "
+                                                 "routers (python -m deploy.router), e.g. tcp/10.0.0.1:7447")
     report: str = Field("out/run_swarm.json", description="JSON report; the PNG goes next to it")
     record: bool = Field(False, description="put the positions of every step in the report")
     quiet: bool = Field(False, description="no live grid: one line every --every steps")
@@ -260,7 +263,7 @@ def launch(cfg: RunConfig, console: Console) -> dict:
     else:
         port = bus.free_port()
         endpoint = f"tcp/127.0.0.1:{port}"
-        session = zenoh.open(bus.router_config("127.0.0.1", port))
+        session = zenoh.open(bus.router_config([endpoint] + ([cfg.listen] if cfg.listen else [])))
         bus.endpoint_file(cfg.swarm).parent.mkdir(parents=True, exist_ok=True)
         bus.endpoint_file(cfg.swarm).write_text(endpoint)
     node = bus.Node("tap-launcher", cfg.swarm, session=session)
@@ -268,7 +271,32 @@ def launch(cfg: RunConfig, console: Console) -> dict:
     run = Run(None if cfg.train else cfg.steps)
     keys = node.keys
     report: dict = {}
+    book = load.Book()
+    memory: dict = {}
     next_id = agents
+
+    def make_report(interrupted: bool) -> dict:
+        loads = book.all()
+        cpu = [c for p in children.agents().values() if (c := cpu_s(p.pid)) is not None]
+        out = {
+            "shape": shape.name, "method": cfg.method, "seed": cfg.seed, "steps": cfg.steps,
+            "agents": agents, "final_agents": run.last.agents if run.last else 0,
+            "final_si": run.si[-1] if run.si else None, "si": run.si, "total_moves": run.moves,
+            "steps_per_s": run.rate(), "wall_s": time.monotonic() - started, "endpoint": endpoint,
+            "message_load": load.per_agent_step(load.totals(loads), book.agent_steps, len(loads)),
+            "memory": memory,
+            "cpu_ms_per_agent_step": 1000 * sum(cpu) / max(run.agent_steps, 1),
+            "cpu_s": {"agents": sum(cpu), "launcher": cpu_s(os.getpid()),
+                      **{n: cpu_s(children.procs[n].pid) for n in SERVICES}},
+            "final_positions": [[int(i), int(r), int(c)] for i, (r, c) in zip(*run.last.arrays())] if run.last else [],
+            "interrupted": interrupted,
+        }
+        if cfg.record:
+            out["positions"] = run.positions
+        if cfg.train:
+            out["training"] = {"rounds": cfg.rounds, "checkpoint": str(ckpt), **run.training}
+        return out
+
     try:
         node.listen(keys.tick(), "tick", wire.Tick)
         node.serve(keys.add(), "add", wire.AddRequest)
@@ -283,7 +311,6 @@ def launch(cfg: RunConfig, console: Console) -> dict:
                        ["--method", cfg.method.lower()] + (["--checkpoint", str(ckpt)] if ckpt else []))
         for i in range(agents):
             children.start(f"agent-{i}", AGENT, ["--id", str(i), "--method", cfg.method])
-        memory: dict = {}
         before_load = None
         live = None if cfg.quiet else Live(render(shape.labeled, None, run.line()), console=console,
                                            auto_refresh=False, transient=False)
@@ -305,8 +332,10 @@ def launch(cfg: RunConfig, console: Console) -> dict:
                     node.reply(query, keys.add(), wire.Added(ids=ids))
                     continue
                 run.tick(msg, cfg.record)
+                if book.due():
+                    book.update(load.collect(node, timeout=1.0), run.agent_steps)
                 if msg.step == (20 if cfg.train else cfg.steps // 2) and not memory:
-                    memory = {"agent_pss_mb": stats([m for p in children.agents().values()
+                    memory |= {"agent_pss_mb": stats([m for p in children.agents().values()
                                                      if (m := pss_mb(p.pid)) is not None]),
                               "service_pss_mb": {n: pss_mb(children.procs[n].pid) for n in SERVICES}}
                 if cfg.quiet:
@@ -326,26 +355,11 @@ def launch(cfg: RunConfig, console: Console) -> dict:
                     shown = time.monotonic()
         if cfg.train:
             final_weights(node, run.training["updates"])
-        loads = load.collect(node)
-        cpu = [c for p in children.agents().values() if (c := cpu_s(p.pid)) is not None]
-        report = {
-            "shape": shape.name, "method": cfg.method, "seed": cfg.seed, "steps": cfg.steps,
-            "agents": agents, "final_agents": run.last.agents,
-            "final_si": run.si[-1] if run.si else None, "si": run.si, "total_moves": run.moves,
-            "steps_per_s": run.rate(), "wall_s": time.monotonic() - started, "endpoint": endpoint,
-            "message_load": load.per_agent_step(load.totals(loads), run.agent_steps, len(loads)),
-            "memory": memory,
-            "cpu_ms_per_agent_step": 1000 * sum(cpu) / max(run.agent_steps, 1),
-            "cpu_s": {"agents": sum(cpu), "launcher": cpu_s(os.getpid()),
-                      **{n: cpu_s(children.procs[n].pid) for n in SERVICES}},
-            "final_positions": [[int(i), int(r), int(c)] for i, (r, c) in zip(*run.last.arrays())],
-        }
-        if cfg.record:
-            report["positions"] = run.positions
-        if cfg.train:
-            report["training"] = {"rounds": cfg.rounds, "checkpoint": str(ckpt), **run.training}
-    except KeyboardInterrupt:
+        book.update(load.collect(node), run.agent_steps)
+        report = make_report(interrupted=False)
+    except KeyboardInterrupt:  # the report of what was seen, with the last load figures taken
         console.print("interrupted: stopping every process", style="bold yellow")
+        report = make_report(interrupted=True)
     finally:
         try:
             node.put(keys.stop(), wire.Empty())
@@ -367,8 +381,6 @@ def main(argv: list[str] | None = None) -> int:
     except (ShapeError, MethodError, CheckpointError, RuntimeError) as exc:
         console.print(f"error: {exc}", style="bold red", highlight=False)
         return 2
-    if not report:
-        return 130
     path = Path(cfg.report)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(report, indent=1))
@@ -376,10 +388,12 @@ def main(argv: list[str] | None = None) -> int:
     pos = np.array([p[1:] for p in report["final_positions"]], dtype=np.int64).reshape(-1, 2)
     write_png(path.with_suffix(".png"), shape.labeled, pos)
     ml = report["message_load"]
-    console.print(f"final SI {report['final_si']:.4f}, {report['total_moves']} moves, {report['steps_per_s']:.1f} steps/s, "
-                  f"{ml['messages_per_agent_step']:.2f} msgs and {ml['bytes_per_agent_step']:.0f} B per agent-step; "
-                  f"wrote {path} and {path.with_suffix('.png')}", highlight=False)
-    return 0
+    si = f"{report['final_si']:.4f}" if report["final_si"] is not None else "-"
+    console.print(f"{'interrupted: last' if report['interrupted'] else 'final'} SI {si}, {report['total_moves']} moves, "
+                  f"{report['steps_per_s']:.1f} steps/s, {ml['messages_per_agent_step']:.2f} msgs and "
+                  f"{ml['bytes_per_agent_step']:.0f} B per agent-step; wrote {path} and {path.with_suffix('.png')}",
+                  highlight=False)
+    return 130 if report["interrupted"] else 0
 
 
 if __name__ == "__main__":

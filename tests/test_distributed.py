@@ -187,6 +187,8 @@ def test_kill_and_add_agents_mid_run(swarm):
     last_seen = {i: max(t for t, ids in enumerate(ids_per_step) if i in ids) for i in (3, 7, 11)}
     assert all(t < len(ids_per_step) - 1 for t in last_seen.values())
     assert report["final_si"] > 0.5
+    # the killed agents' counters stay in the load, from their last answer before the kill
+    assert report["message_load"]["processes"] == 20 + 3
 
 
 def spray(swarm_name: str, rows: int, cols: int) -> None:
@@ -241,6 +243,8 @@ def test_sigint_stops_every_process(swarm):
     t0 = time.monotonic()
     os.killpg(s.proc.pid, signal.SIGINT)  # what Ctrl-C in the terminal does
     assert s.proc.wait(15) == 130
+    report = json.loads(s.report.read_text())  # what was seen until then
+    assert report["interrupted"] and len(report["si"]) >= 20 and report["message_load"]["agent_steps"] > 0
     deadline = time.monotonic() + 5
     while s.session_processes():
         assert time.monotonic() < deadline, s.session_processes()
