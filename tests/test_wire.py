@@ -12,7 +12,7 @@ from agent.process import AgentLogic
 from deploy import wire
 from deploy.load import difference, per_agent_step, totals
 from pheromone_server.service import Medium
-from virtual_agent.service import WeightStore
+from virtual_agent.service import Federal, WeightStore
 from world import rules
 from world.config import SirlConfig
 from world.service import World
@@ -174,3 +174,30 @@ def test_weight_store_versions_and_checkpoints(tmp_path):
     assert second.version == first.version + 1 and path.exists()
     again = WeightStore(cfg, "sirl", 0, path)
     assert again.message() == second
+
+
+def test_federal_takes_owed_gradients_only_and_updates_when_all_are_in(tmp_path):
+    store = WeightStore(SirlConfig(), "sirl", 0, None)
+    fed = Federal(store)
+    session = wire.Session(kind="behavior", phase="act", round=0, seed=1)
+    tick = wire.Tick(step=4, ids=wire.array_bytes([0, 1, 2], wire.IDS),
+                     pos=wire.array_bytes([[1, 1], [1, 2], [1, 3]], wire.POS), session=session)
+    fed.tick(tick)
+    ones = {k: torch.ones_like(v) for k, v in store.va.params.items() if k.startswith("policy.")}
+    assert fed.grad(wire.Grad.of(3, 0, 0, ones)) is not None                  # not the step waited for
+    assert fed.grad(wire.Grad.of(4, 9, 0, ones)) is not None                  # owes nothing
+    assert fed.grad(wire.Grad.of(4, 0, 5, ones)) is not None                  # another version
+    assert fed.grad(wire.Grad.of(4, 0, 0, {"nope": torch.ones(2)})) is not None
+    assert fed.grad(wire.Grad.of(4, 0, 0, {"policy.0.bias": torch.ones(3)})) is not None  # wrong shape
+    assert fed.grad(wire.Grad.of(4, 0, 0, ones)) is None
+    assert fed.grad(wire.Grad.of(4, 0, 0, ones)) is not None                  # twice
+    assert fed.grad(wire.Grad.of(4, 1, 0, {"v_b.0.bias": torch.ones(64)})) is not None  # other modules
+    assert fed.grad(wire.Grad.of(4, 1, 0, None)) is None                      # did not act
+    assert fed.ready() == []                                                  # agent 2 still owes
+    fed.leave(2)
+    before = {k: v.clone() for k, v in store.va.params.items()}
+    (weights,) = fed.ready()
+    assert weights.version == 1 and fed.owed == {}
+    for k, v in store.va.params.items():  # the mean over the agent that acted: lr * 1 on policy
+        expect = before[k] - store.cfg.train.lr if k in ones else before[k]
+        torch.testing.assert_close(v, expect)

@@ -111,6 +111,9 @@ class Federal:
             p = self.store.va.params.get(name)
             if p is None or p.shape != t.shape:
                 return f"gradient of agent {g.id}: parameter {name!r} {tuple(t.shape)} does not fit the nets"
+        others = next(iter(self.grads[step].values()), None)
+        if g.acted and (not tensors or (others is not None and set(others) != set(tensors))):
+            return f"gradient of agent {g.id}: parameters {sorted(tensors)} differ from the other agents' of step {step}"
         self.owed[step].discard(g.id)
         if g.acted:
             self.grads[step][g.id] = tensors
