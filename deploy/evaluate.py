@@ -30,7 +30,7 @@ def evaluate(method: str, shape: Shape, runs: int, steps: int, seed: int, cfg: S
     seeds = np.arange(seed, seed + runs)
     sim = Simulator(shape, cfg, seeds)
     start = sim.pos.copy()
-    traj = sim.run(make_policy(method, checkpoint), steps)
+    traj = sim.run(make_policy(method, checkpoint, cfg), steps)
     bounds = [lower_bounds(p, shape.labeled) for p in start]
     s95, s99 = traj.steps_to(0.95), traj.steps_to(0.99)
     return {
@@ -98,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("--runs and --steps must be >= 1 and --seed >= 0")
         cfg = SirlConfig.load(args.config) if args.config else SirlConfig()
         shape = load_shape(args.shape, args.mnist_dir)
-        make_policy(args.method, args.checkpoint)
+        make_policy(args.method, args.checkpoint, cfg)
         t0 = time.perf_counter()
         report = evaluate(args.method, shape, args.runs, args.steps or cfg.steps, args.seed, cfg, args.checkpoint)
         wall = time.perf_counter() - t0

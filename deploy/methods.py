@@ -14,7 +14,7 @@ from agent.learned import VARIANTS, LearnedPolicy
 from agent.nets import Brain
 from virtual_agent import checkpoint
 from world.central import CS, Oracle
-from world.config import NetConfig
+from world.config import NetConfig, SirlConfig
 from world.simulator import Policy
 
 HANDSET = {"dc": DC, "cs": CS, "oracle": Oracle, "random": RandomWalk}
@@ -35,7 +35,7 @@ def default_checkpoint(name: str) -> Path | None:
     return Path(str(resources.files("agent").joinpath(BUNDLED[name])))
 
 
-def make_policy(name: str, checkpoint_path: str | Path | None = None) -> Policy:
+def make_policy(name: str, checkpoint_path: str | Path | None = None, cfg: SirlConfig | None = None) -> Policy:
     """A fresh policy for one evaluation (some keep per-run plans, like the Oracle)."""
     key = name.lower()
     if key in HANDSET:
@@ -48,7 +48,7 @@ def make_policy(name: str, checkpoint_path: str | Path | None = None) -> Policy:
     if path is None:
         raise MethodError(f"--method {name}: no bundled checkpoint; train one (python -m deploy.train "
                           f"--method {key} --out DIR) and pass --checkpoint DIR/checkpoint.pt")
-    return checkpoint.policy(path, key)
+    return checkpoint.policy(path, key, cfg)
 
 
 def make_agent_policy(name: str, net: NetConfig) -> Policy:

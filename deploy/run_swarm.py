@@ -41,7 +41,7 @@ from rich.text import Text  # noqa: E402
 from deploy import bus, load, wire  # noqa: E402
 from agent.learned import VARIANTS  # noqa: E402
 from deploy.methods import MethodError, default_checkpoint, make_agent_policy  # noqa: E402
-from virtual_agent.checkpoint import CheckpointError, restore  # noqa: E402
+from virtual_agent.checkpoint import CheckpointError, check_fits, restore  # noqa: E402
 from deploy import samples as sample_set  # noqa: E402
 from world.config import NetConfig, SirlConfig  # noqa: E402
 from world.service import SwarmSpec, WorldConfig, load_plan  # noqa: E402
@@ -252,7 +252,8 @@ def launch(cfg: RunConfig, console: Console) -> dict:
         if cfg.method.lower() in VARIANTS:
             if ckpt is None:
                 raise MethodError(f"--method {cfg.method}: no bundled checkpoint; pass --checkpoint FILE")
-            restore(ckpt, cfg.method.lower())  # a bad checkpoint fails here, before any process starts
+            _, _, data = restore(ckpt, cfg.method.lower())  # a bad checkpoint fails here, before any process starts
+            check_fits(data, SirlConfig.load(cfg.config) if cfg.config else SirlConfig(), ckpt)
     agents = cfg.agents or shape.agents
     ctx = multiprocessing.get_context("forkserver")
     ctx.set_forkserver_preload(PRELOAD)

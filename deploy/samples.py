@@ -4,7 +4,9 @@ map) recorded at many steps of formation runs of the digit "4".
 Produced by the DC baseline (a hand-set policy, so the set does not depend on any net) from
 random starts: `runs` runs of `steps` steps, keeping every `every`-th step from step 0,
 which spans fresh random starts to well-formed swarms. Stored compactly in an .npz: cells
-as uint8, pheromone as float16. Same seed, same file.
+as uint8, pheromone as float16, and the medium and sensing config the runs used (a set made
+under another config is refused: its swarms are not what this one would record). Same
+seed, same file.
 
   python -m deploy.samples --seed 0 --out runs/samples-4.npz
 """
@@ -12,6 +14,7 @@ as uint8, pheromone as float16. Same seed, same file.
 from __future__ import annotations
 
 import argparse
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,7 +25,7 @@ from world.config import SirlConfig
 from world.shapes import load_shape
 from world.simulator import Simulator
 
-FORMAT = 1
+FORMAT = 2
 
 
 @dataclass
@@ -30,6 +33,7 @@ class Samples:
     shape: str
     pos: np.ndarray        # (S, N, 2) int64
     pheromone: np.ndarray  # (S, H, W) float64
+    made_with: str = ""    # the medium and sensing config of the runs, JSON
 
     def __len__(self) -> int:
         return len(self.pos)
@@ -47,23 +51,33 @@ def generate(seed: int, cfg: SirlConfig, shape: str = "4", runs: int = 75, steps
         sim.advance(view, *policy.decide(view), policy.neighbourhood)
     n = sim.pos.shape[1]
     return Samples(shape, np.concatenate(pos).reshape(-1, n, 2),
-                   np.concatenate(pher).reshape(-1, *sim.labeled.shape))
+                   np.concatenate(pher).reshape(-1, *sim.labeled.shape), made_with(cfg))
+
+
+def made_with(cfg: SirlConfig) -> str:
+    return json.dumps({"medium": cfg.medium.model_dump(), "sensing": cfg.sensing.model_dump()}, sort_keys=True)
 
 
 def save(samples: Samples, path: str | Path, seed: int) -> None:
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(path, format=FORMAT, shape=samples.shape, seed=seed, pos=samples.pos.astype(np.uint8),
-                        pheromone=samples.pheromone.astype(np.float16))
+                        pheromone=samples.pheromone.astype(np.float16), made_with=samples.made_with)
 
 
-def load(path: str | Path) -> Samples:
+def load(path: str | Path, cfg: SirlConfig) -> Samples:
+    """The sample set at `path`, refused unless it was made under cfg's medium and sensing."""
     try:
         with np.load(path) as data:
             if int(data["format"]) != FORMAT:
-                raise ValueError(f"format {int(data['format'])}, expected {FORMAT}")
-            return Samples(str(data["shape"]), data["pos"].astype(np.int64), data["pheromone"].astype(np.float64))
+                raise ValueError(f"format {int(data['format'])}, expected {FORMAT} (remake it: python -m deploy.samples)")
+            samples = Samples(str(data["shape"]), data["pos"].astype(np.int64), data["pheromone"].astype(np.float64),
+                              str(data["made_with"]))
     except (OSError, KeyError, ValueError) as exc:
         raise ValueError(f"sample set {path}: {exc}") from exc
+    if samples.made_with != made_with(cfg):
+        raise ValueError(f"sample set {path}: made with {samples.made_with}, this config has {made_with(cfg)} "
+                         f"(remake it: python -m deploy.samples --out {path})")
+    return samples
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -73,8 +87,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--runs", type=int, default=75)
     ap.add_argument("--steps", type=int, default=400)
     ap.add_argument("--every", type=int, default=4)
+    ap.add_argument("--config", help="JSON file overriding world.config.SirlConfig (as for deploy.train)")
     args = ap.parse_args(argv)
-    samples = generate(args.seed, SirlConfig(), runs=args.runs, steps=args.steps, every=args.every)
+    cfg = SirlConfig.load(args.config) if args.config else SirlConfig()
+    samples = generate(args.seed, cfg, runs=args.runs, steps=args.steps, every=args.every)
     save(samples, args.out, args.seed)
     print(f"wrote {args.out}: {len(samples)} samples of {samples.pos.shape[1]} agents, "
           f"{Path(args.out).stat().st_size / 1e6:.1f} MB")

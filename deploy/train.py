@@ -61,7 +61,7 @@ def load_samples(path: str, cfg: SirlConfig, console: Console) -> sample_set.Sam
     if not Path(path).exists():
         console.print(f"making the sample set {path} (seed 0) ...")
         sample_set.save(sample_set.generate(0, cfg), path, 0)
-    return sample_set.load(path)
+    return sample_set.load(path, cfg)
 
 
 def train(args, console: Console) -> Path:

@@ -110,7 +110,7 @@ def test_choose_never_picks_zero_weight_random_windows() -> None:
 def test_choose_batched_equals_one_agent_at_a_time() -> None:
     """The simulator draws for (R, N) windows at once, an agent process for one: same picks."""
     gen = np.random.default_rng(5)
-    cfg = SensingConfig()
+    cfg = SensingConfig(radius=5)
     window = (gen.random((4, 300, 11, 11)) * (gen.random((4, 300, 11, 11)) < 0.2))
     u = gen.random((4, 300))
     batched = attr.choose(window, u, cfg)

@@ -153,7 +153,7 @@ def test_federal_training_over_the_bus_equals_in_process(swarm, tmp_path):
     s = swarm(1, "--train", "--method", "sirl", "--rounds", "3", "--samples", str(tmp_path / "samples.npz"),
               "--config", str(tmp_path / "cfg.json"), "--out", str(tmp_path / "out"), "--seed", "4")
     report = s.finish()
-    trainer = Trainer(VARIANTS["sirl"], cfg, sample_set.load(tmp_path / "samples.npz"), shape, 4)
+    trainer = Trainer(VARIANTS["sirl"], cfg, sample_set.load(tmp_path / "samples.npz", cfg), shape, 4)
     rows = [trainer.play_round() for _ in range(3)]
     steps = [r[k] for r in rows for k in ("eval_steps", "behavior_steps")]
     assert [len(si) - 1 for si in report["training"]["session_si"]] == steps

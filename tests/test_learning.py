@@ -74,7 +74,7 @@ def small_trainer(tmp_path, method="sirl", seed=0) -> Trainer:
     path = tmp_path / "samples.npz"
     if not path.exists():
         sample_set.save(sample_set.generate(0, cfg, shape="1", runs=8, steps=120, every=4), path, 0)
-    return Trainer(VARIANTS[method], cfg, sample_set.load(path), shape, seed)
+    return Trainer(VARIANTS[method], cfg, sample_set.load(path, cfg), shape, seed)
 
 
 def save(tr: Trainer, path):
@@ -123,6 +123,10 @@ def test_bad_checkpoints_are_refused_with_the_reason(tmp_path):
     torch.save(data, tmp_path / "shapes.pt")
     with pytest.raises(checkpoint.CheckpointError, match="nets do not fit"):
         checkpoint.restore(tmp_path / "shapes.pt")
+    wider = SirlConfig.model_validate({**tr.cfg.model_dump(), "sensing": {"radius": tr.cfg.sensing.radius - 1}})
+    with pytest.raises(checkpoint.CheckpointError, match="trained with sensing"):  # its inputs would mean else
+        checkpoint.policy(tmp_path / "ok.pt", "sirl", wider)
+    assert checkpoint.policy(tmp_path / "ok.pt", "sirl", tr.cfg).variant.name == "sirl"
 
 
 def test_short_training_improves_si_over_the_untrained_policy(tmp_path):

@@ -151,7 +151,8 @@ def test_medium_parks_nothing_and_rejects_bad_ticks():
     good = wire.Tick(step=0, ids=wire.array_bytes([0], wire.IDS), pos=wire.array_bytes([[1, 1]], wire.POS))
     assert m.apply(good) and not m.apply(good)
     assert m.window(5) is None
-    assert m.window(0).array().shape == (11, 11) and m.window(0).id == 0
+    side = 2 * SirlConfig().sensing.radius + 1
+    assert m.window(0).array().shape == (side, side) and m.window(0).id == 0
 
 
 def test_newcomer_stays_put_on_its_first_step():
@@ -160,7 +161,8 @@ def test_newcomer_stays_put_on_its_first_step():
     assert a.start is None
     tick = wire.Tick(step=5, ids=wire.array_bytes([40], wire.IDS), pos=wire.array_bytes([[8, 8]], wire.POS))
     assert a.on_tick(tick)
-    a.decide(a.perceive(np.ones((11, 11), np.float32)), coordinated=False)
+    side = 2 * SirlConfig().sensing.radius + 1
+    a.decide(a.perceive(np.ones((side, side), np.float32)), coordinated=False)
     assert a.intent().action == rules.STOP and not a.missing()
 
 

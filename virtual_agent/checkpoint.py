@@ -91,6 +91,20 @@ def resume(path: str | Path, method: str, cfg: SirlConfig, seed: int) -> tuple[B
     return brain, va, int(data["round"])
 
 
-def policy(path: str | Path, method: str | None = None) -> LearnedPolicy:
-    brain, variant, _ = restore(path, method)
+def check_fits(data: dict, cfg: SirlConfig, path: str | Path) -> None:
+    """Refuse to run a checkpoint under a config whose nets or sensing differ from its own: the
+    attractor offset in the state is divided by the sensing radius, so another radius (or
+    kernel) means another input to the same nets."""
+    for section in ("net", "sensing"):
+        mine, theirs = getattr(data["config"], section), getattr(cfg, section)
+        if mine != theirs:
+            raise CheckpointError(f"checkpoint {path}: trained with {section} {mine}; this run has {theirs} "
+                                  f"(pass a --config with the checkpoint's, or train for this one)")
+
+
+def policy(path: str | Path, method: str | None = None, cfg: SirlConfig | None = None) -> LearnedPolicy:
+    """The greedy policy of a checkpoint; with `cfg`, refused unless it fits (check_fits)."""
+    brain, variant, data = restore(path, method)
+    if cfg is not None:
+        check_fits(data, cfg, path)
     return LearnedPolicy(brain, variant)

@@ -40,9 +40,7 @@ class WeightStore:
         velocity, version = None, 0
         if checkpoint_path is not None and checkpoint_path.exists():
             self.brain, _, data = checkpoint.restore(checkpoint_path, method)
-            if data["config"].net != cfg.net:
-                raise checkpoint.CheckpointError(f"checkpoint {checkpoint_path}: nets {data['config'].net}, "
-                                                 f"this swarm's config has {cfg.net}")
+            checkpoint.check_fits(data, cfg, checkpoint_path)
             velocity, version = data["velocity"], data["version"]
         self.va = VirtualAgent(self.brain.trainable(), cfg.train.lr, cfg.train.momentum)
         if velocity is not None:

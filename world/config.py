@@ -30,7 +30,7 @@ class MediumConfig(_Strict):
 class SensingConfig(_Strict):
     """Attractor selection, eq. 1: C_ij ~ D(d_ij) * eps_j."""
 
-    radius: int = Field(5, ge=1, le=12, description="Chebyshev sensing radius in cells")
+    radius: int = Field(12, ge=1, le=12, description="Chebyshev sensing radius in cells")
     a2: float = Field(1.0, gt=0)
     b2: float = Field(0.0)
     c1: float = Field(0.25, gt=0)
@@ -39,7 +39,7 @@ class SensingConfig(_Strict):
 class RewardConfig(_Strict):
     """Rewards: eq. 9 for the medium, the exact per-agent share of dSI, Table II for -O."""
 
-    rho1: float = Field(2.5, ge=0, description="scale of the approach reward (eq. 9)")
+    rho1: float = Field(6.0, ge=0, description="scale of the approach reward (eq. 9)")
     si_weight: float = Field(2.0, ge=0, description="weight of the agent's own share of dSI (times N)")
     a3: float = Field(1.0, description="Table II: reward on entering the shape")
     b3: float = Field(10.0, description="Table II: weight of max(dSI, 0) inside the shape")
@@ -65,7 +65,7 @@ class TrainConfig(_Strict):
     entropy: float = Field(0.01, ge=0)
     t_max: int = Field(30, ge=1, description="longest session, in steps")
     target_period: int = Field(10, ge=1, description="rounds between target-net syncs")
-    rounds: int = Field(300, ge=1)
+    rounds: int = Field(1000, ge=1, description="rounds of Algorithm 1 (1000: the bundled checkpoint)")
     runs: int = Field(16, ge=1, description="samples played side by side in one round")
 
 

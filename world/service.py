@@ -209,7 +209,7 @@ def load_plan(cfg: WorldConfig, sirl: SirlConfig, labeled: np.ndarray, agents: i
     """The training plan, refusing a sample set that does not fit the swarm."""
     if cfg.train not in VARIANTS or cfg.samples is None:
         raise ValueError(f"--train {cfg.train}: needs a learned method ({', '.join(VARIANTS)}) and --samples")
-    samples = sample_set.load(cfg.samples)
+    samples = sample_set.load(cfg.samples, sirl)
     if samples.pos.shape[1] != agents or samples.pheromone.shape[1:] != labeled.shape:
         raise ValueError(f"sample set {cfg.samples}: {samples.pos.shape[1]} agents on a "
                          f"{samples.pheromone.shape[1:]} grid; this swarm has {agents} on {labeled.shape}")
