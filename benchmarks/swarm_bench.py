@@ -1,12 +1,12 @@
 """Benchmark of the distributed backend on the paper's shapes 1, 4 and 0 (65, 119, 179 agents).
 
-For each shape it runs deploy/run_swarm.py (dc, embedded router on 127.0.0.1) and reports
+For each shape it runs deploy/run_swarm.py (--method, default dc; embedded router on 127.0.0.1) and reports
 steps per second, PSS per agent process (/proc/<pid>/smaps_rollup, sampled mid-run), messages
 and bytes per agent per step by key class, CPU ms per agent per step, and the latency from a
 SIGKILL of an agent to the world's `left` event (its cell freed), over a few agents killed
 mid-run by a probe process.
 
-  .venv/bin/python benchmarks/swarm_bench.py [--steps 100] [--shapes 1 4 0] [--kills 3] [--json out/swarm_bench.json]
+  .venv/bin/python benchmarks/swarm_bench.py [--steps 100] [--shapes 1 4 0] [--kills 3] [--method dc] [--json out/swarm_bench.json]
 """
 
 from __future__ import annotations
@@ -62,11 +62,11 @@ def probe(swarm: str, kills: int) -> None:
     print(json.dumps({"kill_to_freed_ms": latencies}))
 
 
-def bench_shape(shape: str, steps: int, kills: int, out: Path) -> dict:
+def bench_shape(shape: str, steps: int, kills: int, out: Path, method: str) -> dict:
     name = f"bench{uuid.uuid4().hex[:6]}"
-    report = out / f"swarm_bench_{shape}.json"
+    report = out / f"swarm_bench_{method}_{shape}.json"
     proc = subprocess.Popen([sys.executable, str(ROOT / "deploy/run_swarm.py"), "--swarm", name, "--shape", shape,
-                             "--steps", str(steps), "--quiet", "--every", "5", "--report", str(report)],
+                             "--steps", str(steps), "--quiet", "--every", "5", "--report", str(report), "--method", method],
                             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
     step = [-1]
@@ -94,7 +94,7 @@ def bench_shape(shape: str, steps: int, kills: int, out: Path) -> dict:
             proc.wait()
     r = json.loads(report.read_text())
     ml = r["message_load"]
-    return {"shape": shape, "agents": r["agents"], "steps": r["steps"], "steps_per_s": r["steps_per_s"],
+    return {"shape": shape, "method": method, "agents": r["agents"], "steps": r["steps"], "steps_per_s": r["steps_per_s"],
             "final_si": r["final_si"], "agent_pss_mb": r["memory"].get("agent_pss_mb"),
             "service_pss_mb": r["memory"].get("service_pss_mb"),
             "cpu_ms_per_agent_step": r["cpu_ms_per_agent_step"], "cpu_s": r["cpu_s"],
@@ -111,6 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--shapes", nargs="+", default=["1", "4", "0"])
     ap.add_argument("--kills", type=int, default=3, help="agents SIGKILLed mid-run per shape, to time the freeing")
+    ap.add_argument("--method", default="dc", help="any method one agent can run (deploy/run_swarm.py)")
     ap.add_argument("--json", default="out/swarm_bench.json")
     ap.add_argument("--probe", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -121,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     rows = []
     for shape in args.shapes:
-        row = bench_shape(shape, args.steps, args.kills, out)
+        row = bench_shape(shape, args.steps, args.kills, out, args.method)
         rows.append(row)
         lat = row["kill_to_freed_ms"]
         pss = row["agent_pss_mb"] or {}
