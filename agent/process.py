@@ -172,9 +172,8 @@ def serve(cfg: AgentConfig, node: bus.Node) -> None:
     keys = node.keys
     learner = None
     if hasattr(policy, "load_parameters"):  # a policy with nets takes the virtual agent's weights
-        while not (latest := node.get(keys.weights_latest(), wire.Empty(), wire.Weights, timeout=2.0)):
-            pass
-        policy.load_parameters(latest[0].tensors(), latest[0].version)
+        latest = node.get_until(keys.weights_latest(), wire.Weights)
+        policy.load_parameters(latest.tensors(), latest.version)
         policy.brain.sync_targets()  # the target nets start as the weights served, as in process
         learner = Learner(policy.brain, policy.variant, logic.cfg)
         node.listen(keys.weights(), "weights", wire.Weights)

@@ -22,6 +22,7 @@ import signal
 import socket
 import sys
 import tempfile
+import time
 from pathlib import Path
 from typing import Callable, TypeVar
 
@@ -195,10 +196,16 @@ class Node:
 
     def fetch_info(self) -> wire.Info:
         """The swarm's description from the world, waiting for the world to come up."""
+        return self.get_until(self.keys.info(), wire.Info)
+
+    def get_until(self, key: str, model: type[M], retry_s: float = 0.2) -> M:
+        """The first valid reply on `key`, asking again every `retry_s` until one comes (a get
+        with no queryable up returns at once: without the pause this would spin)."""
         while True:
-            replies = self.get(self.keys.info(), wire.Empty(), wire.Info, timeout=2.0)
+            replies = self.get(key, wire.Empty(), model, timeout=2.0)
             if replies:
                 return replies[0]
+            time.sleep(retry_s)
 
     def close(self) -> None:
         if self._own and not self.session.is_closed():

@@ -129,7 +129,8 @@ def test_conformance_with_the_simulator(swarm, method):
         np.testing.assert_array_equal(f, traj.frames[0, t], err_msg=f"step {t}")
     assert report["final_si"] == traj.si[0, -1] and report["total_moves"] == traj.moves[0]
     load = report["message_load"]
-    assert load["dropped"] == 0 and 3 <= load["messages_per_agent_step"] <= 8
+    per_step = sum(load["by_key_class"][c]["messages"] for c in ("tick", "sense", "coord", "intent"))
+    assert load["dropped"] == 0 and 2 <= per_step <= 8  # (start-up queries, info and weights, aside)
     assert {"tick", "sense", "coord", "intent"} <= set(load["by_key_class"])
     assert load["by_key_class"]["sense"]["messages"] == pytest.approx(1.0)  # one pushed window per agent-step
 
@@ -165,7 +166,7 @@ def test_federal_training_over_the_bus_equals_in_process(swarm, tmp_path):
 
 
 def test_kill_and_add_agents_mid_run(swarm):
-    s = swarm(1000, "--record", every=10)
+    s = swarm(100000, "--record", every=10)  # stopped with Ctrl-C once the changes are seen
     s.wait_step(30)
     pids = s.agents()
     assert sorted(pids) == list(range(18))
@@ -177,7 +178,11 @@ def test_kill_and_add_agents_mid_run(swarm):
     while sorted(s.agents()) != sorted(set(range(20)) - {3, 7, 11}):
         assert time.monotonic() < deadline, s.agents()
         time.sleep(0.2)
-    report = s.finish()
+    s.wait_step(s.step + 50)  # the newcomers act for a while
+    time.sleep(6.0)           # one more load snapshot (every 5 s)
+    os.killpg(s.proc.pid, signal.SIGINT)
+    assert s.proc.wait(15) == 130
+    report = json.loads(s.report.read_text())
     assert report["final_agents"] == 17
     ids_per_step = [[p[0] for p in step] for step in report["positions"]]
     assert sorted(ids_per_step[-1]) == sorted(set(range(20)) - {3, 7, 11})
@@ -221,19 +226,25 @@ def spray(swarm_name: str, rows: int, cols: int) -> None:
 
 
 def test_garbage_on_every_key_is_dropped(swarm):
-    s = swarm(1500, "--record", "--seed", "1", every=10)  # long enough to outlive the spray
+    s = swarm(100000, "--record", "--seed", "1", every=10)  # stopped with Ctrl-C after the spray
     s.wait_step(10)
     out = subprocess.run([PY, "-c", f"import sys; sys.path.insert(0, {str(ROOT / 'tests')!r}); "
                                     f"from test_distributed import spray; spray({s.name!r}, 10, 10)"],
                          cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert s.proc.poll() is None and len(s.agents()) == 18
-    report = s.finish()
+    after = s.step
+    s.wait_step(after + 20)   # still stepping
+    time.sleep(6.0)           # one more load snapshot (every 5 s) after the spray
+    os.killpg(s.proc.pid, signal.SIGINT)
+    assert s.proc.wait(15) == 130
+    report = json.loads(s.report.read_text())
     by = report["message_load"]["by_key_class"]
     for cls in ("tick", "intent", "coord", "sense", "info", "weights", "ctl", "grad"):
         assert by[cls]["dropped"] > 0, (cls, by.get(cls))
-    traj = simulated(s.shape, 1, 1500)  # garbage changed nothing
-    np.testing.assert_array_equal(frames_of(report)[-1], traj.frames[0, -1])
+    frames = frames_of(report)
+    traj = simulated(s.shape, 1, len(frames) - 1)  # garbage changed nothing
+    np.testing.assert_array_equal(frames[-1], traj.frames[0, -1])
 
 
 def test_sigint_stops_every_process(swarm):
