@@ -55,15 +55,19 @@ def router_config(listen: list[str], connect: list[str] = ()) -> zenoh.Config:
         "listen": {"endpoints": list(listen)},
         "connect": {"endpoints": list(connect), "timeout_ms": -1},
         "scouting": {"multicast": {"enabled": False}},
+        "transport": {"shared_memory": {"enabled": False}},  # as for clients
     }))
 
 
 def client_config(endpoint: str) -> zenoh.Config:
-    """A client that waits for its router however late it starts (timeout_ms -1)."""
+    """A client that waits for its router however late it starts (timeout_ms -1). Shared
+    memory is off: zenoh would move every payload over 3 kB (the weights) through a 16 MB
+    pool with a watchdog thread in each receiver, about 3 MB more per agent process."""
     return zenoh.Config.from_json5(json.dumps({
         "mode": "client",
         "connect": {"endpoints": [endpoint], "timeout_ms": -1},
         "scouting": {"multicast": {"enabled": False}},
+        "transport": {"shared_memory": {"enabled": False}},
     }))
 
 
