@@ -189,6 +189,7 @@ def serve(cfg: AgentConfig, node: bus.Node) -> None:
     windows: dict[int, np.ndarray] = {}   # step -> window, of this step or the next
     sensing = deadline = None             # waiting for the window / for the neighbours until
     view = decided = took = None          # perceived, not yet decided / deciding / to learn from
+    owed = None                           # training, an agent without nets: the step it answers for
     need, synced_round = 0, 0             # training: weights version to decide with; targets' round
     ticks: deque[wire.Tick] = deque()     # a tick waits until the step before it is done
     try:
@@ -225,6 +226,9 @@ def serve(cfg: AgentConfig, node: bus.Node) -> None:
                 if logic.t not in windows:
                     log.warning("agent %d: no pheromone window for step %d", cfg.id, logic.t)
                 view, sensing = logic.perceive(windows.pop(logic.t, np.zeros((side, side), np.float32))), None
+                if owed is not None:  # no nets to learn with: it still answers for its step
+                    node.put(keys.grad(), wire.Grad.of(owed, cfg.id, 0, None))
+                    owed = None
                 if took is not None:  # the result of the step it took: its gradient to the virtual agent
                     grads = learner.gradient(took, view, logic.tick.si)
                     node.put(keys.grad(), wire.Grad.of(took.step, cfg.id, policy.version, grads))
@@ -233,7 +237,7 @@ def serve(cfg: AgentConfig, node: bus.Node) -> None:
                     view = None
             if view is not None and (learner is None or policy.version >= need):
                 session = logic.session
-                if session is not None:  # Evaluation session: Behavior greedy; Behavior session: sampled
+                if session is not None and learner is not None:  # Evaluation: greedy; Behavior: sampled
                     policy.greedy = session.kind == "evaluation"
                     if syncs_targets(session.round, logic.cfg.train.target_period) and session.round > synced_round:
                         policy.brain.sync_targets()
@@ -249,7 +253,9 @@ def serve(cfg: AgentConfig, node: bus.Node) -> None:
                 if intent.action != rules.STOP:
                     listening.add(logic.ring(logic.target(intent.action)))
                 node.put(keys.intent(), intent)
-                if logic.session is not None:
+                if logic.session is not None and learner is None:
+                    owed = logic.t
+                elif logic.session is not None:
                     took = learner.took(logic.t, logic.session.kind, decided, logic.action, logic.won, logic.tick.si)
                 deadline = None
     finally:

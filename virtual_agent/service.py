@@ -102,7 +102,7 @@ class Federal:
         step = min(self.owed)
         if g.step != step or g.id not in self.owed[step]:
             return f"gradient of agent {g.id} for step {g.step}: not owed (waiting for step {step})"
-        if g.version != self.store.va.version:
+        if g.acted and g.version != self.store.va.version:  # one that did not act sends nothing to date
             return f"gradient of agent {g.id}: taken at version {g.version}, the weights are at {self.store.va.version}"
         tensors = g.tensors()
         for name, t in tensors.items():
