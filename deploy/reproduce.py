@@ -22,7 +22,6 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from agent.learned import VARIANTS  # noqa: E402
 from deploy import train as trainer  # noqa: E402
 from deploy.evaluate import evaluate  # noqa: E402
 from deploy.plots import plot_reports  # noqa: E402
