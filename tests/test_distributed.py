@@ -71,6 +71,15 @@ class Swarm:
     def agents(self) -> dict[int, int]:
         return {int(a): int(p) for a, p in re.findall(r"agent (\d+) pid (\d+)", self.ctl("ls"))}
 
+    def interrupt(self, snapshot: bool = True) -> dict:
+        """Ctrl-C, after one more load snapshot (the launcher takes one every 5 s) if asked;
+        the report of what was seen until then."""
+        if snapshot:
+            time.sleep(6.0)
+        os.killpg(self.proc.pid, signal.SIGINT)  # what Ctrl-C in the terminal does
+        assert self.proc.wait(15) == 130
+        return json.loads(self.report.read_text())
+
     def finish(self, timeout: float = 90.0) -> dict:
         assert self.proc.wait(timeout) == 0, "".join(self.lines[-30:])
         return json.loads(self.report.read_text())
@@ -179,10 +188,7 @@ def test_kill_and_add_agents_mid_run(swarm):
         assert time.monotonic() < deadline, s.agents()
         time.sleep(0.2)
     s.wait_step(s.step + 50)  # the newcomers act for a while
-    time.sleep(6.0)           # one more load snapshot (every 5 s)
-    os.killpg(s.proc.pid, signal.SIGINT)
-    assert s.proc.wait(15) == 130
-    report = json.loads(s.report.read_text())
+    report = s.interrupt()
     assert report["final_agents"] == 17
     ids_per_step = [[p[0] for p in step] for step in report["positions"]]
     assert sorted(ids_per_step[-1]) == sorted(set(range(20)) - {3, 7, 11})
@@ -235,10 +241,7 @@ def test_garbage_on_every_key_is_dropped(swarm):
     assert s.proc.poll() is None and len(s.agents()) == 18
     after = s.step
     s.wait_step(after + 20)   # still stepping
-    time.sleep(6.0)           # one more load snapshot (every 5 s) after the spray
-    os.killpg(s.proc.pid, signal.SIGINT)
-    assert s.proc.wait(15) == 130
-    report = json.loads(s.report.read_text())
+    report = s.interrupt()    # its load snapshot is taken after the spray
     by = report["message_load"]["by_key_class"]
     for cls in ("tick", "intent", "coord", "sense", "info", "weights", "ctl", "grad"):
         assert by[cls]["dropped"] > 0, (cls, by.get(cls))
@@ -252,9 +255,7 @@ def test_sigint_stops_every_process(swarm):
     s.wait_step(20)
     assert len(s.session_processes()) >= 18 + 4
     t0 = time.monotonic()
-    os.killpg(s.proc.pid, signal.SIGINT)  # what Ctrl-C in the terminal does
-    assert s.proc.wait(15) == 130
-    report = json.loads(s.report.read_text())  # what was seen until then
+    report = s.interrupt(snapshot=False)
     assert report["interrupted"] and len(report["si"]) >= 20 and report["message_load"]["agent_steps"] > 0
     deadline = time.monotonic() + 5
     while s.session_processes():

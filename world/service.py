@@ -131,8 +131,7 @@ class World:
             self.session = self.session.model_copy(update={"t": self.session.t + 1,
                                                            "phase": "learn" if ended else "act"})
             events = self._place({})
-        ids = np.array(sorted(self.pos), dtype=np.int64)
-        pos = np.array([self.pos[i] for i in ids], dtype=np.int64).reshape(-1, 2)
+        ids, pos = self._arrays()
         self.expected = set(self.pos) if self.acting else set()
         self.intents = {}
         tick = wire.Tick(step=self.t, ids=wire.array_bytes(ids, wire.IDS), pos=wire.array_bytes(pos, wire.POS),
@@ -167,9 +166,8 @@ class World:
 
     def resolve(self) -> None:
         """All moves of the step at once, then SI."""
-        ids = np.array(sorted(self.pos), dtype=np.int64)
-        n = len(ids)
-        pos = np.array([self.pos[i] for i in ids], dtype=np.int64).reshape(1, n, 2)
+        ids, pos = self._arrays()
+        n, pos = len(ids), pos[None]
         action = np.array([[self.intents[i].action for i in ids]], dtype=np.int64)
         if self.session is not None and self.session.phase == "place":
             action[:] = rules.STOP  # placing only: nobody moves
@@ -181,10 +179,14 @@ class World:
         self.moves.append(int(moved.sum()))
         self.si.append(self._si())
 
+    def _arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """Ids (ascending) and their cells (n, 2): the order of ticks and of move arbitration."""
+        ids = np.array(sorted(self.pos), dtype=np.int64)
+        return ids, np.array([self.pos[i] for i in ids], dtype=np.int64).reshape(-1, 2)
+
     def _si(self) -> float:
-        ids = sorted(self.pos)
-        pos = np.array([self.pos[i] for i in ids], dtype=np.int64).reshape(1, -1, 2)
-        return float(rules.similarity(self.labeled, pos, np.ones((1, len(ids)), dtype=bool))[0])
+        ids, pos = self._arrays()
+        return float(rules.similarity(self.labeled, pos[None], np.ones((1, len(ids)), dtype=bool))[0])
 
 
 class SwarmSpec(bus.BusConfig):
