@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from agent import state as local
+from agent.handset import random_actions
 from agent.nets import Brain
 from world import rng, rules
 from world.config import Neighbourhood
@@ -69,7 +70,10 @@ def sample_actions(logits: torch.Tensor, view: View) -> np.ndarray:
 
 
 class LearnedPolicy:
-    """A trained (or training) brain acting for every agent of the view."""
+    """A trained (or training) brain acting for every agent of the view. Greedy (testing,
+    and the Behavior Module in the Evaluation session), an agent that senses no attractor
+    explores at random as DC's agents do: its state then holds no direction to follow, and
+    a greedy net would repeat one fixed action for as long as it sees nothing."""
 
     def __init__(self, brain: Brain, variant: Variant, greedy: bool = True):
         self.brain, self.variant, self.greedy = brain, variant, greedy
@@ -87,6 +91,8 @@ class LearnedPolicy:
         priority, logits = self.brain.priority_and_logits(x)
         if self.greedy:
             action = np.argmax(logits.double().numpy().round(DECIMALS), axis=-1)
+            if self.variant.stigmergy:  # nothing to approach: the state says only (0, 0)
+                action = np.where(view.has_attractor, action, random_actions(view))
         else:
             action = sample_actions(logits, view)
         priority = priority.double().numpy().round(DECIMALS) if self.variant.evaluation else np.zeros(action.shape)

@@ -7,11 +7,13 @@ sessions from them, side by side as R runs:
   2. Behavior session: the Evaluation Module is frozen and gives the priorities of conflict
      avoidance, actions are sampled, and the policy and V_b learn by one-step A2C with the
      target net V_b' (losses 6-8).
-Both learn from the same per-agent reward: eq. 9's approach reward plus si_weight times the
-agent's own share of N * dSI (+1 entering the shape, -1 leaving it; SI is a sum over
-agents, so the shares add up exactly to the global reward), or Table II's reward for the
--O variants. With synchronous moves a priority that only sees dSI ranks a blocked agent
-with one that can make room, and the edge of the shape deadlocks (docs/parameters.md).
+Both learn from the same per-agent reward (world.rules.medium_reward): eq. 9's approach
+reward (inside the shape only for the step that reaches the attractor), plus si_weight times
+the agent's own share of N * dSI (+1 entering the shape, -1 leaving it; SI is a sum over
+agents, so the shares add up exactly to the global reward), less a cost per move; or
+Table II's reward for the -O variants. With synchronous moves a priority that only sees dSI
+ranks a blocked agent with one that can make room, and the edge of the shape deadlocks
+(docs/parameters.md).
 A run's session ends at t_max steps or as soon as its global reward (dSI since the start of
 the session) is positive. Learning is online: after every step, the agents that acted in it
 each compute the gradient of their loss; the mean of those gradients, which the virtual
@@ -81,8 +83,8 @@ def step_reward(variant: Variant, cfg: SirlConfig, view, pos, now_in, dsi) -> np
     """Each agent's reward for the step it took from `view` to `pos` (see the module
     docstring); `dsi` (R,) is the step's change of SI, which only Table II reads."""
     if variant.stigmergy:
-        approach = rules.approach_reward(view.pos, pos, view.attractor, view.has_attractor, view.radius, cfg.reward)
-        return approach + cfg.reward.si_weight * rules.si_share(view.inside, now_in)
+        return rules.medium_reward(view.pos, pos, view.attractor, view.has_attractor, view.inside, now_in,
+                                   view.radius, cfg.reward)
     return rules.table2_reward(view.inside, now_in, np.asarray(dsi, dtype=np.float64).reshape(-1), cfg.reward)
 
 
@@ -157,7 +159,7 @@ class Trainer:
         self.variant, self.cfg, self.samples, self.shape, self.seed = variant, cfg, samples, shape, seed
         torch.manual_seed(seed)
         self.brain = Brain(variant.input_size, cfg.net)
-        self.va = VirtualAgent(self.brain.trainable(), cfg.train.lr, cfg.train.momentum)
+        self.va = VirtualAgent.for_training(self.brain.trainable(), cfg.train)
         self.round = 0
 
     def play_round(self) -> dict:

@@ -31,6 +31,15 @@ def test_federal_update_is_the_hand_computed_momentum_step():
     assert va.version == 2
 
 
+def test_federal_update_scales_a_long_mean_gradient_down_to_max_norm():
+    va = VirtualAgent({"w": torch.zeros(2), "b": torch.zeros(1)}, lr=0.1, momentum=0.9, max_norm=1.0)
+    va.apply([{"w": torch.tensor([6.0, 0.0]), "b": torch.tensor([8.0])}])  # norm 10 -> 1
+    assert torch.allclose(va.params["w"], torch.tensor([-0.06, 0.0]))
+    assert torch.allclose(va.params["b"], torch.tensor([-0.08]))
+    va.apply([{"w": torch.tensor([0.3, 0.0]), "b": torch.tensor([0.4])}])  # norm 0.5: as is
+    assert torch.allclose(va.params["w"], torch.tensor([-0.06 - 0.054 - 0.03, 0.0]))
+
+
 def test_federal_update_rejects_bad_gradients():
     va = VirtualAgent({"w": torch.zeros(2), "b": torch.zeros(1)}, lr=0.1, momentum=0.9)
     with pytest.raises(ValueError, match="unknown parameter 'v'"):

@@ -93,20 +93,26 @@ def test_matches_the_simulator() -> None:
 
 
 def test_rewards(shape_spec: str) -> None:
-    """With rho1 = 0 the reward is si_weight * (+1 in, -1 out): its sum is si_weight * N * dSI.
-    With si_weight = 0 it is eq. 9 toward the attractor of the observation acted on."""
-    env = SirlParallelEnv(shape_spec, SirlConfig(reward=RewardConfig(rho1=0.0, si_weight=2.5)))
+    """With rho1 = 0 the reward is si_weight * (+1 in, -1 out) less the move cost: without
+    the cost its sum is si_weight * N * dSI. With si_weight = 0 and no move cost it is eq. 9
+    toward the attractor of the observation acted on."""
+    env = SirlParallelEnv(shape_spec, SirlConfig(reward=RewardConfig(rho1=0.0, si_weight=2.5, move_cost=0.5)))
     env.reset(seed=1)
     n = env.shape.agents
     gen = np.random.default_rng(1)
     si = env.sim.si()[0]
+    moves = 0
     for _ in range(20):
         _, rew, _, _, infos = env.step({a: int(gen.integers(5)) for a in env.agents})
-        assert set(rew.values()) <= {-2.5, 0.0, 2.5}
+        without_cost = {a: r + 0.5 * infos[a]["moved"] for a, r in rew.items()}
+        assert set(without_cost.values()) <= {-2.5, 0.0, 2.5}
         now = infos["agent_0"]["si"]
-        assert sum(rew.values()) == pytest.approx(2.5 * n * (now - si))
+        assert sum(without_cost.values()) == pytest.approx(2.5 * n * (now - si))
+        moves += sum(i["moved"] for i in infos.values())
         si = now
-    env = SirlParallelEnv(shape_spec, SirlConfig(reward=RewardConfig(rho1=3.0, si_weight=0.0)))
+    assert moves > 0
+    env = SirlParallelEnv(shape_spec, SirlConfig(reward=RewardConfig(rho1=3.0, si_weight=0.0, inside_approach="always",
+                                                                     move_cost=0.0)))
     env.reset(seed=2)
     for _ in range(10):
         view = env.view

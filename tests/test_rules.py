@@ -10,7 +10,7 @@ import pytest
 
 from agent.state import SIZE, local_state, own_coordinates
 from world import rules
-from world.config import RewardConfig, SensingConfig, SirlConfig
+from world.config import NetConfig, RewardConfig, SensingConfig, SirlConfig
 from world.rules import DOWN, EMPTY, LEFT, RIGHT, STOP, UP
 from world.shapes import Shape
 from world.simulator import Simulator
@@ -27,8 +27,8 @@ def _labeled(cells, shape=(5, 5)) -> np.ndarray:
 
 def test_local_state_by_hand() -> None:
     """Agents 0 (2,2) labeled, 1 (1,2) above it, 2 (2,1) left of it, 3 (3,3) diagonal to
-    it; the only pheromone is at (0,4); sensing radius 2."""
-    cfg = SirlConfig(sensing=SensingConfig(radius=2))
+    it; the only pheromone is at (0,4); sensing radius 2, offsets in the state over 2 cells."""
+    cfg = SirlConfig(sensing=SensingConfig(radius=2), net=NetConfig(offset_scale=2.0))
     shape = Shape("hand", _labeled([(2, 2), (0, 4)]))
     start = np.array([[[2, 2], [1, 2], [2, 1], [3, 3]]])
     sim = Simulator(shape, cfg, [0], start=start)
@@ -36,7 +36,7 @@ def test_local_state_by_hand() -> None:
     sim.pheromone[0, 0, 4] = 1.0
     view = sim.sense()
     expected = np.array([
-        [1, 0, 0, 1, -1.0, 1.0, 1],   # up and left occupied; attractor (-2, +2) / 2; labeled
+        [1, 0, 0, 1, -1.0, 1.0, 1],   # up and left occupied; attractor (-2, +2) / 2 cells; labeled
         [0, 0, 1, 0, -0.5, 1.0, 0],   # agent 0 below; attractor (-1, +2) / 2
         [0, 1, 0, 0, 0.0, 0.0, 0],    # agent 0 to the right; (0,4) is 3 columns away: none
         [0, 0, 0, 0, 0.0, 0.0, 0],    # a diagonal neighbour is not a 4-neighbour bit
@@ -231,3 +231,34 @@ def test_table2_reward() -> None:
     dsi = np.array([0.1, -0.2])
     got = rules.table2_reward(was, now, dsi, cfg)
     np.testing.assert_allclose(got, [[1.5 + 1.0, 1.0, 0.0, 0.0], [1.5, 0.0, 0.0, 0.0]])
+
+
+def test_medium_reward_adds_eq9_the_si_share_and_the_move_cost() -> None:
+    # agent 0 steps from outside into the shape toward its attractor, agent 1 stands still
+    prev = np.array([[[0, 0], [2, 2]]])
+    new = np.array([[[0, 1], [2, 2]]])
+    attractor = np.array([[[0, 2], [0, 0]]])
+    has = np.array([[True, True]])
+    was, now = np.array([[False, True]]), np.array([[True, True]])
+    got = rules.medium_reward(prev, new, attractor, has, was, now, 2,
+                              RewardConfig(rho1=2.0, si_weight=2.0, inside_approach="always", move_cost=0.25))[0]
+    np.testing.assert_allclose(got, [1.0 + 2.0 - 0.25, 0.0])
+
+
+def test_medium_reward_inside_pays_eq9_only_on_arrival() -> None:
+    # both start inside; agent 0 steps onto its attractor, agent 1 only toward a distant one
+    prev = np.array([[[0, 0], [3, 0]]])
+    new = np.array([[[0, 1], [3, 1]]])
+    attractor = np.array([[[0, 1], [3, 4]]])
+    has = np.array([[True, True]])
+    inside = np.array([[True, True]])
+    always = rules.medium_reward(prev, new, attractor, has, inside, inside, 2,
+                                 RewardConfig(rho1=2.0, inside_approach="always", move_cost=0.0))[0]
+    arrival = rules.medium_reward(prev, new, attractor, has, inside, inside, 2,
+                                  RewardConfig(rho1=2.0, inside_approach="arrival", move_cost=0.0))[0]
+    np.testing.assert_allclose(always, [1.0, 1.0])
+    np.testing.assert_allclose(arrival, [1.0, 0.0])
+    outside = np.array([[False, False]])  # outside agents keep eq. 9 on every step
+    np.testing.assert_allclose(rules.medium_reward(prev, new, attractor, has, outside, outside, 2,
+                                                   RewardConfig(rho1=2.0, inside_approach="arrival", move_cost=0.0))[0],
+                               [1.0, 1.0])

@@ -179,7 +179,8 @@ def test_weight_store_versions_and_checkpoints(tmp_path):
 
 
 def test_federal_takes_owed_gradients_only_and_updates_when_all_are_in(tmp_path):
-    store = WeightStore(SirlConfig(), "sirl", 0, None)
+    unclipped = SirlConfig().train.model_copy(update={"max_grad_norm": None})
+    store = WeightStore(SirlConfig(train=unclipped), "sirl", 0, None)
     fed = Federal(store)
     session = wire.Session(kind="behavior", phase="act", round=0, seed=1)
     tick = wire.Tick(step=4, ids=wire.array_bytes([0, 1, 2], wire.IDS),

@@ -18,7 +18,7 @@ from agent.nets import Brain
 from virtual_agent.federal import VirtualAgent
 from world.config import SirlConfig
 
-FORMAT = 1
+FORMAT = 2  # 2: the state's attractor offset is divided by net.offset_scale, not the radius
 KEYS = {"format", "method", "config", "brain", "velocity", "version", "round", "seed", "command"}
 
 
@@ -83,7 +83,7 @@ def resume(path: str | Path, method: str, cfg: SirlConfig, seed: int) -> tuple[B
                               f"(checkpoint, now): {diff}")
     if data["seed"] != seed:
         raise CheckpointError(f"checkpoint {path}: trained with --seed {data['seed']}, not {seed}")
-    va = VirtualAgent(brain.trainable(), cfg.train.lr, cfg.train.momentum)
+    va = VirtualAgent.for_training(brain.trainable(), cfg.train)
     try:
         va.load_state({"params": brain.trainable(), "velocity": data["velocity"], "version": data["version"]})
     except ValueError as exc:
@@ -92,9 +92,9 @@ def resume(path: str | Path, method: str, cfg: SirlConfig, seed: int) -> tuple[B
 
 
 def check_fits(data: dict, cfg: SirlConfig, path: str | Path) -> None:
-    """Refuse to run a checkpoint under a config whose nets or sensing differ from its own: the
-    attractor offset in the state is divided by the sensing radius, so another radius (or
-    kernel) means another input to the same nets."""
+    """Refuse to run a checkpoint under a config whose nets or sensing differ from its own:
+    another sensing radius or kernel, or another net.offset_scale, means another input to
+    the same nets."""
     for section in ("net", "sensing"):
         mine, theirs = getattr(data["config"], section), getattr(cfg, section)
         if mine != theirs:

@@ -1,5 +1,7 @@
 """The virtual agent's core (eqs. 10-11): average the gradients of the N_t participating
-agents, then momentum SGD, v <- rho v - lr mean_i(g_i), theta <- theta + v.
+agents, then momentum SGD, v <- rho v - lr mean_i(g_i), theta <- theta + v. With `max_norm`
+the mean is first scaled down to that norm when it is longer (train.max_grad_norm): without
+it a training run diverged to NaN (docs/sirl-recipe-lab.md).
 
 Parameters carry a version that grows by one per update, so a late joiner or a bus
 subscriber can tell stale weights from fresh ones. The bus service wraps this class.
@@ -9,12 +11,19 @@ from __future__ import annotations
 
 import torch
 
+from world.config import TrainConfig
+
 
 class VirtualAgent:
-    def __init__(self, params: dict[str, torch.Tensor], lr: float, momentum: float, version: int = 0):
+    def __init__(self, params: dict[str, torch.Tensor], lr: float, momentum: float, version: int = 0,
+                 max_norm: float | None = None):
         self.params = {k: v.detach().clone() for k, v in params.items()}
         self.velocity = {k: torch.zeros_like(v) for k, v in self.params.items()}
-        self.lr, self.momentum, self.version = lr, momentum, version
+        self.lr, self.momentum, self.version, self.max_norm = lr, momentum, version, max_norm
+
+    @classmethod
+    def for_training(cls, params: dict[str, torch.Tensor], train: TrainConfig) -> "VirtualAgent":
+        return cls(params, train.lr, train.momentum, max_norm=train.max_grad_norm)
 
     def apply(self, grads: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
         """One federal update from the gradients of the participating agents. A parameter no
@@ -41,8 +50,12 @@ class VirtualAgent:
             if mean[name].shape != theta.shape:
                 raise ValueError(f"gradient for {name!r} has shape {tuple(mean[name].shape)}, "
                                  f"parameter {tuple(theta.shape)}")
+        scale = 1.0
+        if self.max_norm is not None:
+            norm = float(torch.sqrt(sum((g.double() ** 2).sum() for g in mean.values())))
+            scale = min(1.0, self.max_norm / max(norm, 1e-12))
         for name, theta in self.params.items():
-            self.velocity[name].mul_(self.momentum).sub_(self.lr * mean[name])
+            self.velocity[name].mul_(self.momentum).sub_(self.lr * scale * mean[name])
             theta.add_(self.velocity[name])
         self.version += 1
         return self.params

@@ -42,7 +42,7 @@ class WeightStore:
             self.brain, _, data = checkpoint.restore(checkpoint_path, method)
             checkpoint.check_fits(data, cfg, checkpoint_path)
             velocity, version = data["velocity"], data["version"]
-        self.va = VirtualAgent(self.brain.trainable(), cfg.train.lr, cfg.train.momentum)
+        self.va = VirtualAgent.for_training(self.brain.trainable(), cfg.train)
         if velocity is not None:
             self.va.load_state({"params": self.brain.trainable(), "velocity": velocity, "version": version})
 

@@ -41,6 +41,9 @@ class RewardConfig(_Strict):
 
     rho1: float = Field(6.0, ge=0, description="scale of the approach reward (eq. 9)")
     si_weight: float = Field(2.0, ge=0, description="weight of the agent's own share of dSI (times N)")
+    inside_approach: Literal["always", "arrival"] = Field(
+        "arrival", description="eq. 9 for an agent in the labeled area: every step, or only the step reaching its attractor")
+    move_cost: float = Field(0.1, ge=0, description="subtracted from the reward of every move made")
     a3: float = Field(1.0, description="Table II: reward on entering the shape")
     b3: float = Field(10.0, description="Table II: weight of max(dSI, 0) inside the shape")
 
@@ -53,6 +56,7 @@ class NetConfig(_Strict):
 
     hidden: int = Field(64, ge=4, le=1024)
     layers: int = Field(2, ge=1, le=4)
+    offset_scale: float = Field(3.0, gt=0, description="cells per unit of the attractor offset in the nets' input")
 
 
 class TrainConfig(_Strict):
@@ -62,7 +66,8 @@ class TrainConfig(_Strict):
     momentum: float = Field(0.9, ge=0, lt=1)
     gamma: float = Field(0.9, ge=0, le=1, description="discount of the Behavior Module's A2C")
     gamma2: float = Field(0.0, ge=0, le=1, description="discount of the Evaluation target (paper: 0 is best)")
-    entropy: float = Field(0.01, ge=0)
+    entropy: float = Field(0.05, ge=0)
+    max_grad_norm: float | None = Field(1.0, gt=0, description="the mean gradient is scaled down to this norm")
     t_max: int = Field(30, ge=1, description="longest session, in steps")
     target_period: int = Field(10, ge=1, description="rounds between target-net syncs")
     rounds: int = Field(1000, ge=1, description="rounds of Algorithm 1 (1000: the bundled checkpoint)")

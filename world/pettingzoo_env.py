@@ -2,7 +2,8 @@
 that outside multi-agent RL code can train on exactly the project's rules.
 
 - agents: "agent_<id>", one per swarm member; none leaves before the episode ends.
-- observation: the 7-number local state (agent/state.py), Box(-1, 1, (7,), float32).
+- observation: the 7-number local state (agent/state.py), a float32 Box: bits in [0, 1],
+  the attractor offset within +-radius / net.offset_scale (+-4 by default).
 - action: Discrete(5), Up, Right, Down, Left, Stop (world.rules).
 - reward: eq. 9's approach reward toward the attractor of the observation the action was
   taken on, plus `si_weight` times the agent's own share of N * dSI (+1 entering the shape,
@@ -70,7 +71,9 @@ class SirlParallelEnv(ParallelEnv):
         self.possible_agents = [f"agent_{i}" for i in range(self.shape.agents)]
         self.agent_name_mapping = {name: i for i, name in enumerate(self.possible_agents)}
         self.agents: list[str] = []
-        box = spaces.Box(-1.0, 1.0, (SIZE,), np.float32)
+        reach = self.cfg.sensing.radius / self.cfg.net.offset_scale  # the farthest attractor offset
+        low = np.array([0, 0, 0, 0, -reach, -reach, 0], dtype=np.float32)
+        box = spaces.Box(low, np.where(low < 0, reach, 1).astype(np.float32), (SIZE,), np.float32)
         self._obs_spaces = {a: box for a in self.possible_agents}
         self._act_spaces = {a: spaces.Discrete(5) for a in self.possible_agents}
         self._next_seed: int | None = None
@@ -120,9 +123,8 @@ class SirlParallelEnv(ParallelEnv):
         view, cfg = self.view, self.cfg
         priority = np.asarray(self._priority(view), dtype=np.float64).reshape(1, -1)
         out = self.sim.advance(view, priority, action, self.neighbourhood)
-        reward = rules.approach_reward(out.prev_pos, out.pos, view.attractor, view.has_attractor,
-                                       cfg.sensing.radius, cfg.reward)
-        reward = reward + cfg.reward.si_weight * rules.si_share(out.was_in, out.now_in)
+        reward = rules.medium_reward(out.prev_pos, out.pos, view.attractor, view.has_attractor, out.was_in,
+                                     out.now_in, cfg.sensing.radius, cfg.reward)
         self.view = self.sim.sense()
         si = float(out.si[0])
         terminated = si >= 1.0

@@ -128,6 +128,24 @@ def si_share(was_in: np.ndarray, now_in: np.ndarray) -> np.ndarray:
     return now_in.astype(np.float64) - was_in
 
 
+def medium_reward(prev_pos, new_pos, attractor, has_attractor, was_in, now_in, radius,
+                  cfg: RewardConfig) -> np.ndarray:
+    """Each agent's reward for one step of the stigmergic methods: eq. 9, plus si_weight
+    times its share of N * dSI, minus move_cost for a move it made.
+
+    With `inside_approach = "arrival"` an agent that starts the step in the labeled area
+    earns eq. 9 only for the step that reaches its attractor: inside the shape, walking
+    toward a distant vacancy only moves the vacancy around and can lead out through a hole
+    of the shape, while stepping into an adjacent one carries it toward the edge.
+    """
+    approach = approach_reward(prev_pos, new_pos, attractor, has_attractor, radius, cfg)
+    if cfg.inside_approach == "arrival":
+        arrived = (new_pos == attractor).all(axis=-1)
+        approach = np.where(was_in & ~arrived, 0.0, approach)
+    moved = (new_pos != prev_pos).any(axis=-1)
+    return approach + cfg.si_weight * si_share(was_in, now_in) - cfg.move_cost * moved
+
+
 def table2_reward(was_in: np.ndarray, now_in: np.ndarray, dsi: np.ndarray, cfg: RewardConfig) -> np.ndarray:
     """The -O variants (paper's Table II): a3 on entering, b3 * max(dSI, 0) while inside."""
     entering = now_in & ~was_in

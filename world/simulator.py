@@ -83,7 +83,7 @@ def perceive(step: int, seeds, ids, pos, alive, block, inside, window, cfg: Sirl
     has = (pick != attr.NONE) & alive
     rel = np.where(has[..., None], window_offsets(radius)[np.maximum(pick, 0)], 0)
     nbrs = rules.neighbours(block)
-    return pos + rel, has, nbrs, local_state(nbrs, rel, inside, radius)
+    return pos + rel, has, nbrs, local_state(nbrs, rel, inside, cfg.net.offset_scale)
 
 
 def sense(step, seeds, ids, pos, alive, occ, labeled, pheromone, cfg: SirlConfig) -> View:
