@@ -72,8 +72,10 @@ def sample_actions(logits: torch.Tensor, view: View) -> np.ndarray:
 class LearnedPolicy:
     """A trained (or training) brain acting for every agent of the view. Greedy (testing,
     and the Behavior Module in the Evaluation session), an agent that senses no attractor
-    explores at random as DC's agents do: its state then holds no direction to follow, and
-    a greedy net would repeat one fixed action for as long as it sees nothing."""
+    has no direction in its state, and a greedy net would repeat one fixed action for as
+    long as it sees nothing: outside the shape it explores at random instead, as DC's agents
+    do; inside it stays, since there is no vacancy near it to fill and a move would make one
+    or leave the shape."""
 
     def __init__(self, brain: Brain, variant: Variant, greedy: bool = True):
         self.brain, self.variant, self.greedy = brain, variant, greedy
@@ -92,7 +94,8 @@ class LearnedPolicy:
         if self.greedy:
             action = np.argmax(logits.double().numpy().round(DECIMALS), axis=-1)
             if self.variant.stigmergy:  # nothing to approach: the state says only (0, 0)
-                action = np.where(view.has_attractor, action, random_actions(view))
+                lost = ~view.has_attractor
+                action = np.where(lost & view.inside, rules.STOP, np.where(lost, random_actions(view), action))
         else:
             action = sample_actions(logits, view)
         priority = priority.double().numpy().round(DECIMALS) if self.variant.evaluation else np.zeros(action.shape)

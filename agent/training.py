@@ -183,7 +183,7 @@ class Trainer:
         federal_step(self.brain, self.va, loss)
         return float(loss.detach())
 
-    def test(self, runs: int = 4, steps: int = 200) -> float:
+    def test(self, runs: int = 16, steps: int = 200) -> float:
         """Mean final SI of the greedy swarm from held-out random starts of the training shape."""
         sim = Simulator(self.shape, self.cfg, TEST_SEED + np.arange(runs))
         return float(sim.run(LearnedPolicy(self.brain, self.variant), steps).si[:, -1].mean())

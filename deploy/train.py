@@ -42,6 +42,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--config", help="JSON file overriding defaults of world.config.SirlConfig")
     ap.add_argument("--samples", default="runs/samples-4.npz", help="sample set; made with seed 0 if missing")
     ap.add_argument("--test-every", type=int, default=10)
+    ap.add_argument("--test-runs", type=int, default=16, help="held-out starts of each test (best.pt is chosen on them)")
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     return ap
@@ -89,7 +90,7 @@ def train(args, console: Console) -> Path:
         while trainer.round < rounds:
             row = trainer.play_round()
             if trainer.round % args.test_every == 0 or trainer.round == rounds:
-                row["test_si"] = test_si = trainer.test()
+                row["test_si"] = test_si = trainer.test(runs=args.test_runs)
                 targets = [ckpt] + ([best] if test_si > best_si else [])
                 best_si = max(best_si, test_si)
                 for path in targets:
@@ -102,7 +103,7 @@ def train(args, console: Console) -> Path:
             bar.update(task, completed=trainer.round,
                        status=f"{losses} test SI={test_si:.3f}" if test_si is not None else losses)
     if test_si is None:  # resumed a finished run
-        test_si = trainer.test()
+        test_si = trainer.test(runs=args.test_runs)
     console.print(f"{args.method}: {rounds} rounds, last test SI {test_si:.3f}, best {best_si:.3f}, "
                   f"{time.perf_counter() - start:.0f} s this run; checkpoints {ckpt}, {best}")
     return ckpt

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from agent.handset import random_actions
 from agent.learned import VARIANTS, LearnedPolicy, inputs
 from agent.nets import Brain
 from agent.training import Trainer
@@ -15,6 +16,7 @@ from virtual_agent import checkpoint
 from virtual_agent.federal import VirtualAgent
 from world.config import NetConfig, SirlConfig
 from world.shapes import Shape, load_shape
+from world import rules
 from world.simulator import Simulator
 
 
@@ -156,6 +158,25 @@ def test_learned_policy_is_deterministic_and_inputs_have_the_variant_size(tmp_pa
         assert np.array_equal(runs[0].frames, runs[1].frames), name
         view = Simulator(shape, SirlConfig(), [3]).sense()
         assert inputs(view, variant).shape == (1, 9, variant.input_size)
+
+
+def test_greedy_agent_without_attractor_stays_inside_and_explores_outside():
+    """Two agents fill the two labeled cells, so nobody has an attractor; nets that always
+    say Up are overruled: Stop inside, the counter-based random move outside."""
+    brain = Brain(7, NetConfig(hidden=8))
+    with torch.no_grad():
+        brain.policy[-1].bias.copy_(torch.tensor([50.0, 0, 0, 0, 0]))
+    shape = Shape("pair", np.pad(np.ones((1, 2), bool), 3))
+    start = np.array([[3, 3], [3, 4], [0, 0], [6, 7]])
+    sim = Simulator(shape, SirlConfig(), np.arange(8), start=np.broadcast_to(start, (8, 4, 2)))
+    view = sim.sense()
+    assert not view.has_attractor.any()
+    _, action = LearnedPolicy(brain, VARIANTS["sirl"]).decide(view)
+    assert (action[:, :2] == rules.STOP).all()
+    np.testing.assert_array_equal(action[:, 2:], random_actions(view)[:, 2:])
+    assert (action[:, 2:] != rules.UP).any()
+    _, sampled = LearnedPolicy(brain, VARIANTS["sirl"], greedy=False).decide(view)  # training: the nets' own draw
+    assert (sampled == rules.UP).all()
 
 
 def test_methods_need_a_checkpoint_for_unbundled_learned_ones(tmp_path):

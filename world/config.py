@@ -64,7 +64,7 @@ class TrainConfig(_Strict):
 
     lr: float = Field(0.03, gt=0)
     momentum: float = Field(0.9, ge=0, lt=1)
-    gamma: float = Field(0.9, ge=0, le=1, description="discount of the Behavior Module's A2C")
+    gamma: float = Field(0.8, ge=0, le=1, description="discount of the Behavior Module's A2C")
     gamma2: float = Field(0.0, ge=0, le=1, description="discount of the Evaluation target (paper: 0 is best)")
     entropy: float = Field(0.05, ge=0)
     max_grad_norm: float | None = Field(1.0, gt=0, description="the mean gradient is scaled down to this norm")
