@@ -130,6 +130,9 @@ def test_bad_checkpoints_are_refused_with_the_reason(tmp_path):
     with pytest.raises(checkpoint.CheckpointError, match="--seed 0, not 1"):
         checkpoint.resume(tmp_path / "ok.pt", "sirl", tr.cfg, 1)
     data = torch.load(tmp_path / "ok.pt", weights_only=True)
+    torch.save({**data, "format": 1}, tmp_path / "old.pt")  # offsets over the radius: other inputs
+    with pytest.raises(checkpoint.CheckpointError, match="old.pt: format 1, this version reads 2"):
+        checkpoint.read(tmp_path / "old.pt")
     data["brain"]["v_e.0.weight"] = torch.zeros(3, 3)
     torch.save(data, tmp_path / "shapes.pt")
     with pytest.raises(checkpoint.CheckpointError, match="nets do not fit"):
@@ -137,6 +140,9 @@ def test_bad_checkpoints_are_refused_with_the_reason(tmp_path):
     wider = SirlConfig.model_validate({**tr.cfg.model_dump(), "sensing": {"radius": tr.cfg.sensing.radius - 1}})
     with pytest.raises(checkpoint.CheckpointError, match="trained with sensing"):  # its inputs would mean else
         checkpoint.policy(tmp_path / "ok.pt", "sirl", wider)
+    coarser = SirlConfig.model_validate({**tr.cfg.model_dump(), "net": {**tr.cfg.net.model_dump(), "offset_scale": 12.0}})
+    with pytest.raises(checkpoint.CheckpointError, match="trained with net"):
+        checkpoint.policy(tmp_path / "ok.pt", "sirl", coarser)
     assert checkpoint.policy(tmp_path / "ok.pt", "sirl", tr.cfg).variant.name == "sirl"
 
 
