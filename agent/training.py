@@ -94,7 +94,7 @@ def round_draw(seed: int, round: int, samples: int, runs: int) -> tuple[np.ndarr
     return draw.choice(samples, size=runs, replace=False), draw.integers(0, TEST_SEED, size=runs)
 
 
-def sessions(variant: Variant, seed: int, rounds: int) -> Iterator[tuple[int, str]]:
+def sessions(variant: Variant, rounds: int) -> Iterator[tuple[int, str]]:
     """(round, kind) of every session of Algorithm 1, in order."""
     kinds = (["evaluation"] if variant.evaluation else []) + ["behavior"]
     for k in range(rounds):
@@ -195,7 +195,6 @@ class Took:
 
     step: int
     kind: str
-    x: np.ndarray
     view: object
     action: int
     acted: bool
@@ -211,13 +210,13 @@ class Learner:
         self.brain, self.variant, self.cfg = brain, variant, cfg
 
     def took(self, step: int, kind: str, view, action: int, acted: bool, si: float) -> Took:
-        return Took(step, kind, inputs(view, self.variant), view, action, acted, si)
+        return Took(step, kind, view, action, acted, si)
 
     def gradient(self, took: Took, view, si: float) -> dict[str, torch.Tensor] | None:
         if not took.acted:
             return None
         reward = step_reward(self.variant, self.cfg, took.view, view.pos, view.inside, np.array([si - took.si]))
-        s = Step(torch.from_numpy(took.x), torch.tensor([[took.action]]), torch.from_numpy(reward).float(),
+        s = Step(torch.from_numpy(inputs(took.view, self.variant)), torch.tensor([[took.action]]), torch.from_numpy(reward).float(),
                  torch.from_numpy(inputs(view, self.variant)), torch.ones(1, 1))
         tc = self.cfg.train
         loss = (evaluation_loss(self.brain, s, tc.gamma2) if took.kind == "evaluation"

@@ -202,14 +202,18 @@ class Node:
         """The swarm's description from the world, waiting for the world to come up."""
         return self.get_until(self.keys.info(), wire.Info)
 
-    def get_until(self, key: str, model: type[M], retry_s: float = 0.2) -> M:
-        """The first valid reply on `key`, asking again every `retry_s` until one comes (a get
-        with no queryable up returns at once: without the pause this would spin)."""
-        while True:
+    def get_until(self, key: str, model: type[M], accept: Callable[[M], bool] = lambda _: True,
+                  timeout: float | None = None, retry_s: float = 0.2) -> M:
+        """The first valid reply on `key` that `accept`s, asking again every `retry_s` until one
+        comes (a get with no queryable up returns at once: without the pause this would spin);
+        TimeoutError after `timeout` seconds, if given."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while deadline is None or time.monotonic() < deadline:
             replies = self.get(key, wire.Empty(), model, timeout=2.0)
-            if replies:
+            if replies and accept(replies[0]):
                 return replies[0]
             time.sleep(retry_s)
+        raise TimeoutError(f"no accepted reply on {key} within {timeout:.0f} s")
 
     def close(self) -> None:
         if self._own and not self.session.is_closed():

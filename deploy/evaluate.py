@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.runs < 1 or args.seed < 0 or (args.steps is not None and args.steps < 1):
             raise ValueError("--runs and --steps must be >= 1 and --seed >= 0")
-        cfg = SirlConfig.load(args.config) if args.config else SirlConfig()
+        cfg = SirlConfig.load(args.config)
         shape = load_shape(args.shape, args.mnist_dir)
         make_policy(args.method, args.checkpoint, cfg)
         t0 = time.perf_counter()

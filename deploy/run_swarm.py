@@ -43,7 +43,7 @@ from agent.learned import VARIANTS  # noqa: E402
 from deploy.methods import MethodError, default_checkpoint, make_agent_policy  # noqa: E402
 from virtual_agent.checkpoint import CheckpointError, check_fits, restore  # noqa: E402
 from deploy import samples as sample_set  # noqa: E402
-from world.config import NetConfig, SirlConfig  # noqa: E402
+from world.config import ConfigError, NetConfig, SirlConfig  # noqa: E402
 from world.service import SwarmSpec, WorldConfig, load_plan  # noqa: E402
 from world.shapes import ShapeError, load_shape  # noqa: E402
 
@@ -209,7 +209,7 @@ class Run:
                 f"{self.rate():.1f} steps/s")
 
 
-def training_files(cfg: RunConfig, shape, console: Console) -> tuple[str, Path]:
+def training_files(cfg: RunConfig, sirl: SirlConfig, shape, console: Console) -> tuple[str, Path]:
     """The sample set (made if missing) and the checkpoint a --train run writes, checked
     before any process starts."""
     if cfg.method.lower() not in VARIANTS:
@@ -217,7 +217,6 @@ def training_files(cfg: RunConfig, shape, console: Console) -> tuple[str, Path]:
     if cfg.checkpoint:
         raise MethodError("--train starts from fresh nets (seeded by --seed); --checkpoint is for formation runs")
     path = cfg.samples or f"runs/samples-{Path(shape.name).stem}.npz"
-    sirl = SirlConfig.load(cfg.config) if cfg.config else SirlConfig()
     if not Path(path).exists():
         console.print(f"making the sample set {path} (deploy.samples, seed 0, DC runs of this shape) ...")
         sample_set.save(sample_set.generate(0, sirl, cfg.shape), path, 0)
@@ -233,27 +232,25 @@ def training_files(cfg: RunConfig, shape, console: Console) -> tuple[str, Path]:
 
 def final_weights(node: bus.Node, version: int, timeout: float = 30.0) -> None:
     """Wait until the virtual agent has applied the update of the last step (one per step)."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        latest = node.get(node.keys.weights_latest(), wire.Empty(), wire.Weights, timeout=2.0)
-        if latest and latest[0].version >= version:
-            return
-        time.sleep(0.2)
-    raise RuntimeError(f"the virtual agent did not reach version {version} within {timeout:.0f} s")
+    try:
+        node.get_until(node.keys.weights_latest(), wire.Weights, lambda w: w.version >= version, timeout)
+    except TimeoutError:
+        raise RuntimeError(f"the virtual agent did not reach version {version} within {timeout:.0f} s") from None
 
 
 def launch(cfg: RunConfig, console: Console) -> dict:
     shape = load_shape(cfg.shape, cfg.mnist_dir)
     make_agent_policy(cfg.method, NetConfig())  # refuses a method no single agent can run
+    sirl = SirlConfig.load(cfg.config)
     if cfg.train:
-        samples, ckpt = training_files(cfg, shape, console)
+        samples, ckpt = training_files(cfg, sirl, shape, console)
     else:
         ckpt = cfg.checkpoint or default_checkpoint(cfg.method.lower())
         if cfg.method.lower() in VARIANTS:
             if ckpt is None:
                 raise MethodError(f"--method {cfg.method}: no bundled checkpoint; pass --checkpoint FILE")
             _, _, data = restore(ckpt, cfg.method.lower())  # a bad checkpoint fails here, before any process starts
-            check_fits(data, SirlConfig.load(cfg.config) if cfg.config else SirlConfig(), ckpt)
+            check_fits(data, sirl, ckpt)
     agents = cfg.agents or shape.agents
     ctx = multiprocessing.get_context("forkserver")
     ctx.set_forkserver_preload(PRELOAD)
@@ -379,7 +376,7 @@ def main(argv: list[str] | None = None) -> int:
     console = Console(stderr=cfg.quiet)
     try:
         report = launch(cfg, console)
-    except (ShapeError, MethodError, CheckpointError, RuntimeError) as exc:
+    except (ShapeError, MethodError, CheckpointError, ConfigError, RuntimeError) as exc:
         console.print(f"error: {exc}", style="bold red", highlight=False)
         return 2
     path = Path(cfg.report)

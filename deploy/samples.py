@@ -89,7 +89,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--every", type=int, default=4)
     ap.add_argument("--config", help="JSON file overriding world.config.SirlConfig (as for deploy.train)")
     args = ap.parse_args(argv)
-    cfg = SirlConfig.load(args.config) if args.config else SirlConfig()
+    cfg = SirlConfig.load(args.config)
     samples = generate(args.seed, cfg, runs=args.runs, steps=args.steps, every=args.every)
     save(samples, args.out, args.seed)
     print(f"wrote {args.out}: {len(samples)} samples of {samples.pos.shape[1]} agents, "

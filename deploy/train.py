@@ -49,7 +49,7 @@ def parser() -> argparse.ArgumentParser:
 
 
 def configure(args) -> SirlConfig:
-    cfg = SirlConfig.load(args.config) if args.config else SirlConfig()
+    cfg = SirlConfig.load(args.config)
     train = cfg.train.model_dump()
     if args.rounds is not None:
         train["rounds"] = args.rounds

@@ -85,8 +85,11 @@ class SirlConfig(_Strict):
     steps: int = Field(400, ge=1, description="test iterations (Algorithm 2)")
 
     @classmethod
-    def load(cls, path: str | Path) -> "SirlConfig":
-        """Read a JSON config; a bad file names itself and the field that is wrong."""
+    def load(cls, path: str | Path | None) -> "SirlConfig":
+        """Read a JSON config (no path: the defaults); a bad file names itself and the field
+        that is wrong."""
+        if not path:
+            return cls()
         try:
             data = json.loads(Path(path).read_text())
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:

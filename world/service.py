@@ -215,12 +215,12 @@ def load_plan(cfg: WorldConfig, sirl: SirlConfig, labeled: np.ndarray, agents: i
     if samples.pos.shape[1] != agents or samples.pheromone.shape[1:] != labeled.shape:
         raise ValueError(f"sample set {cfg.samples}: {samples.pos.shape[1]} agents on a "
                          f"{samples.pheromone.shape[1:]} grid; this swarm has {agents} on {labeled.shape}")
-    return Plan(samples, sessions(VARIANTS[cfg.train], cfg.seed, cfg.rounds), cfg.seed, sirl.train.t_max)
+    return Plan(samples, sessions(VARIANTS[cfg.train], cfg.rounds), cfg.seed, sirl.train.t_max)
 
 
 def serve(cfg: WorldConfig, node: bus.Node) -> None:
     shape = load_shape(cfg.shape, cfg.mnist_dir)
-    sirl = SirlConfig.load(cfg.config) if cfg.config else SirlConfig()
+    sirl = SirlConfig.load(cfg.config)
     agents = cfg.agents or shape.agents
     plan = load_plan(cfg, sirl, shape.labeled, agents) if cfg.train else None
     world = World(shape.labeled, cfg.seed, agents, cfg.steps, plan)
