@@ -24,6 +24,8 @@ functions run in each agent process and the virtual agent averages what they sen
 
 from __future__ import annotations
 
+import copy
+import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -33,9 +35,9 @@ import torch
 from agent.learned import LearnedPolicy, Variant, inputs
 from agent.nets import Brain
 from deploy.samples import Samples
-from virtual_agent.federal import VirtualAgent
+from virtual_agent.federal import VirtualAgent, WeightAverage
 from world import rules
-from world.config import SirlConfig
+from world.config import SirlConfig, TrainConfig
 from world.shapes import Shape
 from world.simulator import Simulator
 
@@ -107,6 +109,12 @@ def syncs_targets(round: int, period: int) -> bool:
     return round > 0 and round % period == 0
 
 
+def averages_at(round: int, train: TrainConfig) -> bool:
+    """A snapshot of the nets joins the deployed average when round `round` has ended: every
+    average_every rounds from the share average_from of the run on."""
+    return round >= math.ceil(train.average_from * train.rounds) and round % train.average_every == 0
+
+
 def gradients(brain: Brain, loss: torch.Tensor) -> dict[str, torch.Tensor]:
     """The gradient of `loss` for every trainable parameter that has one."""
     params = brain.trainable()
@@ -160,6 +168,7 @@ class Trainer:
         torch.manual_seed(seed)
         self.brain = Brain(variant.input_size, cfg.net)
         self.va = VirtualAgent.for_training(self.brain.trainable(), cfg.train)
+        self.average = WeightAverage()
         self.round = 0
 
     def play_round(self) -> dict:
@@ -177,16 +186,31 @@ class Trainer:
         self.round += 1
         if syncs_targets(self.round, tc.target_period):
             self.brain.sync_targets()
+        if averages_at(self.round, tc):
+            self.average.fold(self.brain.trainable())
         return row
 
     def _learn(self, loss: torch.Tensor) -> float:
         federal_step(self.brain, self.va, loss)
         return float(loss.detach())
 
-    def test(self, runs: int = 16, steps: int = 200) -> float:
-        """Mean final SI of the greedy swarm from held-out random starts of the training shape."""
+    def deployed(self) -> Brain:
+        """The nets a checkpoint of this run deploys: the average of the snapshots so far, or
+        the current nets before the first snapshot."""
+        if not self.average.count:
+            return self.brain
+        brain = copy.deepcopy(self.brain)
+        with torch.no_grad():
+            for k, p in brain.trainable().items():
+                p.copy_(self.average.params[k])
+        return brain
+
+    def test(self, runs: int = 16, steps: int = 200, deployed: bool = False) -> float:
+        """Mean final SI of the greedy swarm from held-out random starts of the training shape,
+        with the current nets or the deployed ones."""
         sim = Simulator(self.shape, self.cfg, TEST_SEED + np.arange(runs))
-        return float(sim.run(LearnedPolicy(self.brain, self.variant), steps).si[:, -1].mean())
+        brain = self.deployed() if deployed else self.brain
+        return float(sim.run(LearnedPolicy(brain, self.variant), steps).si[:, -1].mean())
 
 
 @dataclass

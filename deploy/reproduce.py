@@ -43,8 +43,8 @@ PAPER = {
 
 
 def ensure_trained(method: str, out: Path, rounds: int, gamma2: float | None = None) -> Path:
-    """The best checkpoint (by held-out test SI on "4") of a training run, made if missing."""
-    ckpt = out / "best.pt"
+    """The final checkpoint of a training run (it deploys the run's weight average), made if missing."""
+    ckpt = out / "checkpoint.pt"
     if not ckpt.exists():
         argv = ["--method", method, "--out", str(out), "--rounds", str(rounds), "--quiet"]
         if gamma2 is not None:

@@ -3,12 +3,13 @@
   python -m deploy.train --method sirl --seed 0 --out runs/sirl
 
 Writes OUT/log.jsonl (one line per round; every --test-every rounds also `test_si`, the
-greedy swarm's final SI from held-out random starts: the paper's Fig. 5a curve),
-OUT/checkpoint.pt (every --test-every rounds and at the end) and OUT/best.pt (the
-checkpoint of the best test SI so far: online A2C is noisy from round to round, and the
-held-out starts never overlap the seeds deploy.evaluate tests on). `--resume` continues from
-OUT/checkpoint.pt and gives the same result as an uninterrupted run with the same seed.
-The sample set is made on first use (deploy.samples) and reused from --samples.
+greedy swarm's final SI from held-out random starts: the paper's Fig. 5a curve; the starts
+never overlap the seeds deploy.evaluate tests on) and OUT/checkpoint.pt (every --test-every
+rounds and at the end). The checkpoint deploys the mean of snapshots of the nets taken over
+the last rounds (train.average_from, virtual_agent.federal.WeightAverage): online A2C is
+noisy from round to round. `--resume` continues from OUT/checkpoint.pt and gives the same
+result as an uninterrupted run with the same seed. The sample set is made on first use
+(deploy.samples) and reused from --samples.
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--config", help="JSON file overriding defaults of world.config.SirlConfig")
     ap.add_argument("--samples", default="runs/samples-4.npz", help="sample set; made with seed 0 if missing")
     ap.add_argument("--test-every", type=int, default=10)
-    ap.add_argument("--test-runs", type=int, default=16, help="held-out starts of each test (best.pt is chosen on them)")
+    ap.add_argument("--test-runs", type=int, default=16, help="held-out starts of each test")
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     return ap
@@ -69,10 +70,10 @@ def train(args, console: Console) -> Path:
     torch.set_num_threads(1)  # tiny nets: threads cost more than they give
     cfg = configure(args)
     out = Path(args.out)
-    ckpt, best, log_path = out / "checkpoint.pt", out / "best.pt", out / "log.jsonl"
+    ckpt, log_path = out / "checkpoint.pt", out / "log.jsonl"
     trainer = Trainer(VARIANTS[args.method], cfg, load_samples(args.samples, cfg, console), load_shape("4"), args.seed)
     if args.resume:
-        trainer.brain, trainer.va, trainer.round = checkpoint.resume(ckpt, args.method, cfg, args.seed)
+        trainer.brain, trainer.va, trainer.round, trainer.average = checkpoint.resume(ckpt, args.method, cfg, args.seed)
         kept = [ln for ln in log_path.read_text().splitlines() if json.loads(ln)["round"] < trainer.round]
         log_path.write_text("".join(ln + "\n" for ln in kept))
     else:
@@ -85,27 +86,22 @@ def train(args, console: Console) -> Path:
     with Progress(*columns, console=console, disable=args.quiet) as bar, log_path.open("a") as log:
         task = bar.add_task(f"train {args.method}", total=rounds, completed=trainer.round, status="")
         test_si = None
-        best_si = max((r["test_si"] for r in map(json.loads, log_path.read_text().splitlines()) if "test_si" in r),
-                      default=-1.0)
         while trainer.round < rounds:
             row = trainer.play_round()
             if trainer.round % args.test_every == 0 or trainer.round == rounds:
                 row["test_si"] = test_si = trainer.test(runs=args.test_runs)
-                targets = [ckpt] + ([best] if test_si > best_si else [])
-                best_si = max(best_si, test_si)
-                for path in targets:
-                    checkpoint.save(path, method=args.method, cfg=cfg, brain=trainer.brain, va=trainer.va,
-                                    round=trainer.round, seed=args.seed, command=command)
+                checkpoint.save(ckpt, method=args.method, cfg=cfg, brain=trainer.brain, va=trainer.va,
+                                round=trainer.round, seed=args.seed, command=command, average=trainer.average)
             row["wall_s"] = round(time.perf_counter() - start, 2)
             log.write(json.dumps(row) + "\n")
             log.flush()
             losses = " ".join(f"{k}={row[k]:.3f}" for k in ("eval_loss", "behavior_loss") if k in row)
             bar.update(task, completed=trainer.round,
                        status=f"{losses} test SI={test_si:.3f}" if test_si is not None else losses)
-    if test_si is None:  # resumed a finished run
-        test_si = trainer.test(runs=args.test_runs)
-    console.print(f"{args.method}: {rounds} rounds, last test SI {test_si:.3f}, best {best_si:.3f}, "
-                  f"{time.perf_counter() - start:.0f} s this run; checkpoints {ckpt}, {best}")
+    deployed = (f"the mean of {trainer.average.count} snapshots of the nets" if trainer.average.count
+                else "the last nets")
+    console.print(f"{args.method}: {rounds} rounds, {time.perf_counter() - start:.0f} s this run; {ckpt} deploys "
+                  f"{deployed}, test SI {trainer.test(runs=args.test_runs, deployed=True):.3f}")
     return ckpt
 
 

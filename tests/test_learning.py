@@ -13,7 +13,7 @@ from agent.training import Trainer
 from deploy import samples as sample_set
 from deploy.methods import MethodError, make_policy
 from virtual_agent import checkpoint
-from virtual_agent.federal import VirtualAgent
+from virtual_agent.federal import VirtualAgent, WeightAverage
 from world.config import NetConfig, SirlConfig
 from world.shapes import Shape, load_shape
 from world import rules
@@ -79,8 +79,8 @@ def test_mean_of_per_agent_gradients_equals_one_backward_pass():
             assert torch.allclose(p.grad, torch.stack([g[k] for g in per_agent]).mean(0), atol=1e-6)
 
 
-def small_trainer(tmp_path, method="sirl", seed=0) -> Trainer:
-    cfg = SirlConfig.model_validate({"train": {"runs": 4, "t_max": 10}, "net": {"hidden": 32}})
+def small_trainer(tmp_path, method="sirl", seed=0, **train) -> Trainer:
+    cfg = SirlConfig.model_validate({"train": {"runs": 4, "t_max": 10, **train}, "net": {"hidden": 32}})
     shape = load_shape("1")
     path = tmp_path / "samples.npz"
     if not path.exists():
@@ -90,7 +90,7 @@ def small_trainer(tmp_path, method="sirl", seed=0) -> Trainer:
 
 def save(tr: Trainer, path):
     checkpoint.save(path, method=tr.variant.name, cfg=tr.cfg, brain=tr.brain, va=tr.va, round=tr.round,
-                    seed=tr.seed, command="test")
+                    seed=tr.seed, command="test", average=tr.average)
 
 
 def test_checkpoint_round_trip_and_resume_equals_uninterrupted(tmp_path):
@@ -102,13 +102,49 @@ def test_checkpoint_round_trip_and_resume_equals_uninterrupted(tmp_path):
         b.play_round()
     save(b, tmp_path / "ck.pt")
     c = small_trainer(tmp_path)
-    c.brain, c.va, c.round = checkpoint.resume(tmp_path / "ck.pt", "sirl", c.cfg, 0)
+    c.brain, c.va, c.round, c.average = checkpoint.resume(tmp_path / "ck.pt", "sirl", c.cfg, 0)
     assert c.va.version == b.va.version and c.round == 3
     for _ in range(3):
         c.play_round()
     for (k, p), q in zip(a.brain.state_dict().items(), c.brain.state_dict().values()):
         assert torch.equal(p, q), k
     assert all(torch.equal(a.va.velocity[k], c.va.velocity[k]) for k in a.va.velocity)
+
+
+def test_weight_average_is_the_mean_of_the_snapshots():
+    avg = WeightAverage()
+    for w in ([1.0, -2.0], [2.0, 0.0], [6.0, 5.0]):
+        avg.fold({"w": torch.tensor(w)})
+    assert avg.count == 3
+    torch.testing.assert_close(avg.params["w"], torch.tensor([3.0, 1.0]))
+
+
+def test_training_deploys_the_average_of_late_snapshots_and_resume_keeps_it(tmp_path):
+    """6 rounds, a snapshot every 2 from half-way: the nets after rounds 4 and 6."""
+    late = {"rounds": 6, "average_from": 0.5, "average_every": 2}
+    a = small_trainer(tmp_path, **late)
+    snapshots = []
+    for _ in range(6):
+        a.play_round()
+        if a.round in (4, 6):
+            snapshots.append({k: p.detach().clone() for k, p in a.brain.trainable().items()})
+    assert a.average.count == 2
+    save(a, tmp_path / "a.pt")
+    deployed = checkpoint.policy(tmp_path / "a.pt", "sirl", a.cfg).brain.trainable()
+    trained, _, _ = checkpoint.restore(tmp_path / "a.pt", "sirl", deployed=False)
+    for k, p in a.brain.trainable().items():
+        torch.testing.assert_close(deployed[k], (snapshots[0][k] + snapshots[1][k]) / 2, msg=k)
+        assert torch.equal(trained.trainable()[k], p), k
+    assert not torch.equal(deployed["policy.0.weight"], a.brain.trainable()["policy.0.weight"])
+    b = small_trainer(tmp_path, **late)
+    for _ in range(5):
+        b.play_round()
+    save(b, tmp_path / "b.pt")
+    c = small_trainer(tmp_path, **late)
+    c.brain, c.va, c.round, c.average = checkpoint.resume(tmp_path / "b.pt", "sirl", c.cfg, 0)
+    assert c.average.count == 1
+    c.play_round()
+    assert all(torch.equal(c.average.params[k], v) for k, v in a.average.params.items())
 
 
 def test_bad_checkpoints_are_refused_with_the_reason(tmp_path):
@@ -131,8 +167,11 @@ def test_bad_checkpoints_are_refused_with_the_reason(tmp_path):
         checkpoint.resume(tmp_path / "ok.pt", "sirl", tr.cfg, 1)
     data = torch.load(tmp_path / "ok.pt", weights_only=True)
     torch.save({**data, "format": 1}, tmp_path / "old.pt")  # offsets over the radius: other inputs
-    with pytest.raises(checkpoint.CheckpointError, match="old.pt: format 1, this version reads 2"):
+    with pytest.raises(checkpoint.CheckpointError, match="old.pt: format 1, this version reads 3"):
         checkpoint.read(tmp_path / "old.pt")
+    torch.save({**data, "average": {"count": 1}}, tmp_path / "avg.pt")
+    with pytest.raises(checkpoint.CheckpointError, match="avg.pt: invalid weight average"):
+        checkpoint.read(tmp_path / "avg.pt")
     data["brain"]["v_e.0.weight"] = torch.zeros(3, 3)
     torch.save(data, tmp_path / "shapes.pt")
     with pytest.raises(checkpoint.CheckpointError, match="nets do not fit"):

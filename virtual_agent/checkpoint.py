@@ -1,5 +1,8 @@
-"""Checkpoints of the virtual agent: nets (with target copies), momentum, version, config
-and training state, in one torch file read back with `weights_only=True` (no pickled code).
+"""Checkpoints of the virtual agent: nets (with target copies), momentum, version, config,
+training state and the weight average (the deployed nets), in one torch file read back with
+`weights_only=True` (no pickled code). A checkpoint deploys its average once it holds
+snapshots (virtual_agent.federal.WeightAverage), else its trained nets; training resumes
+from the trained nets.
 
 Every way a file can be wrong (missing, not a checkpoint, another format, another method,
 nets that do not fit) raises CheckpointError naming the file and the mismatch.
@@ -15,11 +18,11 @@ from pydantic import ValidationError
 
 from agent.learned import VARIANTS, LearnedPolicy, Variant
 from agent.nets import Brain
-from virtual_agent.federal import VirtualAgent
+from virtual_agent.federal import VirtualAgent, WeightAverage
 from world.config import SirlConfig
 
-FORMAT = 2  # 2: the state's attractor offset is divided by net.offset_scale, not the radius
-KEYS = {"format", "method", "config", "brain", "velocity", "version", "round", "seed", "command"}
+FORMAT = 3  # 2: the state's attractor offset is divided by net.offset_scale; 3: the weight average
+KEYS = {"format", "method", "config", "brain", "velocity", "version", "round", "seed", "command", "average"}
 
 
 class CheckpointError(ValueError):
@@ -27,13 +30,13 @@ class CheckpointError(ValueError):
 
 
 def save(path: str | Path, *, method: str, cfg: SirlConfig, brain: Brain, va: VirtualAgent,
-         round: int, seed: int, command: str) -> None:
+         round: int, seed: int, command: str, average: WeightAverage | None = None) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
     torch.save({"format": FORMAT, "method": method, "config": cfg.model_dump_json(), "brain": brain.state_dict(),
                 "velocity": va.velocity, "version": va.version, "round": round, "seed": seed,
-                "command": command}, tmp)
+                "command": command, "average": (average or WeightAverage()).state()}, tmp)
     tmp.replace(path)  # never leave a half-written checkpoint behind
 
 
@@ -56,27 +59,40 @@ def read(path: str | Path) -> dict:
         data["config"] = SirlConfig.model_validate(json.loads(data["config"]))
     except (ValidationError, json.JSONDecodeError, TypeError) as exc:
         raise CheckpointError(f"checkpoint {path}: invalid config ({exc})") from exc
+    average = data["average"]
+    if not (isinstance(average, dict) and isinstance(average.get("params"), dict) and isinstance(average.get("count"), int)):
+        raise CheckpointError(f"checkpoint {path}: invalid weight average (want params and count)")
     return data
 
 
-def restore(path: str | Path, method: str | None = None) -> tuple[Brain, Variant, dict]:
-    """Nets of a checkpoint, checked against the method asked for (if any)."""
+def restore(path: str | Path, method: str | None = None, deployed: bool = True) -> tuple[Brain, Variant, dict]:
+    """Nets of a checkpoint, checked against the method asked for (if any): the deployed
+    ones (the average, when it holds snapshots), or with `deployed=False` the trained ones."""
     data = read(path)
     if method is not None and data["method"] != method:
         raise CheckpointError(f"checkpoint {path}: trained for {data['method']!r}, not {method!r}")
     variant = VARIANTS[data["method"]]
     brain = Brain(variant.input_size, data["config"].net)
+    average = data["average"]
     try:
         brain.load_state_dict(data["brain"])
+        if deployed and average["count"]:
+            trainable = brain.trainable()
+            if set(average["params"]) != set(trainable):
+                raise KeyError(f"the average holds {sorted(average['params'])}")
+            with torch.no_grad():
+                for k, p in trainable.items():
+                    p.copy_(average["params"][k])
     except (RuntimeError, KeyError) as exc:
         raise CheckpointError(f"checkpoint {path}: nets do not fit {variant.name} with {data['config'].net} ({exc})") from exc
     return brain, variant, data
 
 
-def resume(path: str | Path, method: str, cfg: SirlConfig, seed: int) -> tuple[Brain, VirtualAgent, int]:
-    """Brain, virtual agent and next round of a training run, refusing a checkpoint made
-    with another method, config or seed (resuming it would silently train something else)."""
-    brain, variant, data = restore(path, method)
+def resume(path: str | Path, method: str, cfg: SirlConfig, seed: int) -> tuple[Brain, VirtualAgent, int, WeightAverage]:
+    """Trained nets, virtual agent, next round and weight average of a training run, refusing
+    a checkpoint made with another method, config or seed (resuming it would silently train
+    something else)."""
+    brain, variant, data = restore(path, method, deployed=False)
     if data["config"] != cfg:
         diff = {k: (v, cfg.model_dump()[k]) for k, v in data["config"].model_dump().items() if cfg.model_dump()[k] != v}
         raise CheckpointError(f"checkpoint {path}: trained with another config; differing sections "
@@ -88,7 +104,7 @@ def resume(path: str | Path, method: str, cfg: SirlConfig, seed: int) -> tuple[B
         va.load_state({"params": brain.trainable(), "velocity": data["velocity"], "version": data["version"]})
     except ValueError as exc:
         raise CheckpointError(f"checkpoint {path}: {exc}") from exc
-    return brain, va, int(data["round"])
+    return brain, va, int(data["round"]), WeightAverage(data["average"]["params"], int(data["average"]["count"]))
 
 
 def check_fits(data: dict, cfg: SirlConfig, path: str | Path) -> None:

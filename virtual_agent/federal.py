@@ -5,6 +5,8 @@ it a training run diverged to NaN (docs/sirl-recipe-lab.md).
 
 Parameters carry a version that grows by one per update, so a late joiner or a bus
 subscriber can tell stale weights from fresh ones. The bus service wraps this class.
+WeightAverage keeps the mean of snapshots of the nets: the nets an offline training run
+deploys (train.average_from).
 """
 
 from __future__ import annotations
@@ -74,3 +76,26 @@ class VirtualAgent:
         self.params = {k: v.clone() for k, v in state["params"].items()}
         self.velocity = {k: v.clone() for k, v in state["velocity"].items()}
         self.version = int(state["version"])
+
+
+class WeightAverage:
+    """Stochastic weight averaging (Izmailov et al., 2018): the running mean of snapshots of
+    the nets, taken every train.average_every rounds of the last rounds of a training run.
+    Online A2C keeps circling a good policy (the held-out SI of one run swings by a point or
+    two from one test to the next, and which test scores best on "4" says nothing about the
+    other shapes); the mean of the late snapshots sits nearer the middle of that circle."""
+
+    def __init__(self, params: dict[str, torch.Tensor] | None = None, count: int = 0):
+        self.params = {k: v.detach().clone() for k, v in (params or {}).items()}
+        self.count = count
+
+    def fold(self, params: dict[str, torch.Tensor]) -> None:
+        self.count += 1
+        if self.count == 1:
+            self.params = {k: v.detach().clone() for k, v in params.items()}
+            return
+        for k, v in params.items():
+            self.params[k] += (v.detach() - self.params[k]) / self.count
+
+    def state(self) -> dict:
+        return {"params": self.params, "count": self.count}

@@ -4,7 +4,10 @@ It serves the latest weights on `weights/latest` (late joiners ask there) and br
 on `weights` whenever they change. Weights travel as a dict name -> float32 array bytes with
 its shape, plus the version (deploy.wire.Weights). Checkpoints are the project's one format
 (virtual_agent.checkpoint), read at start and written after an update, never on exit: a
-served, unchanged checkpoint (the bundled one) is never rewritten.
+served, unchanged checkpoint (the bundled one) is never rewritten. It serves a checkpoint's
+deployed nets (its weight average, when it has one); training over the bus continues from
+them and writes checkpoints of the trained nets, without an average (a bus run has no fixed
+last 30 % of rounds to average over).
 
 Training (deploy/run_swarm.py --train): every agent of an `act` tick owes one `grad` for that
 step (wire.Grad; no tensors if it did not act). When all are in, or their owners have left,

@@ -70,6 +70,10 @@ class TrainConfig(_Strict):
     max_grad_norm: float | None = Field(1.0, gt=0, description="the mean gradient is scaled down to this norm")
     t_max: int = Field(30, ge=1, description="longest session, in steps")
     target_period: int = Field(10, ge=1, description="rounds between target-net syncs")
+    average_from: float = Field(0.7, ge=0, le=1, description=(
+        "share of the rounds after which snapshots of the nets are averaged into the deployed nets (SWA); "
+        "1: the last nets"))
+    average_every: int = Field(10, ge=1, description="rounds between two snapshots of the average")
     rounds: int = Field(1000, ge=1, description="rounds of Algorithm 1 (1000: the bundled checkpoint)")
     runs: int = Field(16, ge=1, description="samples played side by side in one round")
 
