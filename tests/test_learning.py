@@ -172,6 +172,11 @@ def test_bad_checkpoints_are_refused_with_the_reason(tmp_path):
     torch.save({**data, "average": {"count": 1}}, tmp_path / "avg.pt")
     with pytest.raises(checkpoint.CheckpointError, match="avg.pt: invalid weight average"):
         checkpoint.read(tmp_path / "avg.pt")
+    params = {k: v.clone() for k, v in data["brain"].items() if "_target" not in k}
+    params["policy.0.weight"] = torch.zeros(2, 2)
+    torch.save({**data, "average": {"params": params, "count": 1}}, tmp_path / "avgshape.pt")
+    with pytest.raises(checkpoint.CheckpointError, match="weight average does not fit at 'policy.0.weight'"):
+        checkpoint.resume(tmp_path / "avgshape.pt", "sirl", tr.cfg, 0)
     data["brain"]["v_e.0.weight"] = torch.zeros(3, 3)
     torch.save(data, tmp_path / "shapes.pt")
     with pytest.raises(checkpoint.CheckpointError, match="nets do not fit"):

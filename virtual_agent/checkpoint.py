@@ -76,10 +76,14 @@ def restore(path: str | Path, method: str | None = None, deployed: bool = True) 
     average = data["average"]
     try:
         brain.load_state_dict(data["brain"])
+        trainable = brain.trainable()
+        if average["count"]:
+            held = average["params"]
+            wrong = sorted(set(held) ^ set(trainable)) or [k for k, p in trainable.items()
+                                                           if getattr(held[k], "shape", None) != p.shape]
+            if wrong:
+                raise KeyError(f"the weight average does not fit at {wrong[0]!r}")
         if deployed and average["count"]:
-            trainable = brain.trainable()
-            if set(average["params"]) != set(trainable):
-                raise KeyError(f"the average holds {sorted(average['params'])}")
             with torch.no_grad():
                 for k, p in trainable.items():
                     p.copy_(average["params"][k])
