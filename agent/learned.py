@@ -83,9 +83,7 @@ class LearnedPolicy:
 
     def load_parameters(self, params: dict[str, torch.Tensor], version: int) -> None:
         """Take the virtual agent's weights (an agent process, on every broadcast)."""
-        with torch.no_grad():
-            for name, p in self.brain.trainable().items():
-                p.copy_(params[name])
+        self.brain.load_trainable(params)
         self.version = version
 
     def decide(self, view: View):

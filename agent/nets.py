@@ -48,5 +48,11 @@ class Brain(nn.Module):
         return {k: p for k, p in self.named_parameters() if "_target" not in k}
 
     @torch.no_grad()
+    def load_trainable(self, params: dict[str, torch.Tensor]) -> None:
+        """Take new values for the trainable parameters (the virtual agent's, or an average)."""
+        for k, p in self.trainable().items():
+            p.copy_(params[k])
+
+    @torch.no_grad()
     def priority_and_logits(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return self.v_e(state).squeeze(-1), self.policy(state)

@@ -154,9 +154,7 @@ def federal_step(brain: Brain, va: VirtualAgent, loss: torch.Tensor) -> None:
     grads = gradients(brain, loss)
     params = brain.trainable()
     new = va.step({k: grads.get(k, torch.zeros_like(p)) for k, p in params.items()})
-    with torch.no_grad():
-        for k, p in params.items():
-            p.copy_(new[k])
+    brain.load_trainable(new)
 
 
 class Trainer:
@@ -200,9 +198,7 @@ class Trainer:
         if not self.average.count:
             return self.brain
         brain = copy.deepcopy(self.brain)
-        with torch.no_grad():
-            for k, p in brain.trainable().items():
-                p.copy_(self.average.params[k])
+        brain.load_trainable(self.average.params)
         return brain
 
     def test(self, runs: int = 16, steps: int = 200, deployed: bool = False) -> float:

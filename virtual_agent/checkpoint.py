@@ -84,9 +84,7 @@ def restore(path: str | Path, method: str | None = None, deployed: bool = True) 
             if wrong:
                 raise KeyError(f"the weight average does not fit at {wrong[0]!r}")
         if deployed and average["count"]:
-            with torch.no_grad():
-                for k, p in trainable.items():
-                    p.copy_(average["params"][k])
+            brain.load_trainable(average["params"])
     except (RuntimeError, KeyError) as exc:
         raise CheckpointError(f"checkpoint {path}: nets do not fit {variant.name} with {data['config'].net} ({exc})") from exc
     return brain, variant, data

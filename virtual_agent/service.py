@@ -59,9 +59,7 @@ class WeightStore:
         return self.message()
 
     def _to_brain(self) -> None:
-        with torch.no_grad():
-            for name, p in self.brain.trainable().items():
-                p.copy_(self.va.params[name])
+        self.brain.load_trainable(self.va.params)
 
     def sync_targets(self) -> None:
         self._to_brain()
