@@ -4,7 +4,7 @@ Step t, as seen by an agent (docs/distributed.md):
   1. `tick` t gives every placed agent's cell: the agent finds its own, its 3x3 block of
      agent ids (rules.around) and its labeled bit (the shape comes from the world's `info`);
   2. with its candidate window of step t, which the pheromone server pushes to `sense/<id>`
-     (it may arrive before the tick), world.simulator.perceive and policy.decide give its
+     (it may arrive before the tick), step.view.perceive and policy.decide give its
      attractor, priority and action;
   3. it publishes its priority on `coord/<row>/<col>` of its cell and waits for the
      priorities of the neighbours it saw in its block (policy's neighbourhood; never for one
@@ -27,12 +27,12 @@ from collections import deque
 import numpy as np
 from pydantic import Field
 
-from agent.training import Learner, syncs_targets
-from deploy import bus, wire
-from deploy.methods import make_agent_policy
-from world import rules
-from world.config import SirlConfig
-from world.simulator import Policy, View, perceive, random_start
+from learning.training import Learner, syncs_targets
+from transport import bus, wire
+from sim.methods import make_agent_policy
+from step import rules
+from step.config import SirlConfig
+from step.view import Policy, View, perceive, random_start
 
 log = logging.getLogger("sirl.agent")
 
@@ -89,7 +89,7 @@ class AgentLogic:
         return True
 
     def perceive(self, window: np.ndarray) -> View:
-        """What the agent knows this step: attractor, neighbours, state (world.simulator.perceive).
+        """What the agent knows this step: attractor, neighbours, state (step.view.perceive).
         Draws use (seed, id, step), or in a training session (its seed, id, its t)."""
         seed, step = (self.seed, self.t) if self.session is None else (self.session.seed, self.session.t)
         seeds = np.array([seed], dtype=np.uint64)
@@ -141,7 +141,7 @@ class AgentLogic:
 
 class AgentConfig(bus.BusConfig):
     id: int = Field(ge=0, description="agent id: never reused within a swarm (drives draws and tie-breaks)")
-    method: str = Field("dc", description="policy, by deploy.methods.make_policy")
+    method: str = Field("dc", description="policy, by sim.methods.make_policy")
     coord_timeout: float = Field(2.0, gt=0, description="seconds to wait for a silent neighbour's priority")
     sense_timeout: float = Field(5.0, gt=0, description="seconds to wait for the pheromone server")
 

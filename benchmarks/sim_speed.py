@@ -25,10 +25,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from deploy.evaluate import evaluate  # noqa: E402
-from deploy.methods import make_policy  # noqa: E402
-from world.config import SirlConfig  # noqa: E402
-from world.shapes import PAPER_ORDER, load_shape  # noqa: E402
-from world.simulator import Simulator  # noqa: E402
+from sim.methods import make_policy  # noqa: E402
+from step.config import SirlConfig  # noqa: E402
+from step.shapes import PAPER_ORDER, load_shape  # noqa: E402
+from sim.simulator import Simulator  # noqa: E402
 
 
 def cpu_model() -> str:

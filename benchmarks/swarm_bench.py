@@ -34,7 +34,7 @@ def probe(swarm: str, kills: int) -> None:
 
     import zenoh
 
-    from deploy import bus, wire
+    from transport import bus, wire
 
     keys = wire.Keys(swarm)
     session = zenoh.open(bus.client_config(bus.read_endpoint(swarm)))

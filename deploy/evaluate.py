@@ -16,12 +16,12 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from deploy.methods import MethodError, make_policy, names
-from virtual_agent.checkpoint import CheckpointError
-from world.bounds import lower_bounds
-from world.config import ConfigError, SirlConfig
-from world.shapes import Shape, ShapeError, load_shape
-from world.simulator import Simulator
+from sim.methods import MethodError, make_policy, names
+from learning.checkpoint import CheckpointError
+from sim.bounds import lower_bounds
+from step.config import ConfigError, SirlConfig
+from step.shapes import Shape, ShapeError, load_shape
+from sim.simulator import Simulator
 
 
 def evaluate(method: str, shape: Shape, runs: int, steps: int, seed: int, cfg: SirlConfig,
@@ -84,7 +84,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--steps", type=int, default=None, help="default: the config's steps (400)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--config", help="JSON file overriding defaults of world.config.SirlConfig")
+    ap.add_argument("--config", help="JSON file overriding defaults of step.config.SirlConfig")
     ap.add_argument("--json", help="write the report here")
     ap.add_argument("--plot", help="also draw the report's PNGs into this directory")
     return ap

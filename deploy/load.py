@@ -1,6 +1,6 @@
 """Message load of a running swarm: messages and payload bytes per agent per step, by key class.
 
-Every process counts what it sends and receives (deploy.wire.Counters) and answers queries on
+Every process counts what it sends and receives (transport.wire.Counters) and answers queries on
 `load/<process>`; this tap asks all of them, counts agent-steps from the ticks, and prints the
 rates of each interval. Observers (names starting with `tap`) are left out of the figures.
 
@@ -16,7 +16,7 @@ from pydantic import Field
 from rich.console import Console
 from rich.table import Table
 
-from deploy import bus, wire
+from transport import bus, wire
 
 OBSERVER = "tap"
 

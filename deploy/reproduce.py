@@ -25,8 +25,8 @@ import numpy as np  # noqa: E402
 from deploy import train as trainer  # noqa: E402
 from deploy.evaluate import evaluate  # noqa: E402
 from deploy.plots import plot_reports  # noqa: E402
-from world.config import SirlConfig  # noqa: E402
-from world.shapes import PAPER_ORDER, load_shape  # noqa: E402
+from step.config import SirlConfig  # noqa: E402
+from step.shapes import PAPER_ORDER, load_shape  # noqa: E402
 
 LEARNED = ["sirl", "sirl-a", "sirl-ws", "irl", "jl", "irl-o", "jl-o"]
 HANDSET = ["dc", "cs", "oracle", "random"]

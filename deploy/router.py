@@ -19,7 +19,7 @@ import threading
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field
 
-from deploy import bus
+from transport import bus
 
 
 class RouterConfig(BaseModel):

@@ -38,25 +38,26 @@ from rich.console import Console  # noqa: E402
 from rich.live import Live  # noqa: E402
 from rich.text import Text  # noqa: E402
 
-from deploy import bus, load, wire  # noqa: E402
-from agent.learned import VARIANTS  # noqa: E402
-from deploy.methods import MethodError, default_checkpoint, make_agent_policy  # noqa: E402
-from virtual_agent.checkpoint import CheckpointError, check_fits, restore  # noqa: E402
-from deploy import samples as sample_set  # noqa: E402
-from world.config import ConfigError, NetConfig, SirlConfig  # noqa: E402
-from world.service import SwarmSpec, WorldConfig, load_plan  # noqa: E402
-from world.shapes import ShapeError, load_shape  # noqa: E402
+from deploy import load  # noqa: E402
+from transport import bus, wire  # noqa: E402
+from learning.learned import VARIANTS  # noqa: E402
+from sim.methods import MethodError, default_checkpoint, make_agent_policy  # noqa: E402
+from learning.checkpoint import CheckpointError, check_fits, restore  # noqa: E402
+from sim import samples as sample_set  # noqa: E402
+from step.config import ConfigError, NetConfig, SirlConfig  # noqa: E402
+from world.process import SwarmSpec, WorldConfig, load_plan  # noqa: E402
+from step.shapes import ShapeError, load_shape  # noqa: E402
 
-PRELOAD = ["numpy", "torch", "zenoh", "deploy.bus", "agent.process", "world.service",
-           "pheromone_server.service", "virtual_agent.service"]
-SERVICES = {"world": "world.service:main", "pheromone_server": "pheromone_server.service:main",
-            "virtual_agent": "virtual_agent.service:main"}
+PRELOAD = ["numpy", "torch", "zenoh", "transport.bus", "agent.process", "world.process",
+           "pheromone_server.process", "virtual_agent.process"]
+SERVICES = {"world": "world.process:main", "pheromone_server": "pheromone_server.process:main",
+            "virtual_agent": "virtual_agent.process:main"}
 AGENT = "agent.process:main"
 GRACE_S = 3.0
 
 
 class RunConfig(SwarmSpec):
-    method: str = Field("sirl", description="policy of every agent (deploy.methods.make_agent_policy)")
+    method: str = Field("sirl", description="policy of every agent (sim.methods.make_agent_policy)")
     checkpoint: str | None = Field(None, description="weights the virtual agent serves (default for sirl: the bundled checkpoint)")
     listen: str | None = Field(None, description="also let the embedded router listen here for other hosts' "
                                                  "routers (python -m deploy.router), e.g. tcp/10.0.0.1:7447")

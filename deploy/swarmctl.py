@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from deploy import bus, wire
+from transport import bus, wire
 
 
 def alive(node: bus.Node) -> list[tuple[int, int]]:

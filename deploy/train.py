@@ -6,7 +6,7 @@ Writes OUT/log.jsonl (one line per round; every --test-every rounds also `test_s
 greedy swarm's final SI from held-out random starts: the paper's Fig. 5a curve; the starts
 never overlap the seeds deploy.evaluate tests on) and OUT/checkpoint.pt (every --test-every
 rounds and at the end). The checkpoint deploys the mean of snapshots of the nets taken over
-the last rounds (train.average_from, virtual_agent.federal.WeightAverage): online A2C is
+the last rounds (train.average_from, learning.federal.WeightAverage): online A2C is
 noisy from round to round. `--resume` continues from OUT/checkpoint.pt and gives the same
 result as an uninterrupted run with the same seed. The sample set is made on first use
 (deploy.samples) and reused from --samples.
@@ -25,12 +25,12 @@ import torch
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from agent.learned import VARIANTS
-from agent.training import Trainer
-from deploy import samples as sample_set
-from virtual_agent import checkpoint
-from world.config import ConfigError, SirlConfig
-from world.shapes import load_shape
+from learning.learned import VARIANTS
+from sim.training import Trainer
+from sim import samples as sample_set
+from learning import checkpoint
+from step.config import ConfigError, SirlConfig
+from step.shapes import load_shape
 
 
 def parser() -> argparse.ArgumentParser:
@@ -40,7 +40,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--out", required=True, help="directory for log.jsonl and checkpoint.pt")
     ap.add_argument("--rounds", type=int, help="default: the config's train.rounds")
     ap.add_argument("--gamma2", type=float, help="override train.gamma2 (the Fig. 7 sweep)")
-    ap.add_argument("--config", help="JSON file overriding defaults of world.config.SirlConfig")
+    ap.add_argument("--config", help="JSON file overriding defaults of step.config.SirlConfig")
     ap.add_argument("--samples", default="runs/samples-4.npz", help="sample set; made with seed 0 if missing")
     ap.add_argument("--test-every", type=int, default=10)
     ap.add_argument("--test-runs", type=int, default=16, help="held-out starts of each test")

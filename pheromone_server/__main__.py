@@ -1,5 +1,5 @@
 import sys
 
-from pheromone_server.service import main
+from pheromone_server.process import main
 
 sys.exit(main())

@@ -7,13 +7,13 @@ import math
 import numpy as np
 import pytest
 
-from agent import attractor as attr
-from world import rng, rules
-from world.config import SensingConfig, SirlConfig
-from world.grid import window_offsets
-from world.shapes import load_shape
-from world.simulator import Simulator
-from agent.handset import DC
+from step import attractor as attr
+from step import rng, rules
+from step.config import SensingConfig, SirlConfig
+from step.grid import window_offsets
+from step.shapes import load_shape
+from sim.simulator import Simulator
+from learning.handset import DC
 
 R2 = SensingConfig(radius=2)  # a2 = 1, b2 = 0, c1 = 0.25: D = exp(-2 (dr^2 + dc^2))
 

@@ -8,15 +8,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent.handset import DC, DC_PRIORITY, RandomWalk, random_actions, step_toward
+from learning.handset import DC, DC_PRIORITY, RandomWalk, random_actions, step_toward
 from deploy.evaluate import evaluate
-from deploy.methods import MethodError, make_policy, names
-from world import rules
-from world.central import CS, Oracle, greedy_fill
-from world.config import SirlConfig
-from world.rules import DOWN, LEFT, RIGHT, STOP, UP
-from world.shapes import Shape, load_shape
-from world.simulator import Simulator
+from sim.methods import MethodError, make_policy, names
+from step import rules
+from sim.central import CS, Oracle, greedy_fill
+from step.config import SirlConfig
+from step.rules import DOWN, LEFT, RIGHT, STOP, UP
+from step.shapes import Shape, load_shape
+from sim.simulator import Simulator
 
 # Table IV of the paper, as written there: (occupied 4-neighbours, inside) -> priority
 TABLE_IV = {(4, True): 0, (4, False): 0, (3, True): 4, (3, False): 12, (2, True): 8, (2, False): 8,

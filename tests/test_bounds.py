@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from deploy.evaluate import evaluate
-from world.bounds import lower_bounds, optimal_makespan, optimal_total_moves
-from world.config import SirlConfig
-from world.shapes import Shape
+from sim.bounds import lower_bounds, optimal_makespan, optimal_total_moves
+from step.config import SirlConfig
+from step.shapes import Shape
 
 
 def _labeled(cells, shape=(4, 5)) -> np.ndarray:

@@ -22,10 +22,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deploy.methods import make_policy
-from world.config import SirlConfig
-from world.shapes import load_shape
-from world.simulator import Simulator
+from sim.methods import make_policy
+from step.config import SirlConfig
+from step.shapes import load_shape
+from sim.simulator import Simulator
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
@@ -149,10 +149,10 @@ def test_federal_training_over_the_bus_equals_in_process(swarm, tmp_path):
     sessions play the same steps and the weights end where the in-process trainer's do."""
     import torch
 
-    from agent.learned import VARIANTS
-    from agent.training import Trainer
-    from deploy import samples as sample_set
-    from virtual_agent import checkpoint
+    from learning.learned import VARIANTS
+    from sim.training import Trainer
+    from sim import samples as sample_set
+    from learning import checkpoint
 
     (tmp_path / "small.txt").write_text(SMALL)
     cfg = SirlConfig.model_validate({"train": {"runs": 1, "t_max": 6}})
@@ -208,7 +208,7 @@ def spray(swarm_name: str, rows: int, cols: int) -> None:
     import msgpack
     import zenoh
 
-    from deploy import bus, wire
+    from transport import bus, wire
 
     keys = wire.Keys(swarm_name)
     garbage = [b"", b"\xff\x00garbage", msgpack.packb([1, 2]), msgpack.packb({"v": 9}),

@@ -6,18 +6,18 @@ import numpy as np
 import pytest
 import torch
 
-from agent.handset import random_actions
-from agent.learned import VARIANTS, LearnedPolicy, inputs
-from agent.nets import Brain
-from agent.training import Trainer
-from deploy import samples as sample_set
-from deploy.methods import MethodError, make_policy
-from virtual_agent import checkpoint
-from virtual_agent.federal import VirtualAgent, WeightAverage
-from world.config import NetConfig, SirlConfig
-from world.shapes import Shape, load_shape
-from world import rules
-from world.simulator import Simulator
+from learning.handset import random_actions
+from learning.learned import VARIANTS, LearnedPolicy, inputs
+from learning.nets import Brain
+from sim.training import Trainer
+from sim import samples as sample_set
+from sim.methods import MethodError, make_policy
+from learning import checkpoint
+from learning.federal import VirtualAgent, WeightAverage
+from step.config import NetConfig, SirlConfig
+from step.shapes import Shape, load_shape
+from step import rules
+from sim.simulator import Simulator
 
 
 def test_federal_update_is_the_hand_computed_momentum_step():

@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pheromone_server import medium
-from world.config import MediumConfig
+from step import medium
+from step.config import MediumConfig
 
 # a1, b1, diffusion and decay chosen so that every term is visible and exact in binary
 CFG = MediumConfig(a1=2.0, b1=0.5, diffusion=0.25, decay=0.1, initial=1.0)

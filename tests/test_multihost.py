@@ -1,5 +1,5 @@
 """A swarm across two hosts: two network namespaces joined by a veth pair, each with its own
-loopback and its own zenoh router (DESIGN §4). Host A runs run_swarm.py, whose embedded router
+loopback and its own zenoh router (docs/design.md §4). Host A runs run_swarm.py, whose embedded router
 also listens on A's veth address; host B runs `python -m deploy.router` connected to it, and
 three agents connected to B's router. Nothing leaves the machine: the link is a private veth.
 

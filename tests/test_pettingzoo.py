@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test
 
-from agent.handset import DC
-from world import rules
-from world.central import Oracle
-from world.config import RewardConfig, SirlConfig
-from world.pettingzoo_env import SirlParallelEnv, parallel_env
-from world.shapes import load_shape
-from world.simulator import Simulator
+from learning.handset import DC
+from step import rules
+from sim.central import Oracle
+from step.config import RewardConfig, SirlConfig
+from sim.pettingzoo_env import SirlParallelEnv, parallel_env
+from step.shapes import load_shape
+from sim.simulator import Simulator
 
 GRID = "........\n.###....\n.#.#....\n.###..#.\n......#.\n........\n"
 

@@ -14,8 +14,8 @@ from PIL import Image
 
 from deploy.evaluate import evaluate
 from deploy.plots import plot_reports
-from world.config import SirlConfig
-from world.shapes import load_shape
+from step.config import SirlConfig
+from step.shapes import load_shape
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -1,5 +1,5 @@
 """Property tests on random small grids, shapes, configs and policies: the invariants of
-one step (DESIGN §2), a slow per-agent reference of conflict avoidance and move resolution,
+one step (docs/design.md §2), a slow per-agent reference of conflict avoidance and move resolution,
 and seeding (same seed, same trajectory; another seed, another one)."""
 
 from __future__ import annotations
@@ -10,11 +10,12 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from deploy.methods import make_policy
-from world import rng, rules
-from world.config import MediumConfig, SensingConfig, SirlConfig
-from world.shapes import Shape
-from world.simulator import Simulator, View
+from sim.methods import make_policy
+from step import rng, rules
+from step.config import MediumConfig, SensingConfig, SirlConfig
+from step.shapes import Shape
+from step.view import View
+from sim.simulator import Simulator
 
 SETTINGS = settings(max_examples=75, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 OFFSETS = {"moore": [(dr, dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if (dr, dc) != (0, 0)],

@@ -8,12 +8,12 @@ import math
 import numpy as np
 import pytest
 
-from agent.state import SIZE, local_state, own_coordinates
-from world import rules
-from world.config import NetConfig, RewardConfig, SensingConfig, SirlConfig
-from world.rules import DOWN, EMPTY, LEFT, RIGHT, STOP, UP
-from world.shapes import Shape
-from world.simulator import Simulator
+from step.state import SIZE, local_state, own_coordinates
+from step import rules
+from step.config import NetConfig, RewardConfig, SensingConfig, SirlConfig
+from step.rules import DOWN, EMPTY, LEFT, RIGHT, STOP, UP
+from step.shapes import Shape
+from sim.simulator import Simulator
 
 
 def _labeled(cells, shape=(5, 5)) -> np.ndarray:

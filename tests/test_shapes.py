@@ -7,16 +7,18 @@ import gzip
 import json
 import subprocess
 import sys
+import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 from PIL import Image
 
-from world.shapes import PAPER_ORDER, PAPER_SHAPES, Shape, ShapeError, load_shape, read_idx, read_mnist_images, shipped, validate
+from step.shapes import PAPER_ORDER, PAPER_SHAPES, Shape, ShapeError, load_shape, read_idx, read_mnist_images, shipped, validate
 
 ROOT = Path(__file__).resolve().parents[1]
-MNIST = Path(__file__).resolve().parents[2] / "shared" / "data" / "mnist"
+# the t10k IDX files: $SIRL_MNIST_DIR, or the design notes' copy beside a developer's checkout
+MNIST = Path(os.environ.get("SIRL_MNIST_DIR", ROOT.parent / "shared" / "data" / "mnist"))
 needs_mnist = pytest.mark.skipif(not (MNIST / "t10k-images-idx3-ubyte.gz").is_file(), reason=f"no MNIST at {MNIST}")
 
 

@@ -7,17 +7,17 @@ import numpy as np
 import pytest
 import torch
 
-from agent.handset import DC
+from learning.handset import DC
 from agent.process import AgentLogic
-from deploy import wire
+from transport import wire
 from deploy.load import difference, per_agent_step, totals
-from pheromone_server.service import Medium
-from virtual_agent.service import Federal, WeightStore
-from world import rules
-from world.config import SirlConfig
-from world.service import World
-from world.shapes import Shape
-from world.simulator import Simulator
+from pheromone_server.process import Medium
+from virtual_agent.process import Federal, WeightStore
+from step import rules
+from step.config import SirlConfig
+from world.process import World
+from step.shapes import Shape
+from sim.simulator import Simulator
 
 SMALL = np.array([[c == "#" for c in row] for row in [
     "..........", "..####....", "..#..#....", "..#..#....", "..####....",

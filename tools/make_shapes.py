@@ -1,4 +1,4 @@
-"""Regenerate world/data/shapes.npz from the MNIST t10k IDX files (run once, output is shipped).
+"""Regenerate step/data/shapes.npz from the MNIST t10k IDX files (run once, output is shipped).
 
 Keeps the six paper images and the first 15 test images of every digit class, binarised
 with >= 128 and bit-packed. Usage: python tools/make_shapes.py DIR_WITH_T10K_FILES
@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from world.shapes import PAPER_SHAPES, binarise, read_idx, read_mnist_images
+from step.shapes import PAPER_SHAPES, binarise, read_idx, read_mnist_images
 
 PER_CLASS = 15
 

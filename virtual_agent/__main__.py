@@ -1,5 +1,5 @@
 import sys
 
-from virtual_agent.service import main
+from virtual_agent.process import main
 
 sys.exit(main())

@@ -1,5 +1,5 @@
 import sys
 
-from world.service import main
+from world.process import main
 
 sys.exit(main())

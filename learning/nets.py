@@ -12,7 +12,7 @@ import copy
 import torch
 from torch import nn
 
-from world.config import NetConfig
+from step.config import NetConfig
 
 ACTIONS = 5
 

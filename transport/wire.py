@@ -135,7 +135,7 @@ class Info(Message):
     seed: int = Field(ge=0)
     agents: int = Field(ge=0)          # initial swarm size: ids 0..agents-1 start at random_start
     steps: int = Field(ge=1)
-    config: dict                       # world.config.SirlConfig.model_dump()
+    config: dict                       # step.config.SirlConfig.model_dump()
 
     @model_validator(mode="after")
     def _check(self):

@@ -3,17 +3,17 @@
 Protocol of step t (docs/distributed.md): the world publishes `tick` t with the cells of all
 placed agents (also the result of step t - 1); each agent answers with one `intent` of step
 t; when the intents of every agent of the tick that is still alive are in, the world resolves
-all moves at once (world.rules.resolve_moves over arrays ordered by agent id), computes SI
+all moves at once (step.rules.resolve_moves over arrays ordered by agent id), computes SI
 and publishes tick t + 1. It never waits on an agent whose liveliness token is gone: that
 agent is removed at once, its cell freed and a `left` event published.
 
-Membership: ids 0..N-1 present at the start stand at world.simulator.random_start; any other
+Membership: ids 0..N-1 present at the start stand at sim.simulator.random_start; any other
 agent (added later, or late) is placed at the next tick on the first free cell of a
 permutation drawn from (seed, START, id), and acts from that tick.
 
-Training (a `Plan`): the world plays the sessions of Algorithm 1 (agent.training.sessions),
+Training (a `Plan`): the world plays the sessions of Algorithm 1 (learning.training.sessions),
 one recorded configuration per round drawn as the in-process trainer draws it
-(agent.training.round_draw with one run). Each session starts with a `place` tick with the
+(learning.training.round_draw with one run). Each session starts with a `place` tick with the
 sample's cells (ids 0..N-1; others on free cells), answered by STOP; then `act` ticks, the
 first carrying the sample's pheromone map, until t_max steps or until SI is above its start;
 then one `learn` tick gives the result of the last step, from which the agents learn
@@ -29,14 +29,14 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import Field
 
-from agent.learned import VARIANTS
-from agent.training import round_draw, sessions
-from deploy import bus, wire
-from deploy import samples as sample_set
-from world import rng, rules
-from world.config import SirlConfig
-from world.shapes import load_shape
-from world.simulator import random_start
+from learning.learned import VARIANTS
+from learning.training import round_draw, sessions
+from transport import bus, wire
+from sim import samples as sample_set
+from step import rng, rules
+from step.config import SirlConfig
+from step.shapes import load_shape
+from step.view import random_start
 
 
 @dataclass
@@ -44,7 +44,7 @@ class Plan:
     """What a training world plays: the sessions of Algorithm 1 from one sample each round."""
 
     samples: sample_set.Samples
-    sessions: Iterator[tuple[int, str]]   # (round, kind), agent.training.sessions
+    sessions: Iterator[tuple[int, str]]   # (round, kind), learning.training.sessions
     seed: int
     t_max: int
 
@@ -192,12 +192,12 @@ class World:
 class SwarmSpec(bus.BusConfig):
     """What defines a swarm run: the world takes it, and run_swarm.py passes it on."""
 
-    shape: str = Field("4", description="4 | mnist:<index> | png:PATH | txt:PATH (world.shapes)")
+    shape: str = Field("4", description="4 | mnist:<index> | png:PATH | txt:PATH (step.shapes)")
     mnist_dir: str | None = Field(None, description="directory of the t10k IDX files")
     seed: int = Field(0, ge=0, description="run seed")
     steps: int = Field(400, ge=1, description="steps to run")
     agents: int | None = Field(None, ge=1, description="initial swarm size (default: the shape's cells)")
-    config: str | None = Field(None, description="JSON file overriding world.config.SirlConfig")
+    config: str | None = Field(None, description="JSON file overriding step.config.SirlConfig")
 
 
 class WorldConfig(SwarmSpec):

@@ -3,7 +3,7 @@
 It reads the shape and config from the world (`info`), starts from medium.initial_map, and on
 every tick t >= 1 applies medium.update once with the cells of that tick (the positions after
 the moves of step t - 1): deposits, diffusion, decay. It then pushes to every agent of the
-tick its candidate window of step t, world.grid.windows(medium.candidates(...)), on
+tick its candidate window of step t, step.grid.windows(medium.candidates(...)), on
 `sense/<id>`: one message per agent and step, where a query and its reply were two. A tick
 that carries a pheromone map (the start of a training session) replaces the map instead.
 """
@@ -12,11 +12,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from deploy import bus, wire
-from pheromone_server import medium
-from world import rules
-from world.config import SirlConfig
-from world.grid import windows
+from transport import bus, wire
+from step import medium
+from step import rules
+from step.config import SirlConfig
+from step.grid import windows
 
 
 class Medium:

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import torch
 
-from world.config import TrainConfig
+from step.config import TrainConfig
 
 
 class VirtualAgent:

@@ -1,7 +1,7 @@
 """Every method of the paper behind one name, so that one harness runs them all.
 
 Hand-set methods need nothing; learned ones load a checkpoint: `--checkpoint FILE`, or for
-SIRL the checkpoint bundled with the project (agent/data/sirl.pt, see docs/learning.md).
+SIRL the checkpoint bundled with the project (learning/data/sirl.pt, see docs/learning.md).
 """
 
 from __future__ import annotations
@@ -9,13 +9,13 @@ from __future__ import annotations
 from importlib import resources
 from pathlib import Path
 
-from agent.handset import DC, RandomWalk
-from agent.learned import VARIANTS, LearnedPolicy
-from agent.nets import Brain
-from virtual_agent import checkpoint
-from world.central import CS, Oracle
-from world.config import NetConfig, SirlConfig
-from world.simulator import Policy
+from learning.handset import DC, RandomWalk
+from learning.learned import VARIANTS, LearnedPolicy
+from learning.nets import Brain
+from learning import checkpoint
+from sim.central import CS, Oracle
+from step.config import NetConfig, SirlConfig
+from step.view import Policy
 
 HANDSET = {"dc": DC, "cs": CS, "oracle": Oracle, "random": RandomWalk}
 BUNDLED = {"sirl": "data/sirl.pt"}
@@ -32,7 +32,7 @@ def names() -> list[str]:
 def default_checkpoint(name: str) -> Path | None:
     if name not in BUNDLED:
         return None
-    return Path(str(resources.files("agent").joinpath(BUNDLED[name])))
+    return Path(str(resources.files("learning").joinpath(BUNDLED[name])))
 
 
 def make_policy(name: str, checkpoint_path: str | Path | None = None, cfg: SirlConfig | None = None) -> Policy:

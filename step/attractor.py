@@ -12,8 +12,8 @@ from functools import lru_cache
 
 import numpy as np
 
-from world.grid import window_offsets
-from world.config import SensingConfig
+from step.grid import window_offsets
+from step.config import SensingConfig
 
 NONE = -1
 
@@ -41,8 +41,8 @@ def choose(window: np.ndarray, u: np.ndarray, cfg: SensingConfig) -> np.ndarray:
     """Flat index (row * side + col) of each agent's attractor in its window, or NONE.
 
     window: (..., side, side) pheromone of candidate cells (0 where a cell cannot be
-    chosen, see pheromone_server.medium.candidates); u: (...) uniforms in [0, 1) from
-    world.rng. Inverse-CDF sampling in two levels (window row, then cell in the row) draws
+    chosen, see step.medium.candidates); u: (...) uniforms in [0, 1) from
+    step.rng. Inverse-CDF sampling in two levels (window row, then cell in the row) draws
     from the same distribution as one cumulative sum over all cells, at a fraction of its
     cost.
     """

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from world.config import MediumConfig
+from step.config import MediumConfig
 
 RING = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
 

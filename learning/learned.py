@@ -12,12 +12,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from agent import state as local
-from agent.handset import random_actions
-from agent.nets import Brain
-from world import rng, rules
-from world.config import Neighbourhood
-from world.simulator import View
+from step import state as local
+from learning.handset import random_actions
+from learning.nets import Brain
+from step import rng, rules
+from step.config import Neighbourhood
+from step.view import View
 
 # Priorities and logits are rounded before they are compared, so that a one-row forward
 # pass (an agent process) and a batched one (the simulator) take the same decisions even

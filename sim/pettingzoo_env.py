@@ -1,10 +1,10 @@
-"""The swarm as a PettingZoo ParallelEnv: one run (R = 1) of world.simulator.Simulator, so
+"""The swarm as a PettingZoo ParallelEnv: one run (R = 1) of sim.simulator.Simulator, so
 that outside multi-agent RL code can train on exactly the project's rules.
 
 - agents: "agent_<id>", one per swarm member; none leaves before the episode ends.
 - observation: the 7-number local state (agent/state.py), a float32 Box: bits in [0, 1],
   the attractor offset within +-radius / net.offset_scale (+-4 by default).
-- action: Discrete(5), Up, Right, Down, Left, Stop (world.rules).
+- action: Discrete(5), Up, Right, Down, Left, Stop (step.rules).
 - reward: eq. 9's approach reward toward the attractor of the observation the action was
   taken on, plus `si_weight` times the agent's own share of N * dSI (+1 entering the shape,
   -1 leaving it), weights from cfg.reward.
@@ -30,12 +30,13 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from agent.handset import DC_PRIORITY
-from agent.state import SIZE
-from world import rules
-from world.config import Neighbourhood, SirlConfig
-from world.shapes import Shape, load_shape, validate
-from world.simulator import Simulator, View
+from learning.handset import DC_PRIORITY
+from step.state import SIZE
+from step import rules
+from step.config import Neighbourhood, SirlConfig
+from step.shapes import Shape, load_shape, validate
+from step.view import View
+from sim.simulator import Simulator
 
 PriorityRule = Callable[[View], np.ndarray]
 

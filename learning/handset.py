@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from world import rng, rules
-from world.simulator import View
+from step import rng, rules
+from step.view import View
 
 # Table IV of the paper: moving priority from the number of occupied 4-neighbours and the
 # labeled bit, indexed [count, inside].

@@ -7,9 +7,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from agent.handset import random_actions, step_toward
-from world import rng, rules
-from world.simulator import View
+from learning.handset import random_actions, step_toward
+from step import rng, rules
+from step.view import View
 
 
 class CS:
@@ -109,5 +109,5 @@ class Oracle:
                 dist[r, a], dist[r, b] = a_to_b, b_to_a
 
 
-# index in the 3x3 block (world.rules.around) of the cell an action moves to
+# index in the 3x3 block (step.rules.around) of the cell an action moves to
 _CELL_AHEAD = {rules.UP: 1, rules.RIGHT: 5, rules.DOWN: 7, rules.LEFT: 3}

@@ -1,7 +1,7 @@
 """Target shapes: MNIST IDX files, the shapes shipped with the project, and user images.
 
 One `--shape` syntax everywhere:
-  `4`                 a paper digit (1, 4, 2, 0, 6, 8: the t10k images of DESIGN §6)
+  `4`                 a paper digit (1, 4, 2, 0, 6, 8: the t10k images of docs/design.md §6)
   `mnist:<index>`     a t10k test image: shipped, or read from `--mnist-dir DIR`
   `png:PATH`          the user's own image; a pixel is labeled when its grey level >= 128
   `txt:PATH`          a text grid, `#` labeled and `.` free, one row per line
@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 THRESHOLD = 128
-# digit -> t10k index of the paper's shape (../shared/data/mnist/README.md)
+# digit -> t10k index of the paper's shape (docs/design.md §6)
 PAPER_SHAPES = {1: 265, 4: 1679, 2: 1381, 0: 6264, 6: 1458, 8: 7524}
 PAPER_ORDER = (1, 4, 2, 0, 6, 8)
 IMAGES_MAGIC = 2051
@@ -86,7 +86,7 @@ def read_mnist_images(directory: str | Path) -> np.ndarray:
 
 def shipped() -> dict[str, np.ndarray]:
     """The shipped subset of t10k: `index`, `label` and binarised `labeled` (K, 28, 28)."""
-    with resources.files("world").joinpath("data/shapes.npz").open("rb") as fh:
+    with resources.files("step").joinpath("data/shapes.npz").open("rb") as fh:
         data = np.load(fh)
         bits = np.unpackbits(data["bits"], axis=1)[:, : 28 * 28].astype(bool)
         return {"index": data["index"], "label": data["label"], "labeled": bits.reshape(-1, 28, 28)}

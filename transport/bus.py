@@ -4,7 +4,7 @@ command-line wrapper every service shares.
 
 Each process is a zenoh *client* of one router (peer mode builds a full TCP mesh that does
 not scale to a swarm). All zenoh callbacks only put into one queue, the node's inbox; the
-process's main thread decodes (deploy.wire), handles and publishes, so the counters and the
+process's main thread decodes (transport.wire), handles and publishes, so the counters and the
 service state have one writer. Every node answers load queries and obeys `ctl/stop`.
 """
 
@@ -29,7 +29,7 @@ from typing import Callable, TypeVar
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from deploy import wire
+from transport import wire
 
 log = logging.getLogger("sirl.bus")
 BLOCK = zenoh.CongestionControl.BLOCK

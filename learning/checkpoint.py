@@ -1,7 +1,7 @@
 """Checkpoints of the virtual agent: nets (with target copies), momentum, version, config,
 training state and the weight average (the deployed nets), in one torch file read back with
 `weights_only=True` (no pickled code). A checkpoint deploys its average once it holds
-snapshots (virtual_agent.federal.WeightAverage), else its trained nets; training resumes
+snapshots (learning.federal.WeightAverage), else its trained nets; training resumes
 from the trained nets.
 
 Every way a file can be wrong (missing, not a checkpoint, another format, another method,
@@ -16,10 +16,10 @@ from pathlib import Path
 import torch
 from pydantic import ValidationError
 
-from agent.learned import VARIANTS, LearnedPolicy, Variant
-from agent.nets import Brain
-from virtual_agent.federal import VirtualAgent, WeightAverage
-from world.config import SirlConfig
+from learning.learned import VARIANTS, LearnedPolicy, Variant
+from learning.nets import Brain
+from learning.federal import VirtualAgent, WeightAverage
+from step.config import SirlConfig
 
 FORMAT = 3  # 2: the state's attractor offset is divided by net.offset_scale; 3: the weight average
 KEYS = {"format", "method", "config", "brain", "velocity", "version", "round", "seed", "command", "average"}

@@ -2,8 +2,8 @@
 
 It serves the latest weights on `weights/latest` (late joiners ask there) and broadcasts them
 on `weights` whenever they change. Weights travel as a dict name -> float32 array bytes with
-its shape, plus the version (deploy.wire.Weights). Checkpoints are the project's one format
-(virtual_agent.checkpoint), read at start and written after an update, never on exit: a
+its shape, plus the version (transport.wire.Weights). Checkpoints are the project's one format
+(learning.checkpoint), read at start and written after an update, never on exit: a
 served, unchanged checkpoint (the bundled one) is never rewritten. It serves a checkpoint's
 deployed nets (its weight average, when it has one); training over the bus continues from
 them and writes checkpoints of the trained nets, without an average (a bus run has no fixed
@@ -23,17 +23,17 @@ from pathlib import Path
 import torch
 from pydantic import Field
 
-from agent.nets import Brain
-from agent.learned import VARIANTS
-from agent.training import syncs_targets
-from deploy import bus, wire
-from virtual_agent import checkpoint
-from virtual_agent.federal import VirtualAgent
-from world.config import SirlConfig
+from learning.nets import Brain
+from learning.learned import VARIANTS
+from learning.training import syncs_targets
+from transport import bus, wire
+from learning import checkpoint
+from learning.federal import VirtualAgent
+from step.config import SirlConfig
 
 
 class WeightStore:
-    """A VirtualAgent with its checkpoint file (virtual_agent.checkpoint), free of any transport."""
+    """A VirtualAgent with its checkpoint file (learning.checkpoint), free of any transport."""
 
     def __init__(self, cfg: SirlConfig, method: str, seed: int, checkpoint_path: Path | None):
         self.cfg, self.method, self.seed, self.path = cfg, method, seed, checkpoint_path

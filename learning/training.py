@@ -7,7 +7,7 @@ sessions from them, side by side as R runs:
   2. Behavior session: the Evaluation Module is frozen and gives the priorities of conflict
      avoidance, actions are sampled, and the policy and V_b learn by one-step A2C with the
      target net V_b' (losses 6-8).
-Both learn from the same per-agent reward (world.rules.medium_reward): eq. 9's approach
+Both learn from the same per-agent reward (step.rules.medium_reward): eq. 9's approach
 reward (inside the shape only for the step that reaches the attractor), plus si_weight times
 the agent's own share of N * dSI (+1 entering the shape, -1 leaving it; SI is a sum over
 agents, so the shares add up exactly to the global reward), less a cost per move; or
@@ -24,7 +24,6 @@ functions run in each agent process and the virtual agent averages what they sen
 
 from __future__ import annotations
 
-import copy
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -32,14 +31,11 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from agent.learned import LearnedPolicy, Variant, inputs
-from agent.nets import Brain
-from deploy.samples import Samples
-from virtual_agent.federal import VirtualAgent, WeightAverage
-from world import rules
-from world.config import SirlConfig, TrainConfig
-from world.shapes import Shape
-from world.simulator import Simulator
+from learning.learned import Variant, inputs
+from learning.nets import Brain
+from learning.federal import VirtualAgent
+from step import rules
+from step.config import SirlConfig, TrainConfig
 
 TEST_SEED = 1_000_000  # held-out starts: the sample set is drawn from seeds below this
 
@@ -53,32 +49,6 @@ class Step:
     reward: torch.Tensor
     x_next: torch.Tensor
     mask: torch.Tensor    # the agent acted in a run whose session is still going
-
-
-def play(brain: Brain, variant: Variant, shape: Shape, cfg: SirlConfig, seeds, start, pheromone,
-         evaluation: bool) -> Iterator[Step]:
-    """One session from recorded configurations, a step at a time (see the module
-    docstring); the caller learns from each step before the next is played."""
-    sim = Simulator(shape, cfg, seeds, start=start, pheromone=pheromone)
-    policy = LearnedPolicy(brain, variant, greedy=evaluation)
-    neighbourhood = "none" if evaluation else variant.neighbourhood
-    si0 = prev_si = sim.si()
-    done = np.zeros(len(sim.seeds), dtype=bool)
-    view = sim.sense()
-    x = inputs(view, variant)
-    for _ in range(cfg.train.t_max):
-        priority, action = policy.decide(view)
-        out = sim.advance(view, priority, action, neighbourhood)
-        reward = step_reward(variant, cfg, view, out.pos, out.now_in, out.si - prev_si)
-        view = sim.sense()
-        x_next = inputs(view, variant)
-        yield Step(torch.from_numpy(x), torch.from_numpy(action).long(), torch.from_numpy(reward).float(),
-                   torch.from_numpy(x_next), torch.from_numpy(out.acted & ~done[:, None]).float())
-        done |= out.si - si0 > 0
-        prev_si = out.si
-        x = x_next
-        if done.all():
-            return
 
 
 def step_reward(variant: Variant, cfg: SirlConfig, view, pos, now_in, dsi) -> np.ndarray:
@@ -155,58 +125,6 @@ def federal_step(brain: Brain, va: VirtualAgent, loss: torch.Tensor) -> None:
     params = brain.trainable()
     new = va.step({k: grads.get(k, torch.zeros_like(p)) for k, p in params.items()})
     brain.load_trainable(new)
-
-
-class Trainer:
-    """Algorithm 1 for one variant; the round index seeds everything a round draws, so a
-    resumed run repeats exactly what an uninterrupted one does."""
-
-    def __init__(self, variant: Variant, cfg: SirlConfig, samples: Samples, shape: Shape, seed: int):
-        self.variant, self.cfg, self.samples, self.shape, self.seed = variant, cfg, samples, shape, seed
-        torch.manual_seed(seed)
-        self.brain = Brain(variant.input_size, cfg.net)
-        self.va = VirtualAgent.for_training(self.brain.trainable(), cfg.train)
-        self.average = WeightAverage()
-        self.round = 0
-
-    def play_round(self) -> dict:
-        tc = self.cfg.train
-        idx, seeds = round_draw(self.seed, self.round, len(self.samples), tc.runs)
-        args = (self.shape, self.cfg, seeds, self.samples.pos[idx], self.samples.pheromone[idx])
-        row = {"round": self.round}
-        if self.variant.evaluation:
-            losses = [self._learn(evaluation_loss(self.brain, step, tc.gamma2))
-                      for step in play(self.brain, self.variant, *args, evaluation=True)]
-            row.update(eval_loss=float(np.mean(losses)), eval_steps=len(losses))
-        losses = [self._learn(behavior_loss(self.brain, step, tc.gamma, tc.entropy))
-                  for step in play(self.brain, self.variant, *args, evaluation=False)]
-        row.update(behavior_loss=float(np.mean(losses)), behavior_steps=len(losses), version=self.va.version)
-        self.round += 1
-        if syncs_targets(self.round, tc.target_period):
-            self.brain.sync_targets()
-        if averages_at(self.round, tc):
-            self.average.fold(self.brain.trainable())
-        return row
-
-    def _learn(self, loss: torch.Tensor) -> float:
-        federal_step(self.brain, self.va, loss)
-        return float(loss.detach())
-
-    def deployed(self) -> Brain:
-        """The nets a checkpoint of this run deploys: the average of the snapshots so far, or
-        the current nets before the first snapshot."""
-        if not self.average.count:
-            return self.brain
-        brain = copy.deepcopy(self.brain)
-        brain.load_trainable(self.average.params)
-        return brain
-
-    def test(self, runs: int = 16, steps: int = 200, deployed: bool = False) -> float:
-        """Mean final SI of the greedy swarm from held-out random starts of the training shape,
-        with the current nets or the deployed ones."""
-        sim = Simulator(self.shape, self.cfg, TEST_SEED + np.arange(runs))
-        brain = self.deployed() if deployed else self.brain
-        return float(sim.run(LearnedPolicy(brain, self.variant), steps).si[:, -1].mean())
 
 
 @dataclass

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from world.config import Neighbourhood, RewardConfig
-from world.grid import windows
+from step.config import Neighbourhood, RewardConfig
+from step.grid import windows
 
 UP, RIGHT, DOWN, LEFT, STOP = range(5)
 MOVES = np.array([[-1, 0], [0, 1], [1, 0], [0, -1], [0, 0]])

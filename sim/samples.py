@@ -1,0 +1,79 @@
+"""The training sample set of Algorithm 1: swarm configurations (positions and pheromone
+map) recorded at many steps of formation runs of the digit "4".
+
+Produced by the DC baseline (a hand-set policy, so the set does not depend on any net) from
+random starts: `runs` runs of `steps` steps, keeping every `every`-th step from step 0,
+which spans fresh random starts to well-formed swarms. Stored compactly in an .npz: cells
+as uint8, pheromone as float16, and the medium and sensing config the runs used (a set made
+under another config is refused: its swarms are not what this one would record). Same
+seed, same file.
+
+Command line: python -m deploy.samples --seed 0 --out runs/samples-4.npz
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from learning.handset import DC
+from step.config import SirlConfig
+from step.shapes import load_shape
+from sim.simulator import Simulator
+
+FORMAT = 2
+
+
+@dataclass
+class Samples:
+    shape: str
+    pos: np.ndarray        # (S, N, 2) int64
+    pheromone: np.ndarray  # (S, H, W) float64
+    made_with: str = ""    # the medium and sensing config of the runs, JSON
+
+    def __len__(self) -> int:
+        return len(self.pos)
+
+
+def generate(seed: int, cfg: SirlConfig, shape: str = "4", runs: int = 75, steps: int = 400,
+             every: int = 4) -> Samples:
+    sim = Simulator(load_shape(shape), cfg, np.arange(runs) + seed * 1000)
+    policy, pos, pher = DC(), [], []
+    for t in range(steps):
+        if t % every == 0:
+            pos.append(sim.pos.copy())
+            pher.append(sim.pheromone.copy())
+        view = sim.sense()
+        sim.advance(view, *policy.decide(view), policy.neighbourhood)
+    n = sim.pos.shape[1]
+    return Samples(shape, np.concatenate(pos).reshape(-1, n, 2),
+                   np.concatenate(pher).reshape(-1, *sim.labeled.shape), made_with(cfg))
+
+
+def made_with(cfg: SirlConfig) -> str:
+    return json.dumps({"medium": cfg.medium.model_dump(), "sensing": cfg.sensing.model_dump()}, sort_keys=True)
+
+
+def save(samples: Samples, path: str | Path, seed: int) -> None:
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(path, format=FORMAT, shape=samples.shape, seed=seed, pos=samples.pos.astype(np.uint8),
+                        pheromone=samples.pheromone.astype(np.float16), made_with=samples.made_with)
+
+
+def load(path: str | Path, cfg: SirlConfig) -> Samples:
+    """The sample set at `path`, refused unless it was made under cfg's medium and sensing."""
+    try:
+        with np.load(path) as data:
+            if int(data["format"]) != FORMAT:
+                raise ValueError(f"format {int(data['format'])}, expected {FORMAT} (remake it: python -m deploy.samples)")
+            samples = Samples(str(data["shape"]), data["pos"].astype(np.int64), data["pheromone"].astype(np.float64),
+                              str(data["made_with"]))
+    except (OSError, KeyError, ValueError) as exc:
+        raise ValueError(f"sample set {path}: {exc}") from exc
+    if samples.made_with != made_with(cfg):
+        raise ValueError(f"sample set {path}: made with {samples.made_with}, this config has {made_with(cfg)} "
+                         f"(remake it: python -m deploy.samples --out {path})")
+    return samples

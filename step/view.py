@@ -1,0 +1,82 @@
+"""What an agent knows at the start of a step, from what it senses: the one rule both backends
+apply (docs/design.md §2). `sense` builds every agent's view from the whole world (the in-process
+backend); an agent process calls `perceive` on its own block and window with R = N = 1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from step import attractor as attr
+from step import rng, rules
+from step.config import Neighbourhood, SirlConfig
+from step.grid import window_offsets, windows
+from step import medium
+from step.state import local_state
+
+
+def random_start(labeled: np.ndarray, agents: int, seed: int) -> np.ndarray:
+    """(agents, 2) distinct cells drawn uniformly over the whole grid from the run seed."""
+    cells = np.random.default_rng([seed, rng.START]).permutation(labeled.size)[:agents]
+    return np.stack(np.unravel_index(cells, labeled.shape), axis=-1).astype(np.int64)
+
+
+@dataclass
+class View:
+    """What the agents of every run know at the start of a step (and, for central
+    baselines, the whole world)."""
+
+    step: int
+    seeds: np.ndarray        # (R,)
+    ids: np.ndarray          # (N,)
+    pos: np.ndarray          # (R, N, 2)
+    alive: np.ndarray        # (R, N)
+    occ: np.ndarray          # (R, H, W) agent index or EMPTY
+    block: np.ndarray        # (R, N, 9) agent index in each 3x3 block (rules.around)
+    labeled: np.ndarray      # (H, W)
+    pheromone: np.ndarray    # (R, H, W)
+    attractor: np.ndarray    # (R, N, 2) absolute cell, valid where has_attractor
+    has_attractor: np.ndarray
+    nbrs: np.ndarray         # (R, N, 4)
+    inside: np.ndarray       # (R, N) standing in the labeled area
+    state: np.ndarray        # (R, N, 7) float32
+    radius: int
+
+
+class Policy(Protocol):
+    """Anything that maps a view to (priority, action), both (R, N)."""
+
+    neighbourhood: Neighbourhood
+
+    def decide(self, view: View) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+def perceive(step: int, seeds, ids, pos, alive, block, inside, window, cfg: SirlConfig):
+    """From what an agent senses to what it knows: its attractor (eq. 1, drawn from
+    (seed, id, step)), neighbour bits and 7-number state. Batched (R, N); an agent process
+    calls it with R = N = 1, the simulator with the whole swarm.
+
+    block: (R, N, 9) rules.around; window: (R, N, side, side) candidate pheromone.
+    """
+    radius = cfg.sensing.radius
+    u = rng.uniform(np.asarray(seeds)[:, None], np.asarray(ids)[None, :], step, rng.ATTRACTOR)
+    pick = attr.choose(window, u, cfg.sensing)
+    has = (pick != attr.NONE) & alive
+    rel = np.where(has[..., None], window_offsets(radius)[np.maximum(pick, 0)], 0)
+    nbrs = rules.neighbours(block)
+    return pos + rel, has, nbrs, local_state(nbrs, rel, inside, cfg.net.offset_scale)
+
+
+def sense(step, seeds, ids, pos, alive, occ, labeled, pheromone, cfg: SirlConfig) -> View:
+    """Every alive agent's view of this step, from the whole world (in-process backend)."""
+    window = windows(medium.candidates(pheromone, occ != rules.EMPTY), pos, cfg.sensing.radius)
+    block = rules.around(occ, pos)
+    inside = rules.on_labeled(labeled, pos)
+    target, has, nbrs, state = perceive(step, seeds, ids, pos, alive, block, inside, window, cfg)
+    return View(step, seeds, ids, pos, alive, occ, block, labeled, pheromone, target, has, nbrs, inside,
+                state, cfg.sensing.radius)
+
+
