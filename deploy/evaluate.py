@@ -16,7 +16,8 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from sim.methods import MethodError, make_policy, names
+from sim import methods
+from sim.methods import MethodError, make_policy
 from learning.checkpoint import CheckpointError
 from sim.bounds import lower_bounds
 from step.config import ConfigError, SirlConfig
@@ -77,8 +78,10 @@ def summary_table(report: dict, wall_s: float) -> Table:
 
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m deploy.evaluate", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--method", required=True, help=f"one of {', '.join(names())}")
-    ap.add_argument("--checkpoint", help="weights of a learned method (default for sirl: the bundled one)")
+    bundled = ", ".join(m.name for m in methods.METHODS if m.bundled)
+    ap.add_argument("--method", required=True, help=f"learned: {', '.join(methods.learned())}; hand-set and "
+                                                    f"central: {', '.join(methods.baselines())}")
+    ap.add_argument("--checkpoint", help=f"weights of a learned method (default for {bundled}: the bundled one)")
     ap.add_argument("--shape", default="4", help="4 | mnist:<index> | png:PATH | txt:PATH")
     ap.add_argument("--mnist-dir", help="directory with the t10k IDX files, for mnist:<index> not shipped")
     ap.add_argument("--runs", type=int, default=5)

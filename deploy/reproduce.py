@@ -25,11 +25,12 @@ import numpy as np  # noqa: E402
 from deploy import train as trainer  # noqa: E402
 from deploy.evaluate import evaluate  # noqa: E402
 from deploy.plots import plot_reports  # noqa: E402
+from sim import methods  # noqa: E402
 from step.config import SirlConfig  # noqa: E402
 from step.shapes import PAPER_ORDER, load_shape  # noqa: E402
 
-LEARNED = ["sirl", "sirl-a", "sirl-ws", "irl", "jl", "irl-o", "jl-o"]
-HANDSET = ["dc", "cs", "oracle", "random"]
+LEARNED = methods.learned()  # sirl, sirl-a, sirl-ws, irl, jl, irl-o, jl-o
+HANDSET = methods.baselines()  # dc, cs, oracle, random (the central ones with the hand-set)
 GAMMA2 = [0.0, 0.9]
 # Paper's Table III, final SI in %, by shape digit
 PAPER = {

@@ -40,8 +40,8 @@ from rich.text import Text  # noqa: E402
 
 from deploy import load  # noqa: E402
 from transport import bus, wire  # noqa: E402
-from learning.learned import VARIANTS  # noqa: E402
-from sim.methods import MethodError, default_checkpoint, make_agent_policy  # noqa: E402
+from sim import methods  # noqa: E402
+from sim.methods import MethodError  # noqa: E402
 from learning.checkpoint import CheckpointError, check_fits, restore  # noqa: E402
 from sim import samples as sample_set  # noqa: E402
 from step.config import ConfigError, NetConfig, SirlConfig  # noqa: E402
@@ -213,15 +213,13 @@ class Run:
 def training_files(cfg: RunConfig, sirl: SirlConfig, shape, console: Console) -> tuple[str, Path]:
     """The sample set (made if missing) and the checkpoint a --train run writes, checked
     before any process starts."""
-    if cfg.method.lower() not in VARIANTS:
+    if not methods.get(cfg.method).learned:
         raise MethodError(f"--train: --method {cfg.method} has no nets to train; choose a learned method")
     if cfg.checkpoint:
         raise MethodError("--train starts from fresh nets (seeded by --seed); --checkpoint is for formation runs")
     path = cfg.samples or f"runs/samples-{Path(shape.name).stem}.npz"
-    if not Path(path).exists():
-        console.print(f"making the sample set {path} (deploy.samples, seed 0, DC runs of this shape) ...")
-        sample_set.save(sample_set.generate(0, sirl, cfg.shape), path, 0)
     try:
+        sample_set.ensure(path, sirl, cfg.shape, console.print)
         load_plan(WorldConfig(train=cfg.method.lower(), samples=path), sirl, shape.labeled, cfg.agents or shape.agents)
     except ValueError as exc:
         raise MethodError(str(exc)) from exc
@@ -241,13 +239,14 @@ def final_weights(node: bus.Node, version: int, timeout: float = 30.0) -> None:
 
 def launch(cfg: RunConfig, console: Console) -> dict:
     shape = load_shape(cfg.shape, cfg.mnist_dir)
-    make_agent_policy(cfg.method, NetConfig())  # refuses a method no single agent can run
+    method = methods.get(cfg.method)
+    method.agent_policy(NetConfig())  # refuses a method no single agent can run
     sirl = SirlConfig.load(cfg.config)
     if cfg.train:
         samples, ckpt = training_files(cfg, sirl, shape, console)
     else:
-        ckpt = cfg.checkpoint or default_checkpoint(cfg.method.lower())
-        if cfg.method.lower() in VARIANTS:
+        ckpt = cfg.checkpoint or method.checkpoint
+        if method.learned:
             if ckpt is None:
                 raise MethodError(f"--method {cfg.method}: no bundled checkpoint; pass --checkpoint FILE")
             _, _, data = restore(ckpt, cfg.method.lower())  # a bad checkpoint fails here, before any process starts

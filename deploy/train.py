@@ -25,7 +25,7 @@ import torch
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from learning.learned import VARIANTS
+from sim import methods
 from sim.training import Trainer
 from sim import samples as sample_set
 from learning import checkpoint
@@ -35,7 +35,7 @@ from step.shapes import load_shape
 
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m deploy.train", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--method", default="sirl", choices=sorted(VARIANTS))
+    ap.add_argument("--method", default="sirl", choices=sorted(methods.learned()))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", required=True, help="directory for log.jsonl and checkpoint.pt")
     ap.add_argument("--rounds", type=int, help="default: the config's train.rounds")
@@ -59,19 +59,13 @@ def configure(args) -> SirlConfig:
     return SirlConfig.model_validate({**cfg.model_dump(), "train": train})
 
 
-def load_samples(path: str, cfg: SirlConfig, console: Console) -> sample_set.Samples:
-    if not Path(path).exists():
-        console.print(f"making the sample set {path} (seed 0) ...")
-        sample_set.save(sample_set.generate(0, cfg), path, 0)
-    return sample_set.load(path, cfg)
-
-
 def train(args, console: Console) -> Path:
     torch.set_num_threads(1)  # tiny nets: threads cost more than they give
     cfg = configure(args)
     out = Path(args.out)
     ckpt, log_path = out / "checkpoint.pt", out / "log.jsonl"
-    trainer = Trainer(VARIANTS[args.method], cfg, load_samples(args.samples, cfg, console), load_shape("4"), args.seed)
+    samples = sample_set.ensure(args.samples, cfg, "4", console.print)
+    trainer = Trainer(methods.get(args.method).variant, cfg, samples, load_shape("4"), args.seed)
     if args.resume:
         trainer.brain, trainer.va, trainer.round, trainer.average = checkpoint.resume(ckpt, args.method, cfg, args.seed)
         kept = [ln for ln in log_path.read_text().splitlines() if json.loads(ln)["round"] < trainer.round]

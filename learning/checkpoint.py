@@ -18,7 +18,7 @@ from pydantic import ValidationError
 
 from learning.learned import VARIANTS, LearnedPolicy, Variant
 from learning.nets import Brain
-from learning.federal import VirtualAgent, WeightAverage
+from learning.federal import FederalAverager, WeightAverage
 from step.config import SirlConfig
 
 FORMAT = 3  # 2: the state's attractor offset is divided by net.offset_scale; 3: the weight average
@@ -29,7 +29,7 @@ class CheckpointError(ValueError):
     """A checkpoint that cannot be used; the message names the file and why."""
 
 
-def save(path: str | Path, *, method: str, cfg: SirlConfig, brain: Brain, va: VirtualAgent,
+def save(path: str | Path, *, method: str, cfg: SirlConfig, brain: Brain, va: FederalAverager,
          round: int, seed: int, command: str, average: WeightAverage | None = None) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -90,7 +90,7 @@ def restore(path: str | Path, method: str | None = None, deployed: bool = True) 
     return brain, variant, data
 
 
-def resume(path: str | Path, method: str, cfg: SirlConfig, seed: int) -> tuple[Brain, VirtualAgent, int, WeightAverage]:
+def resume(path: str | Path, method: str, cfg: SirlConfig, seed: int) -> tuple[Brain, FederalAverager, int, WeightAverage]:
     """Trained nets, virtual agent, next round and weight average of a training run, refusing
     a checkpoint made with another method, config or seed (resuming it would silently train
     something else)."""
@@ -101,7 +101,7 @@ def resume(path: str | Path, method: str, cfg: SirlConfig, seed: int) -> tuple[B
                               f"(checkpoint, now): {diff}")
     if data["seed"] != seed:
         raise CheckpointError(f"checkpoint {path}: trained with --seed {data['seed']}, not {seed}")
-    va = VirtualAgent.for_training(brain.trainable(), cfg.train)
+    va = FederalAverager.for_training(brain.trainable(), cfg.train)
     try:
         va.load_state({"params": brain.trainable(), "velocity": data["velocity"], "version": data["version"]})
     except ValueError as exc:

@@ -1,10 +1,10 @@
-"""The virtual agent's core (eqs. 10-11): average the gradients of the N_t participating
+"""Federal averaging, the maths of the virtual agent (eqs. 10-11): average the gradients of the N_t participating
 agents, then momentum SGD, v <- rho v - lr mean_i(g_i), theta <- theta + v. With `max_norm`
 the mean is first scaled down to that norm when it is longer (train.max_grad_norm): without
 it a training run diverged to NaN (docs/sirl-recipe-lab.md).
 
 Parameters carry a version that grows by one per update, so a late joiner or a bus
-subscriber can tell stale weights from fresh ones. The bus service wraps this class.
+subscriber can tell stale weights from fresh ones. virtual_agent.core serves this class.
 WeightAverage keeps the mean of snapshots of the nets: the nets an offline training run
 deploys (train.average_from).
 """
@@ -16,7 +16,9 @@ import torch
 from step.config import TrainConfig
 
 
-class VirtualAgent:
+class FederalAverager:
+    """The master copy of the nets and the momentum step on the mean of the agents' gradients."""
+
     def __init__(self, params: dict[str, torch.Tensor], lr: float, momentum: float, version: int = 0,
                  max_norm: float | None = None):
         self.params = {k: v.detach().clone() for k, v in params.items()}
@@ -24,7 +26,7 @@ class VirtualAgent:
         self.lr, self.momentum, self.version, self.max_norm = lr, momentum, version, max_norm
 
     @classmethod
-    def for_training(cls, params: dict[str, torch.Tensor], train: TrainConfig) -> "VirtualAgent":
+    def for_training(cls, params: dict[str, torch.Tensor], train: TrainConfig) -> "FederalAverager":
         return cls(params, train.lr, train.momentum, max_norm=train.max_grad_norm)
 
     def apply(self, grads: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:

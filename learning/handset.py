@@ -1,5 +1,6 @@
-"""Hand-set local rules: the paper's DC baseline, a random-walk floor, and the shared
-"step toward a target cell" rule the hand-set and central baselines move with.
+"""Hand-set local rules: the paper's DC baseline and its Table IV priority, a random-walk
+floor, and the shared "step toward a target cell" rule the hand-set and central baselines
+move with.
 """
 
 from __future__ import annotations
@@ -12,6 +13,12 @@ from step.view import View
 # Table IV of the paper: moving priority from the number of occupied 4-neighbours and the
 # labeled bit, indexed [count, inside].
 DC_PRIORITY = np.array([[12, 12], [12, 8], [8, 8], [12, 4], [0, 0]], dtype=np.float64)
+
+
+def table_iv_priority(view: View) -> np.ndarray:
+    """The paper's Table IV (DC's priority), (R, N): from every agent's occupied
+    4-neighbours and labeled bit, so that crowded and placed agents yield."""
+    return DC_PRIORITY[view.nbrs.sum(axis=-1), view.inside.astype(int)]
 
 
 def step_toward(delta: np.ndarray, nbrs: np.ndarray, circle: bool = False) -> np.ndarray:
@@ -41,8 +48,14 @@ def step_toward(delta: np.ndarray, nbrs: np.ndarray, circle: bool = False) -> np
 
 
 def random_actions(view: View) -> np.ndarray:
-    u = rng.uniform(view.seeds[:, None], view.ids[None, :], view.step, rng.ACTION)
-    return np.minimum((u * 5).astype(np.int64), 4)
+    """Every agent's uniformly random action this step, from its ACTION draw."""
+    return np.minimum((view.uniform(rng.ACTION) * 5).astype(np.int64), 4)
+
+
+def approach(view: View, circle: bool = False) -> np.ndarray:
+    """Step toward the attractor (`step_toward`); an agent that senses none moves at random."""
+    action = step_toward(view.attractor - view.pos, view.nbrs, circle)
+    return np.where(view.has_attractor, action, random_actions(view))
 
 
 class DC:
@@ -52,11 +65,7 @@ class DC:
     neighbourhood = "moore"
 
     def decide(self, view: View):
-        count = view.nbrs.sum(axis=-1)
-        priority = DC_PRIORITY[count, view.inside.astype(int)]
-        action = step_toward(view.attractor - view.pos, view.nbrs, circle=True)
-        action = np.where(view.has_attractor, action, random_actions(view))
-        return priority, action
+        return table_iv_priority(view), approach(view, circle=True)
 
 
 class RandomWalk:
@@ -65,4 +74,4 @@ class RandomWalk:
     neighbourhood = "none"
 
     def decide(self, view: View):
-        return rng.uniform(view.seeds[:, None], view.ids[None, :], view.step, rng.CENTRAL), random_actions(view)
+        return view.uniform(rng.CENTRAL), random_actions(view)

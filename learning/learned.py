@@ -25,6 +25,11 @@ from step.view import View
 DECIMALS = 6
 
 
+def rounded(t: torch.Tensor) -> np.ndarray:
+    """A net output as float64 numpy, rounded to DECIMALS (how every one is compared)."""
+    return t.double().numpy().round(DECIMALS)
+
+
 @dataclass(frozen=True)
 class Variant:
     name: str
@@ -63,9 +68,9 @@ def inputs(view: View, variant: Variant) -> np.ndarray:
 
 def sample_actions(logits: torch.Tensor, view: View) -> np.ndarray:
     """Draw actions from softmax(logits) with the counter-based generator (seed, id, step)."""
-    probs = torch.softmax(logits.double(), dim=-1).numpy().round(DECIMALS)
+    probs = rounded(torch.softmax(logits.double(), dim=-1))
     cum = np.cumsum(probs, axis=-1)
-    u = rng.uniform(view.seeds[:, None], view.ids[None, :], view.step, rng.ACTION) * cum[..., -1]
+    u = view.uniform(rng.ACTION) * cum[..., -1]
     return np.minimum((cum < u[..., None]).sum(axis=-1), probs.shape[-1] - 1)
 
 
@@ -90,11 +95,11 @@ class LearnedPolicy:
         x = torch.from_numpy(inputs(view, self.variant))
         priority, logits = self.brain.priority_and_logits(x)
         if self.greedy:
-            action = np.argmax(logits.double().numpy().round(DECIMALS), axis=-1)
+            action = np.argmax(rounded(logits), axis=-1)
             if self.variant.stigmergy:  # nothing to approach: the state says only (0, 0)
                 lost = ~view.has_attractor
                 action = np.where(lost & view.inside, rules.STOP, np.where(lost, random_actions(view), action))
         else:
             action = sample_actions(logits, view)
-        priority = priority.double().numpy().round(DECIMALS) if self.variant.evaluation else np.zeros(action.shape)
+        priority = rounded(priority) if self.variant.evaluation else np.zeros(action.shape)
         return priority, action

@@ -33,9 +33,10 @@ import torch
 
 from learning.learned import Variant, inputs
 from learning.nets import Brain
-from learning.federal import VirtualAgent
+from learning.federal import FederalAverager
 from step import rules
 from step.config import SirlConfig, TrainConfig
+from step.sessions import Kind
 
 TEST_SEED = 1_000_000  # held-out starts: the sample set is drawn from seeds below this
 
@@ -66,9 +67,9 @@ def round_draw(seed: int, round: int, samples: int, runs: int) -> tuple[np.ndarr
     return draw.choice(samples, size=runs, replace=False), draw.integers(0, TEST_SEED, size=runs)
 
 
-def sessions(variant: Variant, rounds: int) -> Iterator[tuple[int, str]]:
+def sessions(variant: Variant, rounds: int) -> Iterator[tuple[int, Kind]]:
     """(round, kind) of every session of Algorithm 1, in order."""
-    kinds = (["evaluation"] if variant.evaluation else []) + ["behavior"]
+    kinds = ([Kind.EVALUATION] if variant.evaluation else []) + [Kind.BEHAVIOR]
     for k in range(rounds):
         for kind in kinds:
             yield k, kind
@@ -118,7 +119,7 @@ def behavior_loss(brain: Brain, s: Step, gamma: float, entropy: float) -> torch.
     return mean_over_agents(loss, s.mask)
 
 
-def federal_step(brain: Brain, va: VirtualAgent, loss: torch.Tensor) -> None:
+def federal_step(brain: Brain, va: FederalAverager, loss: torch.Tensor) -> None:
     """Average the agents' gradients (one backward pass) and apply the virtual agent's step;
     every agent then holds the new parameters."""
     grads = gradients(brain, loss)
@@ -147,7 +148,7 @@ class Learner:
     def __init__(self, brain: Brain, variant: Variant, cfg: SirlConfig):
         self.brain, self.variant, self.cfg = brain, variant, cfg
 
-    def took(self, step: int, kind: str, view, action: int, acted: bool, si: float) -> Took:
+    def took(self, step: int, kind: Kind, view, action: int, acted: bool, si: float) -> Took:
         return Took(step, kind, view, action, acted, si)
 
     def gradient(self, took: Took, view, si: float) -> dict[str, torch.Tensor] | None:
@@ -157,6 +158,6 @@ class Learner:
         s = Step(torch.from_numpy(inputs(took.view, self.variant)), torch.tensor([[took.action]]), torch.from_numpy(reward).float(),
                  torch.from_numpy(inputs(view, self.variant)), torch.ones(1, 1))
         tc = self.cfg.train
-        loss = (evaluation_loss(self.brain, s, tc.gamma2) if took.kind == "evaluation"
+        loss = (evaluation_loss(self.brain, s, tc.gamma2) if took.kind == Kind.EVALUATION
                 else behavior_loss(self.brain, s, tc.gamma, tc.entropy))
         return gradients(self.brain, loss)

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from learning.handset import random_actions, step_toward
+from learning.handset import approach, step_toward
 from step import rng, rules
 from step.view import View
 
@@ -27,7 +27,7 @@ class CS:
         gap = np.abs(view.attractor - view.pos).sum(axis=-1)
         stimulus = np.where(view.has_attractor, gap, 0) + ~view.inside
         response = stimulus**2 / (stimulus**2 + self.theta**2)
-        u = rng.uniform(view.seeds[:, None], view.ids[None, :], view.step, rng.CENTRAL)
+        u = view.uniform(rng.CENTRAL)
         with np.errstate(divide="ignore"):
             key = np.where(response > 0, np.log(np.maximum(u, 1e-300)) / np.maximum(response, 1e-12), -np.inf)
         key = np.where(view.alive, key, -np.inf)
@@ -36,9 +36,7 @@ class CS:
         top = np.argsort(-key, axis=-1, kind="stable")[:, :movers]
         np.put_along_axis(chosen, top, True, axis=-1)
         chosen &= np.isfinite(key)
-        action = step_toward(view.attractor - view.pos, view.nbrs)
-        action = np.where(view.has_attractor, action, random_actions(view))
-        return key, np.where(chosen, action, rules.STOP)
+        return key, np.where(chosen, approach(view), rules.STOP)
 
 
 def greedy_fill(pos: np.ndarray, labeled: np.ndarray) -> np.ndarray:
@@ -46,7 +44,7 @@ def greedy_fill(pos: np.ndarray, labeled: np.ndarray) -> np.ndarray:
     cell; then, nearest pair first (Manhattan; ties by vacancy then agent order), each
     vacancy takes the nearest unassigned agent. Agents left over keep their cell."""
     target = pos.copy()
-    inside = labeled[pos[:, 0], pos[:, 1]]
+    inside = rules.on_labeled(labeled, pos)
     taken = np.zeros(labeled.shape, dtype=bool)
     taken[pos[inside, 0], pos[inside, 1]] = True
     vac = np.argwhere(labeled & ~taken)

@@ -30,7 +30,7 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from learning.handset import DC_PRIORITY
+from learning.handset import table_iv_priority
 from step.state import SIZE
 from step import rules
 from step.config import Neighbourhood, SirlConfig
@@ -39,11 +39,6 @@ from step.view import View
 from sim.simulator import Simulator
 
 PriorityRule = Callable[[View], np.ndarray]
-
-
-def table_iv_priority(view: View) -> np.ndarray:
-    """The paper's Table IV: priority from occupied 4-neighbours and the labeled bit."""
-    return DC_PRIORITY[view.nbrs.sum(axis=-1), view.inside.astype(int)]
 
 
 def id_priority(view: View) -> np.ndarray:
@@ -155,7 +150,7 @@ class SirlParallelEnv(ParallelEnv):
             return "(not reset)"
         chars = np.where(self.shape.labeled, "#", ".").astype("<U1")
         pos = self.sim.pos[0]
-        inside = self.shape.labeled[pos[:, 0], pos[:, 1]]
+        inside = rules.on_labeled(self.shape.labeled, pos)
         chars[pos[:, 0], pos[:, 1]] = np.where(inside, "O", "x")
         head = f"step {self.sim.t}/{self.cfg.steps}  SI {float(self.sim.si()[0]):.3f}"
         return "\n".join([head, *("".join(row) for row in chars)])

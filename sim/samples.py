@@ -8,12 +8,14 @@ as uint8, pheromone as float16, and the medium and sensing config the runs used 
 under another config is refused: its swarms are not what this one would record). Same
 seed, same file.
 
-Command line: python -m deploy.samples --seed 0 --out runs/samples-4.npz
+Command line: python -m deploy.samples --seed 0 --out runs/samples-4.npz; `ensure` makes the
+set on first use (deploy.train, deploy/run_swarm.py --train).
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -77,3 +79,12 @@ def load(path: str | Path, cfg: SirlConfig) -> Samples:
         raise ValueError(f"sample set {path}: made with {samples.made_with}, this config has {made_with(cfg)} "
                          f"(remake it: python -m deploy.samples --out {path})")
     return samples
+
+
+def ensure(path: str | Path, cfg: SirlConfig, shape: str = "4", say: Callable[[str], object] = print) -> Samples:
+    """The sample set at `path`, made first (seed 0, DC runs of `shape`) if there is none
+    there; refused, as by `load`, unless it was made under cfg's medium and sensing."""
+    if not Path(path).exists():
+        say(f"making the sample set {path} (deploy.samples, seed 0, DC runs of shape {shape}) ...")
+        save(generate(0, cfg, shape), path, 0)
+    return load(path, cfg)

@@ -2,7 +2,8 @@
 
 One step (docs/design.md §2): `sense` builds every agent's view (step.view); a policy returns
 priorities and actions; `advance` keeps only the conflict-avoidance winners' moves, resolves
-all moves at once, updates the medium and records SI. The distributed services apply the same
+all moves at once, updates the medium and records SI. `step` plays one with a policy, `run`
+many. The distributed services apply the same
 functions.
 """
 
@@ -29,7 +30,6 @@ class Outcome:
     was_in: np.ndarray
     now_in: np.ndarray
     si: np.ndarray
-
 
 
 class Simulator:
@@ -72,14 +72,19 @@ class Simulator:
         now_in = rules.on_labeled(self.labeled, new_pos)
         return Outcome(acted, moved, view.pos, new_pos, view.inside, now_in, self.si())
 
+    def step(self, policy: Policy) -> tuple[View, np.ndarray, np.ndarray, Outcome]:
+        """One step with `policy`: sense, decide, advance. The view the step was decided on,
+        the priorities and actions, and what the step did."""
+        view = self.sense()
+        priority, action = policy.decide(view)
+        return view, priority, action, self.advance(view, priority, action, policy.neighbourhood)
+
     def run(self, policy: Policy, steps: int, record: bool = False) -> "Trajectory":
         si = np.zeros((len(self.seeds), steps))
         moves = np.zeros(len(self.seeds), dtype=np.int64)
         frames = [self.pos.copy()] if record else []
         for t in range(steps):
-            view = self.sense()
-            priority, action = policy.decide(view)
-            out = self.advance(view, priority, action, policy.neighbourhood)
+            out = self.step(policy)[-1]
             si[:, t] = out.si
             moves += out.moved.sum(axis=-1)
             if record:

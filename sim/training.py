@@ -10,11 +10,12 @@ from collections.abc import Iterator
 import numpy as np
 import torch
 
-from learning.federal import VirtualAgent, WeightAverage
+from learning.federal import FederalAverager, WeightAverage
 from learning.learned import LearnedPolicy, Variant, inputs
 from learning.nets import Brain
 from learning.training import (TEST_SEED, Step, averages_at, behavior_loss, evaluation_loss, federal_step,
                                round_draw, step_reward, syncs_targets)
+from step.sessions import Kind, session_neighbourhood
 from sim.samples import Samples
 from sim.simulator import Simulator
 from step.config import SirlConfig
@@ -22,12 +23,12 @@ from step.shapes import Shape
 
 
 def play(brain: Brain, variant: Variant, shape: Shape, cfg: SirlConfig, seeds, start, pheromone,
-         evaluation: bool) -> Iterator[Step]:
+         kind: Kind) -> Iterator[Step]:
     """One session from recorded configurations, a step at a time (see the module
     docstring); the caller learns from each step before the next is played."""
     sim = Simulator(shape, cfg, seeds, start=start, pheromone=pheromone)
-    policy = LearnedPolicy(brain, variant, greedy=evaluation)
-    neighbourhood = "none" if evaluation else variant.neighbourhood
+    policy = LearnedPolicy(brain, variant, greedy=kind == Kind.EVALUATION)
+    neighbourhood = session_neighbourhood(variant.neighbourhood, kind)
     si0 = prev_si = sim.si()
     done = np.zeros(len(sim.seeds), dtype=bool)
     view = sim.sense()
@@ -56,7 +57,7 @@ class Trainer:
         self.variant, self.cfg, self.samples, self.shape, self.seed = variant, cfg, samples, shape, seed
         torch.manual_seed(seed)
         self.brain = Brain(variant.input_size, cfg.net)
-        self.va = VirtualAgent.for_training(self.brain.trainable(), cfg.train)
+        self.va = FederalAverager.for_training(self.brain.trainable(), cfg.train)
         self.average = WeightAverage()
         self.round = 0
 
@@ -67,10 +68,10 @@ class Trainer:
         row = {"round": self.round}
         if self.variant.evaluation:
             losses = [self._learn(evaluation_loss(self.brain, step, tc.gamma2))
-                      for step in play(self.brain, self.variant, *args, evaluation=True)]
+                      for step in play(self.brain, self.variant, *args, kind=Kind.EVALUATION)]
             row.update(eval_loss=float(np.mean(losses)), eval_steps=len(losses))
         losses = [self._learn(behavior_loss(self.brain, step, tc.gamma, tc.entropy))
-                  for step in play(self.brain, self.variant, *args, evaluation=False)]
+                  for step in play(self.brain, self.variant, *args, kind=Kind.BEHAVIOR)]
         row.update(behavior_loss=float(np.mean(losses)), behavior_steps=len(losses), version=self.va.version)
         self.round += 1
         if syncs_targets(self.round, tc.target_period):

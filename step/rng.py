@@ -35,3 +35,9 @@ def uniform(seed, agent, step, stream: int) -> np.ndarray:
         h = _mix(h ^ (np.asarray(agent, dtype=np.uint64) + _GOLDEN))
         h = _mix(h ^ (np.asarray(step, dtype=np.uint64) * _GOLDEN))
     return (h >> np.uint64(11)).astype(np.float64) * (1.0 / (1 << 53))
+
+
+def per_agent(seeds, ids, step, stream: int) -> np.ndarray:
+    """(R, N) draws of `stream` at `step`: run seeds (R,) by agent ids (N,), one per agent of
+    every run (what each agent draws for itself from (its run's seed, its id, step))."""
+    return uniform(np.asarray(seeds)[:, None], np.asarray(ids)[None, :], step, stream)

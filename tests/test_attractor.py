@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 
 from step import attractor as attr
-from step import rng, rules
+from step import medium, rng, rules
 from step.config import SensingConfig, SirlConfig
-from step.grid import window_offsets
+from step.grid import window_offsets, windows
+from step.view import View
 from step.shapes import load_shape
 from sim.simulator import Simulator
 from learning.handset import DC
@@ -158,15 +159,34 @@ def test_simulator_attractors_are_free_pheromone_cells_in_range() -> None:
     sim = Simulator(shape, cfg, [0, 1, 2])
     policy = DC()
     for _ in range(25):
-        view = sim.sense()
+        view = sim.step(policy)[0]
         r, a = np.nonzero(view.has_attractor)
         cell = view.attractor[r, a]
         assert (view.occ[r, cell[:, 0], cell[:, 1]] == rules.EMPTY).all()  # never own/occupied
         assert (view.pheromone[r, cell[:, 0], cell[:, 1]] > 0).all()
         assert (np.abs(cell - view.pos[r, a]).max(axis=-1) <= cfg.sensing.radius).all()
         assert ((cell >= 0) & (cell < 28)).all()
-        priority, action = policy.decide(view)
-        sim.advance(view, priority, action, policy.neighbourhood)
+
+
+def test_one_agent_view_equals_its_row_of_the_simulators() -> None:
+    """An agent process builds its view with View.perceived from its own cell, block and
+    window (R = N = 1): the same attractor, bits and state as its row of the batched view."""
+    shape, cfg = load_shape("1"), SirlConfig()
+    sim = Simulator(shape, cfg, [0, 1])
+    policy = DC()
+    for _ in range(6):
+        sim.step(policy)
+    view = sim.sense()
+    window = windows(medium.candidates(view.pheromone, view.occ != rules.EMPTY), view.pos, cfg.sensing.radius)
+    for r in range(2):
+        for i in range(0, shape.agents, 7):
+            one = View.perceived(step=view.step, seeds=view.seeds[r:r + 1], ids=view.ids[i:i + 1],
+                                 pos=view.pos[r:r + 1, i:i + 1], block=view.block[r:r + 1, i:i + 1],
+                                 window=window[r:r + 1, i:i + 1], labeled=shape.labeled, cfg=cfg)
+            assert one.occ is None and one.pheromone is None and one.alive.tolist() == [[True]]
+            for field in ("attractor", "has_attractor", "nbrs", "inside", "state"):
+                np.testing.assert_array_equal(getattr(one, field)[0, 0], getattr(view, field)[r, i], err_msg=field)
+            assert one.uniform(rng.ACTION)[0, 0] == view.uniform(rng.ACTION)[r, i]
 
 
 def test_window_offsets_match_flat_index() -> None:

@@ -48,9 +48,7 @@ def test_dc_acts_only_as_moore_winner() -> None:
     policy = DC()
     assert policy.neighbourhood == "moore"
     for _ in range(10):
-        view = sim.sense()
-        priority, action = policy.decide(view)
-        out = sim.advance(view, priority, action, policy.neighbourhood)
+        view, priority, _, out = sim.step(policy)
         expect = rules.winners(priority, sim.ids, view.block, view.alive, "moore")
         np.testing.assert_array_equal(out.acted, expect)
         assert not (out.moved & ~out.acted).any()
@@ -94,10 +92,8 @@ def test_cs_moves_a_fixed_number() -> None:
     sim = Simulator(shape, SirlConfig(), [0, 1, 2])
     policy = CS()
     for _ in range(15):
-        view = sim.sense()
-        priority, action = policy.decide(view)
+        _, _, action, out = sim.step(policy)
         assert ((action != STOP).sum(axis=-1) <= 6).all()
-        out = sim.advance(view, priority, action, policy.neighbourhood)
         assert (out.moved.sum(axis=-1) <= 6).all()
     # at the start most agents are outside the shape: exactly 6 are chosen in every run
     first = Simulator(shape, SirlConfig(), [0, 1, 2]).sense()

@@ -13,7 +13,7 @@ from sim.training import Trainer
 from sim import samples as sample_set
 from sim.methods import MethodError, make_policy
 from learning import checkpoint
-from learning.federal import VirtualAgent, WeightAverage
+from learning.federal import FederalAverager, WeightAverage
 from step.config import NetConfig, SirlConfig
 from step.shapes import Shape, load_shape
 from step import rules
@@ -21,7 +21,7 @@ from sim.simulator import Simulator
 
 
 def test_federal_update_is_the_hand_computed_momentum_step():
-    va = VirtualAgent({"w": torch.tensor([1.0, -2.0]), "b": torch.tensor([0.5])}, lr=0.1, momentum=0.9)
+    va = FederalAverager({"w": torch.tensor([1.0, -2.0]), "b": torch.tensor([0.5])}, lr=0.1, momentum=0.9)
     grads = [{"w": torch.tensor([1.0, 3.0]), "b": torch.tensor([2.0])},
              {"w": torch.tensor([3.0, -1.0]), "b": torch.tensor([0.0])}]
     va.apply(grads)  # mean g: w (2, 1), b (1); v = -0.1 g; theta += v
@@ -34,7 +34,7 @@ def test_federal_update_is_the_hand_computed_momentum_step():
 
 
 def test_federal_update_scales_a_long_mean_gradient_down_to_max_norm():
-    va = VirtualAgent({"w": torch.zeros(2), "b": torch.zeros(1)}, lr=0.1, momentum=0.9, max_norm=1.0)
+    va = FederalAverager({"w": torch.zeros(2), "b": torch.zeros(1)}, lr=0.1, momentum=0.9, max_norm=1.0)
     va.apply([{"w": torch.tensor([6.0, 0.0]), "b": torch.tensor([8.0])}])  # norm 10 -> 1
     assert torch.allclose(va.params["w"], torch.tensor([-0.06, 0.0]))
     assert torch.allclose(va.params["b"], torch.tensor([-0.08]))
@@ -43,7 +43,7 @@ def test_federal_update_scales_a_long_mean_gradient_down_to_max_norm():
 
 
 def test_federal_update_rejects_bad_gradients():
-    va = VirtualAgent({"w": torch.zeros(2), "b": torch.zeros(1)}, lr=0.1, momentum=0.9)
+    va = FederalAverager({"w": torch.zeros(2), "b": torch.zeros(1)}, lr=0.1, momentum=0.9)
     with pytest.raises(ValueError, match="unknown parameter 'v'"):
         va.apply([{"v": torch.zeros(2)}])
     with pytest.raises(ValueError, match="lacks parameter 'w'"):
@@ -54,7 +54,7 @@ def test_federal_update_rejects_bad_gradients():
 
 
 def test_federal_update_without_a_module_or_an_agent_is_zero_there_and_keeps_momentum():
-    va = VirtualAgent({"w": torch.tensor([1.0]), "b": torch.tensor([1.0])}, lr=0.1, momentum=0.5)
+    va = FederalAverager({"w": torch.tensor([1.0]), "b": torch.tensor([1.0])}, lr=0.1, momentum=0.5)
     va.apply([{"w": torch.tensor([2.0])}])  # b took no part: v_b = 0
     assert torch.allclose(va.params["w"], torch.tensor([0.8])) and torch.equal(va.params["b"], torch.tensor([1.0]))
     va.apply([])  # nobody acted: v = 0.5 v, theta += v

@@ -86,9 +86,10 @@ def test_matches_the_simulator() -> None:
     for t in range(steps):
         np.testing.assert_array_equal(env.sim.pos[0], traj.frames[0, t])
         assert np.array_equal(np.stack([obs[a] for a in env.possible_agents]), env.view.state[0])
-        _, action = policy.decide(env.view)
+        priority, action = policy.decide(env.view)
         obs, _, _, _, infos = env.step({a: int(action[0, i]) for i, a in enumerate(env.agents)})
         assert infos["agent_0"]["si"] == pytest.approx(traj.si[0, t])
+        assert [infos[a]["priority"] for a in env.possible_agents] == priority[0].tolist()  # one Table IV
     np.testing.assert_array_equal(env.sim.pos[0], traj.frames[0, steps])
 
 

@@ -32,9 +32,9 @@ class UniformPolicy:
     neighbourhood: str
 
     def decide(self, view: View):
-        key = view.seeds[:, None] ^ np.uint64(self.seed)
-        level = rng.uniform(key, view.ids[None, :], view.step, rng.CENTRAL)
-        act = rng.uniform(key, view.ids[None, :], view.step, rng.ACTION)
+        key = view.seeds ^ np.uint64(self.seed)
+        level = rng.per_agent(key, view.ids, view.step, rng.CENTRAL)
+        act = rng.per_agent(key, view.ids, view.step, rng.ACTION)
         return np.floor(level * 3), np.minimum((act * 5).astype(np.int64), 4)
 
 
@@ -172,3 +172,16 @@ def test_rng_depends_on_every_key(seed, agent, step, stream) -> None:
     assert all(float(o) != float(u) for o in others[:3])
     if stream % 4 + 1 != stream:
         assert float(others[3]) != float(u)
+
+
+@SETTINGS
+@given(st.lists(st.integers(0, 2**63), min_size=1, max_size=4), st.integers(1, 6), st.integers(0, 10**6),
+       st.integers(1, 4))
+def test_per_agent_draws_are_each_agents_own(seeds, agents, step, stream) -> None:
+    """rng.per_agent (View.uniform) is (R, N) of the one-agent draws (seed, id, step)."""
+    ids = np.arange(agents, dtype=np.int64) * 3
+    u = rng.per_agent(np.asarray(seeds, dtype=np.uint64), ids, step, stream)
+    assert u.shape == (len(seeds), agents)
+    for r, seed in enumerate(seeds):
+        for n, agent in enumerate(ids):
+            assert u[r, n] == float(rng.uniform(seed, agent, step, stream))

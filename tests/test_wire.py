@@ -8,14 +8,14 @@ import pytest
 import torch
 
 from learning.handset import DC
-from agent.process import AgentLogic
+from agent.core import AgentLogic
 from transport import wire
 from deploy.load import difference, per_agent_step, totals
-from pheromone_server.process import Medium
-from virtual_agent.process import Federal, WeightStore
+from pheromone_server.core import PheromoneMap
+from virtual_agent.core import GradientLedger, WeightStore
 from step import rules
 from step.config import SirlConfig
-from world.process import World
+from world.core import World
 from step.shapes import Shape
 from sim.simulator import Simulator
 
@@ -85,7 +85,7 @@ def run_in_process(labeled, seed, steps, policy_factory=DC):
     """The distributed protocol without transport: world, medium and one AgentLogic per agent."""
     inf = info(labeled, seed, steps)
     world = World(labeled, seed, inf.agents, steps)
-    medium = Medium(labeled, SirlConfig())
+    medium = PheromoneMap(labeled, SirlConfig())
     agents = {i: AgentLogic(i, inf, policy_factory()) for i in range(inf.agents)}
     for i in agents:
         world.join(i)
@@ -144,7 +144,7 @@ def test_world_frees_cells_and_places_joiners_on_free_cells():
 
 
 def test_medium_parks_nothing_and_rejects_bad_ticks():
-    m = Medium(SMALL, SirlConfig())
+    m = PheromoneMap(SMALL, SirlConfig())
     tick = wire.Tick(step=0, ids=wire.array_bytes([0], wire.IDS), pos=wire.array_bytes([[50, 0]], wire.POS))
     with pytest.raises(ValueError):
         m.apply(tick)
@@ -181,7 +181,7 @@ def test_weight_store_versions_and_checkpoints(tmp_path):
 def test_federal_takes_owed_gradients_only_and_updates_when_all_are_in(tmp_path):
     unclipped = SirlConfig().train.model_copy(update={"max_grad_norm": None})
     store = WeightStore(SirlConfig(train=unclipped), "sirl", 0, None)
-    fed = Federal(store)
+    fed = GradientLedger(store)
     session = wire.Session(kind="behavior", phase="act", round=0, seed=1)
     tick = wire.Tick(step=4, ids=wire.array_bytes([0, 1, 2], wire.IDS),
                      pos=wire.array_bytes([[1, 1], [1, 2], [1, 3]], wire.POS), session=session)

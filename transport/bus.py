@@ -1,11 +1,13 @@
 """Zenoh sessions for every process of the distributed backend: router and client configs,
-the endpoint file of a local swarm, the `Node` each process talks through, and the thin
-command-line wrapper every service shares.
+the endpoint file of a local swarm, the `Node` each process talks through, `drive`, which runs
+a sans-I/O service core (transport.events) on a node, and the thin command-line wrapper every
+service shares.
 
 Each process is a zenoh *client* of one router (peer mode builds a full TCP mesh that does
 not scale to a swarm). All zenoh callbacks only put into one queue, the node's inbox; the
-process's main thread decodes (transport.wire), handles and publishes, so the counters and the
-service state have one writer. Every node answers load queries and obeys `ctl/stop`.
+process's main thread decodes (transport.wire), hands the events to its core and carries out
+what the core returns, so the counters and the core's state have one writer. Every node
+answers load queries and obeys `ctl/stop`.
 """
 
 from __future__ import annotations
@@ -24,12 +26,13 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Callable, TypeVar
+from collections import deque
+from typing import Any, Callable, Protocol, TypeVar
 
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from transport import wire
+from transport import events, wire
 
 log = logging.getLogger("sirl.bus")
 BLOCK = zenoh.CongestionControl.BLOCK
@@ -222,6 +225,87 @@ class Node:
 
 M = TypeVar("M", bound=wire.Message)
 C = TypeVar("C", bound=BaseModel)
+ASK_TIMEOUT_S = 2.0
+
+
+class Core(Protocol):
+    """A process's logic, free of any I/O (transport.events)."""
+
+    def start(self) -> list[events.Effect]: ...
+
+    def handle(self, event: events.Event) -> list[events.Effect]: ...
+
+
+def _event(item: tuple[Any, Any]) -> events.Event:
+    """An inbox item of a subscription `drive` made, as the core's event."""
+    (kind, key), body = item
+    if kind == "received":
+        return events.Received(key, body)
+    if kind == "asked":
+        query, msg = body
+        return events.Asked(key, msg, query)
+    alive, token = body
+    return events.Presence(token, alive)
+
+
+def drive(node: Node, core: Core) -> None:
+    """Run `core` on `node` until it exits or a stop message comes: zenoh callbacks become
+    events, effects become declarations and puts, timers run on the monotonic clock.
+    An `Ask` blocks for at most ASK_TIMEOUT_S (a get with no queryable returns at once)."""
+    timers: dict[str, float] = {}
+    subs: dict[str, zenoh.Subscriber] = {}
+    tokens: list[zenoh.LivelinessToken] = []
+    pending: deque[events.Event] = deque()
+
+    def execute(effects: list[events.Effect]) -> bool:
+        """Carry out `effects` in order; False once the core exits."""
+        for e in effects:
+            match e:
+                case events.Put(key, msg):
+                    node.put(key, msg)
+                case events.Subscribe(key, model):
+                    subs[key] = node.listen(key, ("received", key), model)
+                case events.Unsubscribe(key):
+                    subs.pop(key).undeclare()
+                case events.Serve(key, model):
+                    node.serve(key, ("asked", key), model)
+                case events.Watch(key):
+                    node.watch(key, ("presence", key))
+                case events.Token(key):
+                    tokens.append(node.token(key))
+                case events.Answer(query, key, msg):
+                    node.reply(query, key, msg)
+                case events.Ask(key, msg, model):
+                    replies = node.get(key, msg, model, timeout=ASK_TIMEOUT_S)
+                    pending.append(events.Answered(key, replies[0] if replies else None))
+                case events.Arm(timer, seconds):
+                    timers[timer] = time.monotonic() + seconds
+                case events.Disarm(timer):
+                    timers.pop(timer, None)
+                case events.Drop(cls, why):
+                    node.counters.dropped(cls, why)
+                case events.Exit():
+                    return False
+        return True
+
+    try:
+        running = execute(core.start())
+        while running:
+            if pending:
+                running = execute(core.handle(pending.popleft()))
+                continue
+            now = time.monotonic()
+            due = min(timers, key=timers.__getitem__, default=None)
+            if due is not None and timers[due] <= now:
+                del timers[due]
+                running = execute(core.handle(events.Fired(due)))
+                continue
+            item = node.recv(None if due is None else timers[due] - now)
+            if item is not None:
+                running = execute(core.handle(_event(item)))
+    finally:
+        for token in tokens:
+            token.undeclare()
 
 
 def parse_config(model: type[C], argv: list[str] | None, prog: str, doc: str) -> C:

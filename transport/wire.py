@@ -20,6 +20,10 @@ import msgpack
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from step.sessions import Kind, Phase
+from step.config import SirlConfig
+from step.shapes import Shape
+
 log = logging.getLogger("sirl.wire")
 ROOT = "sirl"
 LOG_EVERY_S = 5.0
@@ -142,6 +146,14 @@ class Info(Message):
         _sized(self.labeled, np.uint8, (self.rows * self.cols + 7) // 8, "labeled")
         return self
 
+    @classmethod
+    def of(cls, shape: Shape, seed: int, agents: int, steps: int, cfg: SirlConfig) -> "Info":
+        return cls(shape=shape.name, rows=shape.grid[0], cols=shape.grid[1], labeled=np.packbits(shape.labeled).tobytes(),
+                   seed=seed, agents=agents, steps=steps, config=cfg.model_dump())
+
+    def sirl_config(self) -> SirlConfig:
+        return SirlConfig.model_validate(self.config)
+
     def labeled_map(self) -> np.ndarray:
         bits = np.unpackbits(np.frombuffer(self.labeled, np.uint8))[: self.rows * self.cols]
         return bits.reshape(self.rows, self.cols).astype(bool)
@@ -152,14 +164,15 @@ IDS = np.int32
 
 
 class Session(Message):
-    """Training (Algorithm 1): which session a tick belongs to, and its phase:
+    """Training (Algorithm 1): which session a tick belongs to, and its phase
+    (learning.training.Phase):
       place: the session's configuration; agents subscribe where they now stand and answer
              STOP (so that every coordination subscription is in place before anyone acts);
       act:   step t of the session; draws use (seed, id, t) as the in-process trainer does;
       learn: the session ended with the previous step; agents learn from it, nobody acts."""
 
-    kind: Literal["evaluation", "behavior"]
-    phase: Literal["place", "act", "learn"]
+    kind: Kind
+    phase: Phase
     round: int = Field(ge=0)
     seed: int = Field(ge=0)
     t: int = Field(0, ge=0)

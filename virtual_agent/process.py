@@ -1,137 +1,13 @@
-"""The virtual agent service: the master copy of the nets, versioned, with checkpoints.
-
-It serves the latest weights on `weights/latest` (late joiners ask there) and broadcasts them
-on `weights` whenever they change. Weights travel as a dict name -> float32 array bytes with
-its shape, plus the version (transport.wire.Weights). Checkpoints are the project's one format
-(learning.checkpoint), read at start and written after an update, never on exit: a
-served, unchanged checkpoint (the bundled one) is never rewritten. It serves a checkpoint's
-deployed nets (its weight average, when it has one); training over the bus continues from
-them and writes checkpoints of the trained nets, without an average (a bus run has no fixed
-last 30 % of rounds to average over).
-
-Training (deploy/run_swarm.py --train): every agent of an `act` tick owes one `grad` for that
-step (wire.Grad; no tensors if it did not act). When all are in, or their owners have left,
-the mean of the gradients of the agents that acted is one federal update, broadcast at once:
-the agents wait for it before their next decision, so the bus plays the in-process trainer's
-online updates step for step. Target nets are copied when a round starts, as in process.
-"""
+"""The virtual agent process: virtual_agent.core on a zenoh node."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import torch
 from pydantic import Field
 
-from learning.nets import Brain
-from learning.learned import VARIANTS
-from learning.training import syncs_targets
-from transport import bus, wire
-from learning import checkpoint
-from learning.federal import VirtualAgent
-from step.config import SirlConfig
-
-
-class WeightStore:
-    """A VirtualAgent with its checkpoint file (learning.checkpoint), free of any transport."""
-
-    def __init__(self, cfg: SirlConfig, method: str, seed: int, checkpoint_path: Path | None):
-        self.cfg, self.method, self.seed, self.path = cfg, method, seed, checkpoint_path
-        variant = VARIANTS.get(method, VARIANTS["sirl"])  # hand-set methods: nets nobody reads
-        torch.manual_seed(seed)
-        self.brain = Brain(variant.input_size, cfg.net)
-        velocity, version = None, 0
-        if checkpoint_path is not None and checkpoint_path.exists():
-            self.brain, _, data = checkpoint.restore(checkpoint_path, method)
-            checkpoint.check_fits(data, cfg, checkpoint_path)
-            velocity, version = data["velocity"], data["version"]
-        self.va = VirtualAgent.for_training(self.brain.trainable(), cfg.train)
-        if velocity is not None:
-            self.va.load_state({"params": self.brain.trainable(), "velocity": velocity, "version": version})
-
-    def message(self) -> wire.Weights:
-        return wire.Weights.of(self.va.params, self.va.version)
-
-    def update(self, grads: list[dict[str, torch.Tensor]], round: int = 0) -> wire.Weights:
-        """One federal update (eqs. 10-11), saved; the new weights to broadcast."""
-        self.va.apply(grads)
-        self.save(round)
-        return self.message()
-
-    def _to_brain(self) -> None:
-        self.brain.load_trainable(self.va.params)
-
-    def sync_targets(self) -> None:
-        self._to_brain()
-        self.brain.sync_targets()
-
-    def save(self, round: int = 0) -> None:
-        if self.path is None:
-            return
-        self._to_brain()
-        checkpoint.save(self.path, method=self.method, cfg=self.cfg, brain=self.brain, va=self.va, round=round,
-                        seed=self.seed, command="python -m virtual_agent")
-
-
-class Federal:
-    """Who owes a gradient for which step, and the updates once they are in (transport-free)."""
-
-    def __init__(self, store: WeightStore):
-        self.store = store
-        self.owed: dict[int, set[int]] = {}        # act step -> agents whose gradient is due
-        self.grads: dict[int, dict[int, dict]] = {}  # act step -> agent -> gradient, of those that acted
-        self.round_of: dict[int, int] = {}
-        self.gone: set[int] = set()
-        self.synced = 0
-        self.updates = 0
-
-    def tick(self, tick: wire.Tick) -> None:
-        s = tick.session
-        if s is not None and s.phase == "act":
-            self.owed[tick.step] = {int(i) for i in tick.arrays()[0]} - self.gone
-            self.grads[tick.step], self.round_of[tick.step] = {}, s.round
-
-    def leave(self, agent: int) -> None:
-        self.gone.add(agent)
-        for owed in self.owed.values():
-            owed.discard(agent)
-
-    def grad(self, g: wire.Grad) -> str | None:
-        """Take one agent's gradient; the reason it is refused, if it is."""
-        if not self.owed:
-            return f"gradient of agent {g.id} for step {g.step}: no step is waiting for gradients"
-        step = min(self.owed)
-        if g.step != step or g.id not in self.owed[step]:
-            return f"gradient of agent {g.id} for step {g.step}: not owed (waiting for step {step})"
-        if g.acted and g.version != self.store.va.version:  # one that did not act sends nothing to date
-            return f"gradient of agent {g.id}: taken at version {g.version}, the weights are at {self.store.va.version}"
-        tensors = g.tensors()
-        for name, t in tensors.items():
-            p = self.store.va.params.get(name)
-            if p is None or p.shape != t.shape:
-                return f"gradient of agent {g.id}: parameter {name!r} {tuple(t.shape)} does not fit the nets"
-        others = next(iter(self.grads[step].values()), None)
-        if g.acted and (not tensors or (others is not None and set(others) != set(tensors))):
-            return f"gradient of agent {g.id}: parameters {sorted(tensors)} differ from the other agents' of step {step}"
-        self.owed[step].discard(g.id)
-        if g.acted:
-            self.grads[step][g.id] = tensors
-        return None
-
-    def ready(self) -> list[wire.Weights]:
-        """The updates of every step whose gradients are all in, oldest first."""
-        out = []
-        while self.owed and not self.owed[min(self.owed)]:
-            step = min(self.owed)
-            del self.owed[step]
-            round = self.round_of.pop(step)
-            if syncs_targets(round, self.store.cfg.train.target_period) and round > self.synced:
-                self.store.sync_targets()
-                self.synced = round
-            grads = self.grads.pop(step)  # by agent id: the same sum whatever order they came in
-            out.append(self.store.update([grads[i] for i in sorted(grads)], round))
-            self.updates += 1
-        return out
+from transport import bus
+from virtual_agent.core import VirtualAgentCore
 
 
 class VirtualAgentConfig(bus.BusConfig):
@@ -139,36 +15,7 @@ class VirtualAgentConfig(bus.BusConfig):
     method: str = Field("sirl", description="the learned method whose nets are served")
 
 
-def serve(cfg: VirtualAgentConfig, node: bus.Node) -> None:
-    info = node.fetch_info()
-    store = WeightStore(SirlConfig.model_validate(info.config), cfg.method, info.seed,
-                        Path(cfg.checkpoint) if cfg.checkpoint else None)
-    federal = Federal(store)
-    keys = node.keys
-    node.serve(keys.weights_latest(), "latest", wire.Empty)
-    node.listen(keys.tick(), "tick", wire.Tick)
-    node.listen(keys.grad(), "grad", wire.Grad)
-    node.listen(keys.event("left"), "event", wire.Event)
-    token = node.token(keys.alive_service("virtual_agent"))
-    latest = store.message()
-    node.put(keys.weights(), latest)
-    try:
-        while True:
-            tag, msg = node.recv()
-            if tag == "latest":
-                node.reply(msg[0], keys.weights_latest(), latest)
-            elif tag == "tick":
-                federal.tick(msg)
-            elif tag == "event":
-                federal.leave(msg.id)
-            elif tag == "grad" and (why := federal.grad(msg)) is not None:
-                node.counters.dropped("grad", why)
-            for latest in federal.ready():
-                node.put(keys.weights(), latest)
-    finally:
-        token.undeclare()
-
-
 def main(argv: list[str] | None = None) -> int:
     cfg = bus.parse_config(VirtualAgentConfig, argv, "python -m virtual_agent", __doc__.split("\n\n")[0])
-    return bus.run_node("virtual_agent", cfg, lambda node: serve(cfg, node))
+    path = Path(cfg.checkpoint) if cfg.checkpoint else None
+    return bus.run_node("virtual_agent", cfg, lambda node: bus.drive(node, VirtualAgentCore(node.keys, cfg.method, path)))

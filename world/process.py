@@ -1,192 +1,19 @@
-"""The world service: step clock, occupancy, labeled map, move arbitration and SI.
-
-Protocol of step t (docs/distributed.md): the world publishes `tick` t with the cells of all
-placed agents (also the result of step t - 1); each agent answers with one `intent` of step
-t; when the intents of every agent of the tick that is still alive are in, the world resolves
-all moves at once (step.rules.resolve_moves over arrays ordered by agent id), computes SI
-and publishes tick t + 1. It never waits on an agent whose liveliness token is gone: that
-agent is removed at once, its cell freed and a `left` event published.
-
-Membership: ids 0..N-1 present at the start stand at sim.simulator.random_start; any other
-agent (added later, or late) is placed at the next tick on the first free cell of a
-permutation drawn from (seed, START, id), and acts from that tick.
-
-Training (a `Plan`): the world plays the sessions of Algorithm 1 (learning.training.sessions),
-one recorded configuration per round drawn as the in-process trainer draws it
-(learning.training.round_draw with one run). Each session starts with a `place` tick with the
-sample's cells (ids 0..N-1; others on free cells), answered by STOP; then `act` ticks, the
-first carrying the sample's pheromone map, until t_max steps or until SI is above its start;
-then one `learn` tick gives the result of the last step, from which the agents learn
-without acting (wire.Session).
+"""The world process: world.core on a zenoh node. It loads the shape, config and (training)
+the sample set, and serves the swarm's description (`info`) to every process that joins.
 """
 
 from __future__ import annotations
-
-import time
-from collections.abc import Iterator
-from dataclasses import dataclass
 
 import numpy as np
 from pydantic import Field
 
 from learning.learned import VARIANTS
-from learning.training import round_draw, sessions
-from transport import bus, wire
+from learning.training import sessions
 from sim import samples as sample_set
-from step import rng, rules
 from step.config import SirlConfig
 from step.shapes import load_shape
-from step.view import random_start
-
-
-@dataclass
-class Plan:
-    """What a training world plays: the sessions of Algorithm 1 from one sample each round."""
-
-    samples: sample_set.Samples
-    sessions: Iterator[tuple[int, str]]   # (round, kind), learning.training.sessions
-    seed: int
-    t_max: int
-
-
-class World:
-    """The world's state machine, free of any transport (tested in-process)."""
-
-    def __init__(self, labeled: np.ndarray, seed: int, agents: int, steps: int, plan: Plan | None = None):
-        self.labeled, self.seed, self.agents, self.steps, self.plan = labeled, seed, agents, steps, plan
-        self.start = random_start(labeled, agents, seed)
-        self.pos: dict[int, tuple[int, int]] = {}
-        self.waiting: set[int] = set()      # alive agents whose tokens appeared, not yet placed
-        self.intents: dict[int, wire.Intent] = {}
-        self.expected: set[int] = set()     # agents of the current tick still to answer
-        self.t = -1                          # no tick published yet
-        self.si: list[float] = []
-        self.moves: list[int] = []
-        self.session: wire.Session | None = None
-        self.si0 = 0.0            # SI at the start of the current session
-        self.sample_pheromone: bytes | None = None
-        self.finished = False
-
-    @property
-    def running(self) -> bool:
-        return self.t >= 0 and not self.finished
-
-    @property
-    def acting(self) -> bool:
-        """Agents act on the current tick (not the learn-only end of a session)."""
-        return self.running and not (self.session is not None and self.session.phase == "learn")
-
-    def join(self, agent: int) -> None:
-        if agent not in self.pos:
-            self.waiting.add(agent)
-
-    def leave(self, agent: int) -> wire.Event | None:
-        """Forget an agent whose token disappeared; the `left` event if it held a cell."""
-        self.waiting.discard(agent)
-        self.expected.discard(agent)
-        self.intents.pop(agent, None)
-        cell = self.pos.pop(agent, None)
-        if cell is None:
-            return None
-        return wire.Event(kind="left", id=agent, step=max(self.t, 0), row=cell[0], col=cell[1])
-
-    def ready_to_start(self) -> bool:
-        return set(range(self.agents)) <= self.waiting
-
-    def _place(self, cells: dict[int, tuple[int, int]]) -> list[wire.Event]:
-        """Give every waiting agent a cell: its cell in `cells` if it has one, else the first
-        free cell of its own permutation."""
-        events = []
-        taken = set(self.pos.values())
-        for agent in sorted(self.waiting):
-            if agent in cells:
-                cell = cells[agent]
-            else:
-                order = np.random.default_rng([self.seed, rng.START, agent]).permutation(self.labeled.size)
-                free = next(int(c) for c in order if divmod(int(c), self.labeled.shape[1]) not in taken)
-                cell = divmod(free, self.labeled.shape[1])
-            taken.add(cell)
-            self.pos[agent] = cell
-            events.append(wire.Event(kind="joined", id=agent, step=self.t, row=cell[0], col=cell[1]))
-        self.waiting.clear()
-        return events
-
-    def next_tick(self) -> tuple[wire.Tick, list[wire.Event]]:
-        """Advance the clock, place joiners, and the tick that starts the new step."""
-        self.t += 1
-        pheromone, si = None, self.si[-1] if self.si else None
-        if self.plan is None:
-            self.finished = self.t >= self.steps
-            start = {i: tuple(int(x) for x in self.start[i]) for i in range(self.agents)} if self.t == 0 else {}
-            events = [] if self.finished else self._place(start)
-        elif self.session is None or self.session.phase == "learn":
-            events = self._start_session()
-            si = si if self.finished else self.si0
-        elif self.session.phase == "place":
-            self.session = self.session.model_copy(update={"phase": "act"})
-            pheromone, si = self.sample_pheromone, self.si0
-            events = self._place({})
-        else:
-            ended = self.si[-1] - self.si0 > 0 or self.session.t + 1 >= self.plan.t_max
-            self.session = self.session.model_copy(update={"t": self.session.t + 1,
-                                                           "phase": "learn" if ended else "act"})
-            events = self._place({})
-        ids, pos = self._arrays()
-        self.expected = set(self.pos) if self.acting else set()
-        self.intents = {}
-        tick = wire.Tick(step=self.t, ids=wire.array_bytes(ids, wire.IDS), pos=wire.array_bytes(pos, wire.POS),
-                         si=si, moves=self.moves[-1] if self.moves else 0, done=not self.running,
-                         session=self.session, pheromone=pheromone)
-        return tick, events
-
-    def _start_session(self) -> list[wire.Event]:
-        """The next session of the plan: the round's sample (cells by id) and its pheromone."""
-        nxt = next(self.plan.sessions, None)
-        if nxt is None:
-            self.finished, self.session = True, None
-            return []
-        round, kind = nxt
-        idx, seeds = round_draw(self.plan.seed, round, len(self.plan.samples), 1)
-        sample = self.plan.samples.pos[idx[0]]
-        cells = {i: (int(r), int(c)) for i, (r, c) in enumerate(sample)}
-        placed, self.pos = self.pos, {i: cells[i] for i in self.pos if i in cells}
-        self.waiting |= set(placed) - set(self.pos)   # agents the sample has no cell for
-        events = self._place(cells)
-        self.session = wire.Session(kind=kind, phase="place", round=round, seed=int(seeds[0]))
-        self.si0 = self._si()
-        self.sample_pheromone = wire.array_bytes(self.plan.samples.pheromone[idx[0]], np.float64)
-        return events
-
-    def intent(self, msg: wire.Intent) -> None:
-        if msg.step == self.t and msg.id in self.expected:
-            self.intents[msg.id] = msg
-
-    def step_complete(self) -> bool:
-        return self.acting and self.expected <= set(self.intents)
-
-    def resolve(self) -> None:
-        """All moves of the step at once, then SI."""
-        ids, pos = self._arrays()
-        n, pos = len(ids), pos[None]
-        action = np.array([[self.intents[i].action for i in ids]], dtype=np.int64)
-        if self.session is not None and self.session.phase == "place":
-            action[:] = rules.STOP  # placing only: nobody moves
-        priority = np.array([[self.intents[i].priority for i in ids]], dtype=np.float64)
-        alive = np.ones((1, n), dtype=bool)
-        occ = rules.occupancy(pos, alive, self.labeled.shape)
-        new_pos, moved = rules.resolve_moves(pos, action, priority, ids, occ, alive)
-        self.pos = {int(i): (int(r), int(c)) for i, (r, c) in zip(ids, new_pos[0])}
-        self.moves.append(int(moved.sum()))
-        self.si.append(self._si())
-
-    def _arrays(self) -> tuple[np.ndarray, np.ndarray]:
-        """Ids (ascending) and their cells (n, 2): the order of ticks and of move arbitration."""
-        ids = np.array(sorted(self.pos), dtype=np.int64)
-        return ids, np.array([self.pos[i] for i in ids], dtype=np.int64).reshape(-1, 2)
-
-    def _si(self) -> float:
-        ids, pos = self._arrays()
-        return float(rules.similarity(self.labeled, pos[None], np.ones((1, len(ids)), dtype=bool))[0])
+from transport import bus, wire
+from world.core import Plan, World, WorldCore
 
 
 class SwarmSpec(bus.BusConfig):
@@ -218,62 +45,15 @@ def load_plan(cfg: WorldConfig, sirl: SirlConfig, labeled: np.ndarray, agents: i
     return Plan(samples, sessions(VARIANTS[cfg.train], cfg.rounds), cfg.seed, sirl.train.t_max)
 
 
-def serve(cfg: WorldConfig, node: bus.Node) -> None:
+def make_core(cfg: WorldConfig, keys: wire.Keys) -> WorldCore:
     shape = load_shape(cfg.shape, cfg.mnist_dir)
     sirl = SirlConfig.load(cfg.config)
     agents = cfg.agents or shape.agents
     plan = load_plan(cfg, sirl, shape.labeled, agents) if cfg.train else None
     world = World(shape.labeled, cfg.seed, agents, cfg.steps, plan)
-    keys = node.keys
-    info = wire.Info(shape=shape.name, rows=shape.grid[0], cols=shape.grid[1],
-                     labeled=np.packbits(shape.labeled).tobytes(), seed=cfg.seed, agents=world.agents,
-                     steps=cfg.steps, config=sirl.model_dump())
-    node.serve(keys.info(), "info", wire.Empty)
-    node.listen(keys.intent(), "intent", wire.Intent)
-    node.watch(keys.alive_agents(), "alive")
-    token = node.token(keys.alive_service("world"))
-    deadline = time.monotonic() + cfg.start_timeout
-
-    def publish_tick() -> None:
-        """The next tick; after a learn-only one (nobody acts), the one after it at once."""
-        while True:
-            tick, events = world.next_tick()
-            for ev in events:
-                node.put(keys.event(ev.kind), ev)
-            node.put(keys.tick(), tick)
-            if world.acting or not world.running:
-                return
-
-    try:
-        while True:
-            if world.t < 0 and (world.ready_to_start() or time.monotonic() > deadline):
-                publish_tick()
-            item = node.recv(timeout=0.2)
-            if item is None:
-                continue
-            tag, msg = item
-            if tag == "info":
-                node.reply(msg[0], keys.info(), info)
-            elif tag == "alive":
-                appeared, key = msg
-                who = keys.agent_of_token(key)
-                if who is None:
-                    continue
-                if appeared:
-                    world.join(who[0])
-                else:
-                    ev = world.leave(who[0])
-                    if ev is not None:
-                        node.put(keys.event(ev.kind), ev)
-            elif tag == "intent":
-                world.intent(msg)
-            if world.step_complete():
-                world.resolve()
-                publish_tick()
-    finally:
-        token.undeclare()
+    return WorldCore(world, wire.Info.of(shape, cfg.seed, agents, cfg.steps, sirl), keys, cfg.start_timeout)
 
 
 def main(argv: list[str] | None = None) -> int:
     cfg = bus.parse_config(WorldConfig, argv, "python -m world", __doc__.split("\n\n")[0])
-    return bus.run_node("world", cfg, lambda node: serve(cfg, node))
+    return bus.run_node("world", cfg, lambda node: bus.drive(node, make_core(cfg, node.keys)))

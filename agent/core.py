@@ -1,0 +1,315 @@
+"""One swarm member's core: its side of the step protocol, free of any I/O (transport.events).
+
+Step t, as seen by an agent (docs/distributed.md):
+  1. `tick` t gives every placed agent's cell: the agent finds its own, its 3x3 block of
+     agent ids (rules.around) and its labeled bit (the shape comes from the world's `info`);
+  2. with its candidate window of step t, which the pheromone server pushes to `sense/<id>`
+     (it may arrive before the tick), step.view.perceive and policy.decide give its
+     attractor, priority and action;
+  3. it publishes its priority on `coord/<row>/<col>` of its cell and waits for the
+     priorities of the neighbours it saw in its block (policy's neighbourhood; never for one
+     that `left`, at most `coord_timeout` s for one that froze); rules.outranks says if it acts;
+  4. it sends its `intent` (its action if it won, else STOP) to the world.
+
+Subscriptions to coord cells follow the agent: before sending an intent to move it also
+subscribes to the cells around its target, so the subscriptions are in place before any
+neighbour can publish for the next step. An agent whose neighbourhood was not subscribed
+before its tick arrived (it just joined) publishes its priority but stays put that step.
+
+Training (a tick with a session): the agent learns from each step it took once the next
+tick shows the result (learning.training.Learner) and sends its gradient on `grad`; it
+decides its next step only with the weights of the virtual agent's update that followed.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import deque
+
+import numpy as np
+
+from learning.training import Learner, Took, syncs_targets
+from sim.methods import make_agent_policy
+from step import rules
+from step.sessions import Kind, Phase, session_neighbourhood
+from step.view import Policy, View, random_start
+from transport import events, wire
+
+log = logging.getLogger("sirl.agent")
+
+
+class AgentLogic:
+    """What one agent computes in a step, from the tick, its window and its neighbours'
+    priorities (R = N = 1 calls of the shared rules)."""
+
+    def __init__(self, agent: int, info: wire.Info, policy: Policy):
+        self.id, self.policy = agent, policy
+        self.labeled = info.labeled_map()
+        self.cfg = info.sirl_config()
+        self.seed = info.seed
+        self.ids = np.array([agent], dtype=np.int64)
+        self.offsets = rules.NEIGHBOURHOODS[policy.neighbourhood]
+        self.start = tuple(random_start(self.labeled, info.agents, info.seed)[agent]) if agent < info.agents else None
+        self.t = -1
+        self.tick: wire.Tick | None = None
+        self.pos: tuple[int, int] | None = None
+        self.block = np.empty(0)
+        self.gone: set[int] = set()
+        self.heard: dict[tuple[int, int], float] = {}   # (step, id) -> priority
+        self.waiting: list[int] = []
+        self.priority, self.action, self.won, self.coordinated = 0.0, rules.STOP, False, False
+
+    @property
+    def session(self) -> wire.Session | None:
+        return self.tick.session if self.tick is not None else None
+
+    @property
+    def exchanges(self) -> bool:
+        """Priorities are exchanged this step (step.sessions.session_neighbourhood)."""
+        kind = self.session.kind if self.session is not None else None
+        return bool(rules.NEIGHBOURHOODS[session_neighbourhood(self.policy.neighbourhood, kind)])
+
+    def ring(self, cell) -> set[tuple[int, int]]:
+        """The coord cells this agent listens to when it stands on `cell`."""
+        h, w = self.labeled.shape
+        r, c = cell
+        return {(r + dr, c + dc) for dr, dc in self.offsets if 0 <= r + dr < h and 0 <= c + dc < w}
+
+    def on_tick(self, tick: wire.Tick) -> bool:
+        """Take a tick; True when this agent is placed on it and the run goes on."""
+        ids, pos = tick.arrays()
+        mine = np.flatnonzero(ids == self.id)
+        self.t, self.tick = tick.step, tick
+        self.heard = {k: p for k, p in self.heard.items() if k[0] >= tick.step}
+        if mine.size == 0 or tick.done:
+            self.pos = None
+            return False
+        self.pos = tuple(int(x) for x in pos[mine[0]])
+        alive = np.ones((1, len(ids)), dtype=bool)
+        index = rules.occupancy(pos[None], alive, self.labeled.shape)
+        occ = np.where(index != rules.EMPTY, ids[np.maximum(index, 0)], rules.EMPTY)
+        self.block = rules.around(occ, np.array([[self.pos]]))  # agent ids, (1, 1, 9)
+        return True
+
+    def perceive(self, window: np.ndarray) -> View:
+        """What the agent knows this step: attractor, neighbours, state (step.view.perceive).
+        Draws use (seed, id, step), or in a training session (its seed, id, its t)."""
+        seed, step = (self.seed, self.t) if self.session is None else (self.session.seed, self.session.t)
+        return View.perceived(step=step, seeds=np.array([seed], dtype=np.uint64), ids=self.ids,
+                              pos=np.array([[self.pos]], dtype=np.int64), block=self.block,
+                              window=window[None, None], labeled=self.labeled, cfg=self.cfg)
+
+    def decide(self, view: View, coordinated: bool) -> wire.Coord:
+        """Priority and action; the priority to publish. With `coordinated` False the agent
+        will not wait for its neighbours and stays put this step."""
+        priority, action = self.policy.decide(view)
+        self.priority, self.action = float(priority[0, 0]), int(action[0, 0])
+        block = self.block[0, 0].reshape(3, 3)
+        offsets = self.offsets if self.exchanges and coordinated else []
+        self.waiting = [int(block[dr + 1, dc + 1]) for dr, dc in offsets if block[dr + 1, dc + 1] != rules.EMPTY]
+        self.coordinated = coordinated
+        return wire.Coord(step=self.t, id=self.id, priority=self.priority)
+
+    def hear(self, msg: wire.Coord) -> None:
+        if msg.step >= self.t:
+            self.heard[(msg.step, msg.id)] = msg.priority
+
+    def forget(self, agent: int) -> None:
+        self.gone.add(agent)
+
+    def missing(self) -> list[int]:
+        return [i for i in self.waiting if (self.t, i) not in self.heard and i not in self.gone]
+
+    def intent(self) -> wire.Intent:
+        """Conflict avoidance over the priorities heard (a silent neighbour counts as absent)."""
+        heard = [i for i in self.waiting if (self.t, i) in self.heard]
+        their_p = np.array([self.heard[(self.t, i)] for i in heard], dtype=np.float64)
+        self.won = self.coordinated and bool(rules.outranks(self.priority, self.id, their_p,
+                                                            np.array(heard, dtype=np.int64),
+                                                            np.ones(len(heard), dtype=bool)))
+        return wire.Intent(step=self.t, id=self.id, action=self.action if self.won else rules.STOP,
+                           priority=self.priority)
+
+    def target(self, action: int) -> tuple[int, int]:
+        dr, dc = rules.MOVES[action]
+        return self.pos[0] + int(dr), self.pos[1] + int(dc)
+
+
+class AgentCore:
+    """The agent's protocol: join (info, then the weights for a learned policy), then the
+    steps, each waiting in turn for its tick, its window, its neighbours' priorities and,
+    in training, the weights of the last update."""
+
+    def __init__(self, agent: int, method: str, pid: int, keys: wire.Keys,
+                 coord_timeout: float = 2.0, sense_timeout: float = 5.0):
+        self.id, self.method, self.pid, self.keys = agent, method, pid, keys
+        self.coord_timeout, self.sense_timeout = coord_timeout, sense_timeout
+        self.logic: AgentLogic | None = None
+        self.learner: Learner | None = None
+        self.listening: set[tuple[int, int]] = set()   # coord cells subscribed
+        self.ticks: deque[wire.Tick] = deque()         # a tick waits until the step before it is done
+        self.windows: dict[int, np.ndarray] = {}       # step -> window, of this step or the next
+        self.sensing = self.sense_late = False         # waiting for the window / it did not come
+        self.listening_for = self.coord_late = False   # waiting for the neighbours / they did not all answer
+        self.view: View | None = None                  # perceived, not yet decided
+        self.decided: View | None = None               # the view of the step being decided
+        self.took: Took | None = None                  # training: the step to learn from
+        self.owed: int | None = None                   # training, an agent without nets: the step it answers for
+        self.need, self.synced_round = 0, 0            # training: weights version to decide with; targets' round
+        self.coordinated = False
+
+    @property
+    def policy(self) -> Policy:
+        return self.logic.policy
+
+    def start(self) -> list[events.Effect]:
+        return [events.Ask(self.keys.info(), wire.Empty(), wire.Info)]
+
+    def handle(self, event: events.Event) -> list[events.Effect]:
+        k, logic = self.keys, self.logic
+        match event:
+            case events.Answered(key, None):
+                return [events.ask_later(key)]
+            case events.Fired(timer) if timer == k.info():
+                return self.start()
+            case events.Fired(timer) if timer == k.weights_latest():
+                return [events.Ask(k.weights_latest(), wire.Empty(), wire.Weights)]
+            case events.Answered(_, wire.Info() as info) if logic is None:
+                return self._joined(info)
+            case events.Answered(_, wire.Weights() as w) if self.learner is None:
+                self.policy.load_parameters(w.tensors(), w.version)
+                self.policy.brain.sync_targets()  # the target nets start as the weights served, as in process
+                self.learner = Learner(self.policy.brain, self.policy.variant, logic.cfg)
+                return self._member()
+            case events.Asked(key, _, query) if key == k.kill(self.id):
+                return [events.Answer(query, key, wire.Killed(id=self.id, pid=self.pid)), events.Exit()]
+            case events.Received(_, wire.Tick() as tick):
+                self.ticks.append(tick)
+            case events.Received(_, wire.Window() as w) if w.id == self.id and w.step >= logic.t:
+                self.windows[w.step] = w.array()
+                if len(self.windows) > 2:
+                    del self.windows[min(self.windows)]
+            case events.Received(_, wire.Coord() as c):
+                logic.hear(c)
+            case events.Received(_, wire.Event() as ev):
+                logic.forget(ev.id)
+            case events.Received(_, wire.Weights() as w) if w.version > self.policy.version:
+                self.policy.load_parameters(w.tensors(), w.version)
+            case events.Fired("sense") if self.sensing:
+                self.sense_late = True
+            case events.Fired("coord") if self.listening_for:
+                self.coord_late = True
+        return self._advance() if logic is not None and self._is_member() else []
+
+    def _joined(self, info: wire.Info) -> list[events.Effect]:
+        """The swarm's description is in: the policy, then its weights if it has nets."""
+        self.logic = AgentLogic(self.id, info, make_agent_policy(self.method, info.sirl_config().net))
+        if hasattr(self.policy, "load_parameters"):  # a policy with nets takes the virtual agent's weights
+            return [events.Ask(self.keys.weights_latest(), wire.Empty(), wire.Weights)]
+        return self._member()
+
+    def _is_member(self) -> bool:
+        return self.learner is not None or not hasattr(self.policy, "load_parameters")
+
+    def _member(self) -> list[events.Effect]:
+        """Subscribe to what a member needs, then show itself to the world (its token)."""
+        k, out = self.keys, []
+        if self.learner is not None:
+            out.append(events.Subscribe(k.weights(), wire.Weights))
+        out += [events.Subscribe(k.tick(), wire.Tick), events.Subscribe(k.sense(self.id), wire.Window),
+                events.Subscribe(k.event("left"), wire.Event), events.Serve(k.kill(self.id), wire.Empty)]
+        if self.logic.start is not None:
+            out += self._listen(self.logic.ring(self.logic.start), keep=False)
+        return out + [events.Token(k.alive_agent(self.id, self.pid))]
+
+    def _listen(self, cells: set[tuple[int, int]], keep: bool) -> list[events.Effect]:
+        """Subscribe to the coord cells `cells`; with `keep`, drop every other one."""
+        out: list[events.Effect] = [events.Subscribe(self.keys.coord(*c), wire.Coord)
+                                    for c in sorted(cells - self.listening)]
+        self.listening |= cells
+        if keep:
+            out += [events.Unsubscribe(self.keys.coord(*c)) for c in sorted(self.listening - cells)]
+            self.listening &= cells
+        return out
+
+    def _advance(self) -> list[events.Effect]:
+        """Go as far through the step as what has arrived allows."""
+        out: list[events.Effect] = []
+        while self._next(out):
+            pass
+        return out
+
+    def _next(self, out: list[events.Effect]) -> bool:
+        """One move of the step protocol, appended to `out`; False when it must wait."""
+        k, logic = self.keys, self.logic
+        if not (self.sensing or self.view is not None or self.listening_for) and self.ticks:
+            if logic.on_tick(self.ticks.popleft()):
+                ring = logic.ring(logic.pos)
+                self.coordinated = ring <= self.listening
+                out += self._listen(ring, keep=True)
+                if logic.session is not None and logic.session.phase == Phase.PLACE:
+                    out.append(events.Put(k.intent(), wire.Intent(step=logic.t, id=self.id, action=rules.STOP,
+                                                                  priority=0.0)))
+                else:
+                    self.sensing = True
+                    out.append(events.Arm("sense", self.sense_timeout))
+            return True
+        if self.sensing and (logic.t in self.windows or self.sense_late):
+            self._perceive(out)
+            return True
+        if self.view is not None and (self.learner is None or self.policy.version >= self.need):
+            self._decide(out)
+            return True
+        if self.listening_for and (self.coord_late or not logic.missing()):
+            self._act(out)
+            return True
+        return False
+
+    def _perceive(self, out: list[events.Effect]) -> None:
+        """The window is in (or late): the view; in training, the gradient of the step before."""
+        k, logic = self.keys, self.logic
+        if logic.t not in self.windows:
+            log.warning("agent %d: no pheromone window for step %d", self.id, logic.t)
+        side = 2 * logic.cfg.sensing.radius + 1
+        view = logic.perceive(self.windows.pop(logic.t, np.zeros((side, side), np.float32)))
+        self.sensing = self.sense_late = False
+        out.append(events.Disarm("sense"))
+        if self.owed is not None:  # no nets to learn with: it still answers for its step
+            out.append(events.Put(k.grad(), wire.Grad.of(self.owed, self.id, 0, None)))
+            self.owed = None
+        if self.took is not None:  # the result of the step it took: its gradient to the virtual agent
+            grads = self.learner.gradient(self.took, view, logic.tick.si)
+            out.append(events.Put(k.grad(), wire.Grad.of(self.took.step, self.id, self.policy.version, grads)))
+            self.need, self.took = self.policy.version + 1, None
+        self.view = None if logic.session is not None and logic.session.phase == Phase.LEARN else view
+
+    def _decide(self, out: list[events.Effect]) -> None:
+        logic, session = self.logic, self.logic.session
+        if session is not None and self.learner is not None:  # Evaluation: greedy; Behavior: sampled
+            self.policy.greedy = session.kind == Kind.EVALUATION
+            if syncs_targets(session.round, logic.cfg.train.target_period) and session.round > self.synced_round:
+                self.policy.brain.sync_targets()
+                self.synced_round = session.round
+        coord = logic.decide(self.view, self.coordinated)
+        if logic.exchanges:
+            out.append(events.Put(self.keys.coord(*logic.pos), coord))
+        self.decided, self.view = self.view, None
+        self.listening_for = True
+        out.append(events.Arm("coord", self.coord_timeout))
+
+    def _act(self, out: list[events.Effect]) -> None:
+        """Conflict avoidance is settled (or timed out): the intent, and what training remembers."""
+        logic = self.logic
+        if logic.missing():
+            log.warning("agent %d: no priority from %s at step %d", self.id, logic.missing(), logic.t)
+        intent = logic.intent()
+        if intent.action != rules.STOP:
+            out += self._listen(logic.ring(logic.target(intent.action)), keep=False)
+        out.append(events.Put(self.keys.intent(), intent))
+        if logic.session is not None and self.learner is None:
+            self.owed = logic.t
+        elif logic.session is not None:
+            self.took = self.learner.took(logic.t, logic.session.kind, self.decided, logic.action, logic.won,
+                                          logic.tick.si)
+        self.listening_for = self.coord_late = False
+        out.append(events.Disarm("coord"))

@@ -1,0 +1,262 @@
+"""A deterministic simulated bus for the sans-I/O cores (transport.events): a whole swarm in
+one process, no zenoh, no threads, no wall clock.
+
+It keeps zenoh's semantics where the cores can tell: key expressions with `*` (one chunk) and
+`**` (any chunks), every matching subscriber gets each put (its own too), a query goes to
+every matching queryable and the asker takes the first valid reply (none: an empty answer at
+once when nobody serves the key, else after transport.bus.ASK_TIMEOUT_S), liveliness tokens
+are seen by watchers with history and go when their process dies (after `lease` seconds) or
+exits, and payloads travel as bytes through transport.wire, counted per process as the real
+nodes count them. Time is virtual: each delivery takes `Faults.latency` plus a seeded extra
+delay, timers fire at their virtual deadline, and events at the same instant are handled in
+the order they were sent. Loss, duplication, delay (and so reordering) are drawn from the
+bus's seed; `at` schedules anything, a process's death included, at a virtual time.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from transport import events, wire
+from transport.bus import ASK_TIMEOUT_S, Core
+
+
+@dataclass(frozen=True)
+class Faults:
+    """What the simulated network does to each delivery (one put to one subscriber)."""
+
+    latency: float = 1e-4   # seconds, every delivery
+    delay: float = 0.0      # extra seconds, uniform in [0, delay]: deliveries overtake each other
+    loss: float = 0.0       # probability that a delivery is lost
+    duplicate: float = 0.0  # probability that a delivery arrives twice
+
+
+def intersects(expr: str, key: str) -> bool:
+    """Whether key expression `expr` (with * and **) matches the concrete key `key`."""
+    return _match(expr.split("/"), key.split("/"))
+
+
+def _match(e: list[str], k: list[str]) -> bool:
+    if not e:
+        return not k
+    if e[0] == "**":
+        return any(_match(e[1:], k[i:]) for i in range(len(k) + 1))
+    return bool(k) and (e[0] == "*" or e[0] == k[0]) and _match(e[1:], k[1:])
+
+
+@dataclass
+class Process:
+    """One core on the bus, with what it declared."""
+
+    name: str
+    core: Core
+    counters: wire.Counters
+    subs: dict[str, type[wire.Message]] = field(default_factory=dict)
+    serves: dict[str, type[wire.Message]] = field(default_factory=dict)
+    watches: list[str] = field(default_factory=list)
+    tokens: list[str] = field(default_factory=list)
+    timers: dict[str, int] = field(default_factory=dict)   # name -> generation armed
+    alive: bool = True
+
+
+class SimBus:
+    def __init__(self, swarm: str = "sim", seed: int = 0, faults: Faults = Faults(), lease: float = 0.0):
+        self.keys = wire.Keys(swarm)
+        self.faults, self.lease = faults, lease
+        self.draw = np.random.default_rng([seed, 0x5B05])
+        self.now = 0.0
+        self.procs: dict[str, Process] = {}
+        self._queue: list[tuple[float, int, Callable[[], None]]] = []
+        self._seq = itertools.count()
+        self._queries = itertools.count()
+        self._pending: dict[int, tuple[str, str, type[wire.Message]]] = {}  # query -> asker, key, model
+        self._exact: dict[str, dict[str, Process]] = {}   # key -> subscribers by name, in declaration order
+        self._wild: dict[tuple[str, str], Process] = {}   # (name, key expression) -> subscriber
+        self.handled = 0
+
+    # ------------------------------------------------------------ driving
+
+    def add(self, name: str, core: Core) -> None:
+        """Start `core` now as process `name`."""
+        if name in self.procs and self.procs[name].alive:
+            raise ValueError(f"process {name!r} is already running")
+        self.procs[name] = Process(name, core, wire.Counters(name))
+        self._execute(self.procs[name], core.start())
+
+    def kill(self, name: str) -> None:
+        """`name` dies at once: nothing it declared answers any more; its tokens go after the lease."""
+        proc = self.procs[name]
+        if not proc.alive:
+            return
+        proc.alive = False
+        for token in proc.tokens:
+            self.at(self.now + self.lease, lambda token=token: self._presence(token, False))
+        self._forget(proc)
+
+    def at(self, time: float, action: Callable[[], None]) -> None:
+        """Run `action` at virtual time `time` (not before now)."""
+        heapq.heappush(self._queue, (max(time, self.now), next(self._seq), action))
+
+    def run(self, until: Callable[[], bool], timeout: float = math.inf) -> bool:
+        """Handle events until `until()` holds (True), the bus is quiet or `timeout` virtual
+        seconds pass (False)."""
+        end = self.now + timeout
+        while not until():
+            if not self._queue or self._queue[0][0] > end:
+                return False
+            self.now, _, action = heapq.heappop(self._queue)
+            action()
+        return True
+
+    def inject(self, key: str, payload: bytes) -> None:
+        """Publish raw bytes on `key` from outside the swarm (garbage, forgeries)."""
+        self._put(None, key, payload)
+
+    # ------------------------------------------------------------ effects
+
+    def _execute(self, proc: Process, effects: list[events.Effect]) -> None:
+        for e in effects:
+            if not proc.alive:
+                return
+            match e:
+                case events.Put(key, msg):
+                    payload = wire.encode(msg)
+                    proc.counters.sent(wire.key_class(key), len(payload))
+                    self._put(proc, key, payload)
+                case events.Subscribe(key, model):
+                    self._subscribe(proc, key, model)
+                case events.Unsubscribe(key):
+                    self._unsubscribe(proc, key)
+                case events.Serve(key, model):
+                    proc.serves[key] = model
+                case events.Watch(key):
+                    proc.watches.append(key)
+                    for other in self.procs.values():
+                        for token in other.tokens if other.alive else ():
+                            if intersects(key, token):
+                                self._deliver(proc, events.Presence(token, True))
+                case events.Token(key):
+                    proc.tokens.append(key)
+                    self._presence(key, True)
+                case events.Answer(query, key, msg):
+                    self._answer(proc, query, key, msg)
+                case events.Ask(key, msg, model):
+                    self._ask(proc, key, msg, model)
+                case events.Arm(timer, seconds):
+                    gen = proc.timers[timer] = next(self._seq)
+                    self.at(self.now + seconds, lambda t=timer, g=gen: self._fire(proc, t, g))
+                case events.Disarm(timer):
+                    proc.timers.pop(timer, None)
+                case events.Drop(cls, why):
+                    proc.counters.dropped(cls, why)
+                case events.Exit():
+                    self._exit(proc)
+
+    def _handle(self, proc: Process, event: events.Event) -> None:
+        if proc.alive:
+            self.handled += 1
+            self._execute(proc, proc.core.handle(event))
+
+    def _deliver(self, proc: Process, event: events.Event, delay: float | None = None) -> None:
+        self.at(self.now + (self.faults.latency if delay is None else delay), lambda: self._handle(proc, event))
+
+    def _delays(self) -> list[float]:
+        """The delivery times of one put to one subscriber: none (lost), one, or two."""
+        f = self.faults
+        if f.loss and self.draw.random() < f.loss:
+            return []
+        copies = 2 if f.duplicate and self.draw.random() < f.duplicate else 1
+        return [f.latency + (self.draw.random() * f.delay if f.delay else 0.0) for _ in range(copies)]
+
+    def _put(self, sender: Process | None, key: str, payload: bytes) -> None:
+        targets = [(p, key) for p in self._exact.get(key, {}).values()]
+        targets += [(p, sub) for (_, sub), p in self._wild.items() if intersects(sub, key)]
+        for proc, sub in targets:
+            for delay in self._delays():
+                self.at(self.now + delay, lambda p=proc, s=sub: self._receive(p, s, key, payload))
+
+    def _receive(self, proc: Process, sub: str, key: str, payload: bytes) -> None:
+        """Decoded by the receiver, as a node does: a bad payload is counted and dropped there."""
+        model = proc.subs.get(sub) if proc.alive else None
+        if model is not None and (msg := wire.decode(model, payload, wire.key_class(key), proc.counters)) is not None:
+            self._handle(proc, events.Received(sub, msg))
+
+    def _presence(self, token: str, alive: bool) -> None:
+        for proc in self.procs.values():
+            for watch in proc.watches if proc.alive else ():
+                if intersects(watch, token):
+                    self._deliver(proc, events.Presence(token, alive))
+
+    def _ask(self, asker: Process, key: str, msg: wire.Message, model: type[wire.Message]) -> None:
+        payload = wire.encode(msg)
+        cls = wire.key_class(key)
+        asker.counters.sent(cls, len(payload))
+        servers = [(p, model_in) for p in self.procs.values() if p.alive
+                   for served, model_in in p.serves.items() if intersects(served, key)]
+        if not servers:
+            self._deliver(asker, events.Answered(key, None))
+            return
+        query = next(self._queries)
+        self._pending[query] = (asker.name, key, model)
+        for server, model_in in servers:
+            def arrive(server=server, model_in=model_in):
+                if not server.alive:
+                    return
+                got = wire.decode(model_in, payload, cls, server.counters)
+                if got is not None:
+                    self._handle(server, events.Asked(key, got, query))
+            self.at(self.now + self.faults.latency, arrive)
+        self.at(self.now + ASK_TIMEOUT_S, lambda: self._resolve(query, None))
+
+    def _answer(self, server: Process, query: Any, key: str, msg: wire.Message) -> None:
+        payload = wire.encode(msg)
+        server.counters.sent(wire.key_class(key), len(payload))
+        if query not in self._pending:
+            return
+        asker, asked, model = self._pending[query]
+        got = wire.decode(model, payload, wire.key_class(asked), self.procs[asker].counters)
+        if got is not None:
+            self.at(self.now + self.faults.latency, lambda: self._resolve(query, got))
+
+    def _resolve(self, query: int, msg: wire.Message | None) -> None:
+        """The first valid answer to `query`, or None at its timeout; later ones are ignored."""
+        if query in self._pending:
+            asker, key, _ = self._pending.pop(query)
+            self._handle(self.procs[asker], events.Answered(key, msg))
+
+    def _fire(self, proc: Process, timer: str, gen: int) -> None:
+        if proc.alive and proc.timers.get(timer) == gen:
+            del proc.timers[timer]
+            self._handle(proc, events.Fired(timer))
+
+    def _exit(self, proc: Process) -> None:
+        """A clean exit: tokens are undeclared at once (no lease to wait for)."""
+        proc.alive = False
+        for token in proc.tokens:
+            self._presence(token, False)
+        self._forget(proc)
+
+    def _forget(self, proc: Process) -> None:
+        for key in list(proc.subs):
+            self._unsubscribe(proc, key)
+        proc.serves.clear()
+        proc.timers.clear()
+
+    def _subscribe(self, proc: Process, key: str, model: type[wire.Message]) -> None:
+        proc.subs[key] = model
+        if "*" in key:
+            self._wild[proc.name, key] = proc
+        else:
+            self._exact.setdefault(key, {})[proc.name] = proc
+
+    def _unsubscribe(self, proc: Process, key: str) -> None:
+        if proc.subs.pop(key, None) is not None:
+            self._wild.pop((proc.name, key), None)
+            self._exact.get(key, {}).pop(proc.name, None)

@@ -1,0 +1,122 @@
+"""A whole distributed swarm in one process: the four cores (world, pheromone server, virtual
+agent, one agent core per member) on a harness.simbus.SimBus, from a seed, with no zenoh
+and no processes. A formation run or a training run (Algorithm 1 over the bus), what
+deploy/run_swarm.py starts as processes, with the faults a test chooses.
+
+    run = formation(load_shape("4"), "sirl", seed=0, steps=200)
+    run.frames, run.si, run.moves
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from agent.core import AgentCore
+from learning.training import sessions
+from pheromone_server.core import PheromoneCore
+from sim import methods
+from sim.samples import Samples
+from step.config import SirlConfig
+from step.shapes import Shape
+from transport import events, wire
+from virtual_agent.core import VirtualAgentCore
+from world.core import Plan, World, WorldCore
+from harness.simbus import Faults, SimBus
+
+START_TIMEOUT_S = 120.0
+
+
+@dataclass
+class Recorder:
+    """An observer core: every tick, as the launcher sees them."""
+
+    keys: wire.Keys
+    ticks: list[wire.Tick] = field(default_factory=list)
+
+    def start(self) -> list[events.Effect]:
+        return [events.Subscribe(self.keys.tick(), wire.Tick)]
+
+    def handle(self, event: events.Event) -> list[events.Effect]:
+        match event:
+            case events.Received(_, wire.Tick() as tick) if not self.ticks or tick.step > self.ticks[-1].step:
+                self.ticks.append(tick)
+        return []
+
+    @property
+    def done(self) -> bool:
+        return bool(self.ticks) and self.ticks[-1].done
+
+    @property
+    def frames(self) -> list[np.ndarray]:
+        """Positions (n, 2) by id at every tick."""
+        return [t.arrays()[1] for t in self.ticks]
+
+    @property
+    def si(self) -> list[float]:
+        return [t.si for t in self.ticks if t.si is not None]
+
+    @property
+    def moves(self) -> int:
+        return sum(t.moves for t in self.ticks)
+
+
+@dataclass
+class Swarm:
+    """The bus, the world's state and the recorder of one harness run."""
+
+    bus: SimBus
+    world: World
+    tap: Recorder
+    method: str
+
+    def add_agent(self, agent: int) -> None:
+        self.bus.add(f"agent-{agent}", AgentCore(agent, self.method, 10_000 + agent, self.bus.keys))
+
+    def run(self, timeout: float = 1e6) -> Recorder:
+        """Until the world's last tick (or `timeout` virtual seconds)."""
+        self.bus.run(lambda: self.tap.done, timeout)
+        return self.tap
+
+
+def build(shape: Shape, method: str, seed: int, steps: int, cfg: SirlConfig | None = None,
+          agents: int | None = None, checkpoint: str | Path | None = None, plan: Plan | None = None,
+          faults: Faults = Faults(), bus_seed: int = 0) -> Swarm:
+    """A swarm as run_swarm.py starts it: the services, then agents 0..agents-1. A learned
+    method's virtual agent serves `checkpoint` (default: the bundled one; a training run
+    starts from fresh nets seeded by `seed`)."""
+    cfg = cfg or SirlConfig()
+    entry = methods.get(method)
+    agents = agents or shape.agents
+    bus = SimBus(seed=bus_seed, faults=faults)
+    world = World(shape.labeled, seed, agents, steps, plan)
+    info = wire.Info.of(shape, seed, agents, steps, cfg)
+    if plan is None and entry.learned:
+        checkpoint = checkpoint or entry.checkpoint
+    bus.add("world", WorldCore(world, info, bus.keys, START_TIMEOUT_S))
+    bus.add("pheromone_server", PheromoneCore(bus.keys))
+    bus.add("virtual_agent", VirtualAgentCore(bus.keys, entry.name, Path(checkpoint) if checkpoint else None))
+    tap = Recorder(bus.keys)
+    bus.add("tap", tap)
+    swarm = Swarm(bus, world, tap, entry.name)
+    for i in range(agents):
+        swarm.add_agent(i)
+    return swarm
+
+
+def formation(shape: Shape, method: str, seed: int, steps: int, **kwargs) -> Recorder:
+    """One formation run to its end."""
+    return build(shape, method, seed, steps, **kwargs).run()
+
+
+def training(shape: Shape, method: str, samples: Samples, rounds: int, seed: int, cfg: SirlConfig,
+             checkpoint: str | Path | None = None, **kwargs) -> Swarm:
+    """Federal training over the simulated bus: `rounds` rounds of Algorithm 1 from fresh nets,
+    the virtual agent writing `checkpoint` if given; returns once its last update is made."""
+    plan = Plan(samples, sessions(methods.get(method).variant, rounds), seed, cfg.train.t_max)
+    swarm = build(shape, method, seed, 1, cfg=cfg, checkpoint=checkpoint, plan=plan, **kwargs)
+    swarm.run()
+    swarm.bus.run(lambda: False)  # the last gradients, and the update they make
+    return swarm

@@ -1,0 +1,87 @@
+"""The pheromone server's core: the digital pheromone map (the medium) of a swarm and the
+windows it pushes, free of any I/O (transport.events).
+
+It reads the shape and config from the world (`info`), starts from step.medium.initial_map,
+and on every tick t >= 1 applies step.medium.update once with the cells of that tick (the
+positions after the moves of step t - 1): deposits, diffusion, decay. It then pushes to every
+agent of the tick its candidate window of step t, step.grid.windows(step.medium.candidates(...)),
+on `sense/<id>`: one message per agent and step. A tick that carries a pheromone map (the
+start of a training session) replaces the map instead.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from step import medium, rules
+from step.config import SirlConfig
+from step.grid import windows
+from step.sessions import Phase
+from transport import events, wire
+
+
+class PheromoneMap:
+    """The map and the windows of the current step."""
+
+    def __init__(self, labeled: np.ndarray, cfg: SirlConfig):
+        self.labeled, self.cfg = labeled, cfg
+        self.map = medium.initial_map(labeled, 1, cfg.medium)
+        self.step = -1
+        self.windows: dict[int, np.ndarray] = {}
+
+    def apply(self, tick: wire.Tick) -> bool:
+        """Take the tick of a new step; False for a stale or repeated one."""
+        if tick.step <= self.step:
+            return False
+        ids, pos = tick.arrays()
+        if len(pos) and (pos.min() < 0 or (pos >= self.labeled.shape).any()):
+            raise ValueError(f"tick {tick.step}: a position lies off the {self.labeled.shape} grid")
+        alive = np.ones((1, len(ids)), dtype=bool)
+        occupied = rules.occupancy(pos[None], alive, self.labeled.shape) != rules.EMPTY
+        restart = tick.pheromone_map(self.labeled.shape)
+        if restart is not None:
+            self.map = restart
+        elif tick.step >= 1:
+            self.map = medium.update(self.map, occupied, self.labeled, self.cfg.medium)
+        cand = medium.candidates(self.map, occupied)
+        win = windows(cand, pos[None], self.cfg.sensing.radius)[0]
+        self.windows = {int(i): w for i, w in zip(ids, win)}
+        self.step = tick.step
+        return True
+
+    def window(self, agent: int) -> wire.Window | None:
+        """An agent's window of the current step; None for an agent not in its tick."""
+        w = self.windows.get(agent)
+        if w is None:
+            return None
+        return wire.Window(step=self.step, id=agent, side=w.shape[-1], data=wire.array_bytes(w, np.float32))
+
+
+class PheromoneCore:
+    """The pheromone server's side of the protocol: info first, then a window per agent and tick."""
+
+    def __init__(self, keys: wire.Keys):
+        self.keys = keys
+        self.map: PheromoneMap | None = None
+
+    def start(self) -> list[events.Effect]:
+        return [events.Ask(self.keys.info(), wire.Empty(), wire.Info)]
+
+    def handle(self, event: events.Event) -> list[events.Effect]:
+        k = self.keys
+        match event:
+            case events.Answered(_, None):
+                return [events.ask_later(k.info())]
+            case events.Fired(timer) if timer == k.info():
+                return self.start()
+            case events.Answered(_, wire.Info() as info) if self.map is None:
+                self.map = PheromoneMap(info.labeled_map(), info.sirl_config())
+                return [events.Subscribe(k.tick(), wire.Tick), events.Token(k.alive_service("pheromone_server"))]
+            case events.Received(_, wire.Tick() as tick) if self.map is not None:
+                try:
+                    fresh = self.map.apply(tick)
+                except ValueError as exc:
+                    return [events.Drop("tick", str(exc))]
+                if fresh and not tick.done and not (tick.session and tick.session.phase == Phase.PLACE):
+                    return [events.Put(k.sense(agent), self.map.window(agent)) for agent in self.map.windows]
+        return []
