@@ -85,8 +85,7 @@ class AgentLogic:
             self.pos = None
             return False
         self.pos = tuple(int(x) for x in pos[mine[0]])
-        alive = np.ones((1, len(ids)), dtype=bool)
-        index = rules.occupancy(pos[None], alive, self.labeled.shape)
+        index = rules.occupancy(*rules.one_run(pos), self.labeled.shape)
         occ = np.where(index != rules.EMPTY, ids[np.maximum(index, 0)], rules.EMPTY)
         self.block = rules.around(occ, np.array([[self.pos]]))  # agent ids, (1, 1, 9)
         return True

@@ -36,6 +36,7 @@ class Faults:
     delay: float = 0.0      # extra seconds, uniform in [0, delay]: deliveries overtake each other
     loss: float = 0.0       # probability that a delivery is lost
     duplicate: float = 0.0  # probability that a delivery arrives twice
+    classes: frozenset[str] | None = None  # key classes the faults hit (None: all); others only see latency
 
 
 def intersects(expr: str, key: str) -> bool:
@@ -167,9 +168,11 @@ class SimBus:
     def _deliver(self, proc: Process, event: events.Event, delay: float | None = None) -> None:
         self.at(self.now + (self.faults.latency if delay is None else delay), lambda: self._handle(proc, event))
 
-    def _delays(self) -> list[float]:
+    def _delays(self, cls: str) -> list[float]:
         """The delivery times of one put to one subscriber: none (lost), one, or two."""
         f = self.faults
+        if f.classes is not None and cls not in f.classes:
+            return [f.latency]
         if f.loss and self.draw.random() < f.loss:
             return []
         copies = 2 if f.duplicate and self.draw.random() < f.duplicate else 1
@@ -179,7 +182,7 @@ class SimBus:
         targets = [(p, key) for p in self._exact.get(key, {}).values()]
         targets += [(p, sub) for (_, sub), p in self._wild.items() if intersects(sub, key)]
         for proc, sub in targets:
-            for delay in self._delays():
+            for delay in self._delays(wire.key_class(key)):
                 self.at(self.now + delay, lambda p=proc, s=sub: self._receive(p, s, key, payload))
 
     def _receive(self, proc: Process, sub: str, key: str, payload: bytes) -> None:

@@ -36,8 +36,7 @@ class PheromoneMap:
         ids, pos = tick.arrays()
         if len(pos) and (pos.min() < 0 or (pos >= self.labeled.shape).any()):
             raise ValueError(f"tick {tick.step}: a position lies off the {self.labeled.shape} grid")
-        alive = np.ones((1, len(ids)), dtype=bool)
-        occupied = rules.occupancy(pos[None], alive, self.labeled.shape) != rules.EMPTY
+        occupied = rules.occupancy(*rules.one_run(pos), self.labeled.shape) != rules.EMPTY
         restart = tick.pheromone_map(self.labeled.shape)
         if restart is not None:
             self.map = restart

@@ -23,6 +23,12 @@ NEIGHBOURHOODS = {
 }
 
 
+def one_run(pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The (n, 2) cells of one swarm as the rules take them: positions (1, n, 2) and alive
+    (1, n), every agent alive (a service sees one run, the simulator R of them)."""
+    return pos[None], np.ones((1, len(pos)), dtype=bool)
+
+
 def occupancy(pos: np.ndarray, alive: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
     """(R, H, W) grid of the agent index standing on each cell, EMPTY where none."""
     runs, n = alive.shape

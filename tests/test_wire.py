@@ -1,4 +1,5 @@
-"""The wire layer and the transport-free logic of the distributed services, in-process."""
+"""The wire layer and the state machines inside the service cores, in-process (the cores on a
+simulated bus: tests/test_harness.py)."""
 
 from __future__ import annotations
 
@@ -17,7 +18,6 @@ from step import rules
 from step.config import SirlConfig
 from world.core import World
 from step.shapes import Shape
-from sim.simulator import Simulator
 
 SMALL = np.array([[c == "#" for c in row] for row in [
     "..........", "..####....", "..#..#....", "..#..#....", "..####....",
@@ -29,9 +29,7 @@ GARBAGE = [b"", b"\xff\x00garbage", b"\xc1", msgpack.packb([1, 2, 3]), msgpack.p
 
 
 def info(labeled=SMALL, seed=0, steps=10) -> wire.Info:
-    return wire.Info(shape="small", rows=labeled.shape[0], cols=labeled.shape[1],
-                     labeled=np.packbits(labeled).tobytes(), seed=seed, agents=int(labeled.sum()),
-                     steps=steps, config=SirlConfig().model_dump())
+    return wire.Info.of(Shape("small", labeled), seed, int(labeled.sum()), steps, SirlConfig())
 
 
 def test_keys_are_spatial_and_namespaced():
@@ -79,47 +77,6 @@ def test_load_figures_per_agent_step():
     fig = per_agent_step(difference(t, {"coord": [1, 30, 4, 120, 0]}), agent_steps=2, processes=2)
     assert fig["by_key_class"]["coord"]["messages"] == 0.5 and fig["messages_per_agent_step"] == 1.5
     assert fig["dropped"] == 1
-
-
-def run_in_process(labeled, seed, steps, policy_factory=DC):
-    """The distributed protocol without transport: world, medium and one AgentLogic per agent."""
-    inf = info(labeled, seed, steps)
-    world = World(labeled, seed, inf.agents, steps)
-    medium = PheromoneMap(labeled, SirlConfig())
-    agents = {i: AgentLogic(i, inf, policy_factory()) for i in range(inf.agents)}
-    for i in agents:
-        world.join(i)
-    frames = []
-    tick, _ = world.next_tick()
-    while not tick.done:
-        frames.append(tick.arrays()[1])
-        medium.apply(tick)
-        coords = []
-        for i, a in agents.items():
-            assert a.on_tick(tick)
-            win = medium.window(i).array()
-            coords.append(a.decide(a.perceive(win), coordinated=True))
-        for a in agents.values():
-            for c in coords:
-                a.hear(c)
-            assert not a.missing()
-            world.intent(a.intent())
-        assert world.step_complete()
-        world.resolve()
-        tick, _ = world.next_tick()
-    frames.append(tick.arrays()[1])
-    return np.stack(frames), world
-
-
-@pytest.mark.parametrize("seed", [0, 3])
-def test_protocol_equals_simulator_in_process(seed):
-    steps = 40
-    frames, world = run_in_process(SMALL, seed, steps)
-    sim = Simulator(Shape("small", SMALL), SirlConfig(), [seed])
-    traj = sim.run(DC(), steps, record=True)
-    np.testing.assert_array_equal(frames, traj.frames[0])
-    np.testing.assert_allclose(world.si, traj.si[0])
-    assert sum(world.moves) == traj.moves[0]
 
 
 def test_world_frees_cells_and_places_joiners_on_free_cells():

@@ -25,9 +25,10 @@ import socket
 import sys
 import tempfile
 import time
-from pathlib import Path
 from collections import deque
-from typing import Any, Callable, Protocol, TypeVar
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, Protocol, TypeVar
 
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -89,7 +90,7 @@ def read_endpoint(swarm: str) -> str:
     try:
         return path.read_text().strip()
     except OSError:
-        raise SystemExit(f"swarm {swarm!r}: no --connect given and no {path} (is run_swarm.py running?)")
+        raise SystemExit(f"swarm {swarm!r}: no --connect given and no {path} (is run_swarm.py running?)") from None
 
 
 def die_with_parent() -> None:
@@ -200,10 +201,6 @@ class Node:
                 if m is not None:
                     out.append(m)
         return out
-
-    def fetch_info(self) -> wire.Info:
-        """The swarm's description from the world, waiting for the world to come up."""
-        return self.get_until(self.keys.info(), wire.Info)
 
     def get_until(self, key: str, model: type[M], accept: Callable[[M], bool] = lambda _: True,
                   timeout: float | None = None, retry_s: float = 0.2) -> M:

@@ -28,8 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.samples import Samples
 from learning.training import round_draw
+from sim.samples import Samples
 from step import rng, rules
 from step.sessions import Kind, Phase
 from step.view import random_start
@@ -163,13 +163,12 @@ class World:
 
     def resolve(self) -> None:
         """All moves of the step at once, then SI."""
-        ids, pos = self._arrays()
-        n, pos = len(ids), pos[None]
+        ids, cells = self._arrays()
+        pos, alive = rules.one_run(cells)
         action = np.array([[self.intents[i].action for i in ids]], dtype=np.int64)
         if self.session is not None and self.session.phase == Phase.PLACE:
             action[:] = rules.STOP  # placing only: nobody moves
         priority = np.array([[self.intents[i].priority for i in ids]], dtype=np.float64)
-        alive = np.ones((1, n), dtype=bool)
         occ = rules.occupancy(pos, alive, self.labeled.shape)
         new_pos, moved = rules.resolve_moves(pos, action, priority, ids, occ, alive)
         self.pos = {int(i): (int(r), int(c)) for i, (r, c) in zip(ids, new_pos[0])}
@@ -182,9 +181,7 @@ class World:
         return ids, np.array([self.pos[i] for i in ids], dtype=np.int64).reshape(-1, 2)
 
     def _si(self) -> float:
-        ids, pos = self._arrays()
-        return float(rules.similarity(self.labeled, pos[None], np.ones((1, len(ids)), dtype=bool))[0])
-
+        return float(rules.similarity(self.labeled, *rules.one_run(self._arrays()[1]))[0])
 
 
 class WorldCore:

@@ -1,0 +1,138 @@
+"""The four service cores on the deterministic simulated bus (harness/): a distributed run in
+one process equals the simulator step for step, whatever the delivery order, and a training
+run equals the in-process trainer; deaths and joins keep the world's invariants."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from harness.simbus import Faults, SimBus, intersects
+from harness.swarm import build, formation, training
+from learning.learned import VARIANTS
+from sim import samples as sample_set
+from sim.methods import make_policy
+from sim.simulator import Simulator
+from sim.training import Trainer
+from step.config import SirlConfig
+from step.shapes import Shape, load_shape
+from transport import events, wire
+
+SMALL = Shape("small", np.array([[c == "#" for c in row] for row in [
+    "..........", "..####....", "..#..#....", "..#..#....", "..####....",
+    ".....#....", ".....#....", "..####....", "..........", ".........."]]))
+
+
+def simulated(shape: Shape, method: str, seed: int, steps: int):
+    return Simulator(shape, SirlConfig(), [seed]).run(make_policy(method), steps, record=True)
+
+
+def assert_same_run(rec, traj) -> None:
+    assert len(rec.frames) == traj.frames.shape[1]
+    for t, frame in enumerate(rec.frames):
+        np.testing.assert_array_equal(frame, traj.frames[0, t], err_msg=f"step {t}")
+    np.testing.assert_array_equal(rec.si, traj.si[0])
+    assert rec.moves == traj.moves[0]
+
+
+def assert_one_agent_per_cell(rec) -> None:
+    for tick in rec.ticks:
+        ids, pos = tick.arrays()
+        assert len(set(ids.tolist())) == len(ids), tick.step
+        assert len({tuple(p) for p in pos}) == len(pos), tick.step
+
+
+def test_key_expressions_match_as_zenoh_does():
+    assert intersects("sirl/s/alive/agent/*/*", "sirl/s/alive/agent/3/77")
+    assert not intersects("sirl/s/alive/agent/*/*", "sirl/s/alive/agent/3")
+    assert intersects("sirl/s/load/**", "sirl/s/load/agent-1") and intersects("sirl/**", "sirl")
+    assert not intersects("sirl/s/coord/1/2", "sirl/s/coord/1/20")
+
+
+@pytest.mark.parametrize("method,seed", [("dc", 0), ("dc", 3), ("sirl", 2), ("random", 1)])
+def test_formation_equals_the_simulator(method, seed):
+    assert_same_run(formation(SMALL, method, seed, 40), simulated(SMALL, method, seed, 40))
+
+
+def test_paper_shape_with_the_bundled_checkpoint_equals_the_simulator():
+    assert_same_run(formation(load_shape("1"), "sirl", 0, 25), simulated(load_shape("1"), "sirl", 0, 25))
+
+
+@pytest.mark.parametrize("bus_seed", [1, 2])
+def test_delivery_order_changes_nothing(bus_seed):
+    """Deliveries overtake each other by up to 50 ms (far below the timeouts): same run."""
+    rec = formation(SMALL, "dc", 5, 30, faults=Faults(delay=0.05), bus_seed=bus_seed)
+    assert_same_run(rec, simulated(SMALL, "dc", 5, 30))
+
+
+def test_lost_priorities_change_the_run_but_not_the_invariants():
+    """The equality above can fail: with a third of the priorities lost, agents wait out the
+    coordination timeout and act on what they heard; the world still keeps one agent a cell."""
+    rec = formation(SMALL, "dc", 5, 30, faults=Faults(loss=0.3, classes=frozenset({"coord"})))
+    assert len(rec.frames) == 31
+    assert_one_agent_per_cell(rec)
+    traj = simulated(SMALL, "dc", 5, 30)
+    assert any(not np.array_equal(f, traj.frames[0, t]) for t, f in enumerate(rec.frames))
+
+
+def test_a_dead_agent_leaves_and_a_joiner_takes_part():
+    swarm = build(SMALL, "dc", 0, 60)
+    bus = swarm.bus
+    bus.run(lambda: len(swarm.tap.ticks) > 10)
+    bus.kill("agent-3")
+    swarm.add_agent(40)
+    rec = swarm.run()
+    assert rec.done and len(rec.ticks) == 61
+    last = rec.ticks[-1].arrays()[0].tolist()
+    assert 3 not in last and 40 in last and len(last) == SMALL.agents
+    assert_one_agent_per_cell(rec)
+    moved = {tuple(f[last.index(40)]) for f, t in zip(rec.frames, rec.ticks) if 40 in t.arrays()[0]}
+    assert len(moved) > 1  # the joiner acts
+
+
+def test_training_over_the_bus_equals_the_in_process_trainer():
+    """Three rounds of Algorithm 1: every agent's gradient over the bus, averaged by the
+    virtual agent core, ends where the in-process trainer's one backward pass does."""
+    cfg = SirlConfig.model_validate({"train": {"runs": 1, "t_max": 6}})
+    samples = sample_set.generate(0, cfg, "4", runs=2, steps=40, every=4)
+    swarm = training(load_shape("4"), "sirl", samples, 3, 4, cfg)
+    trainer = Trainer(VARIANTS["sirl"], cfg, samples, load_shape("4"), 4)
+    rows = [trainer.play_round() for _ in range(3)]
+    store = swarm.bus.procs["virtual_agent"].core.ledger.store
+    assert store.va.version == trainer.va.version == sum(r[k] for r in rows for k in ("eval_steps", "behavior_steps"))
+    for name, p in trainer.brain.trainable().items():
+        torch.testing.assert_close(store.va.params[name], p.detach(), atol=1e-6, rtol=0, msg=name)
+
+
+class Echo:
+    """A core that answers `ask` queries and records what it hears."""
+
+    def __init__(self, keys: wire.Keys):
+        self.keys, self.heard = keys, []
+
+    def start(self):
+        return [events.Serve(self.keys.info(), wire.Empty), events.Subscribe(self.keys.tick(), wire.Tick)]
+
+    def handle(self, event):
+        self.heard.append(event)
+        if isinstance(event, events.Asked):
+            return [events.Answer(event.query, event.key, wire.Killed(id=1, pid=2))]
+        return []
+
+
+def test_garbage_is_counted_and_queries_without_a_server_answer_empty():
+    bus = SimBus()
+    echo = Echo(bus.keys)
+    bus.add("echo", echo)
+    bus.inject(bus.keys.tick(), b"\xff garbage")
+    bus.run(lambda: False)
+    assert echo.heard == [] and bus.procs["echo"].counters.table["tick"][wire.DROPPED] == 1
+    asker = Echo(bus.keys)
+    bus.add("asker", asker)
+    bus._execute(bus.procs["asker"], [events.Ask(bus.keys.weights_latest(), wire.Empty(), wire.Weights),
+                                      events.Ask(bus.keys.info(), wire.Empty(), wire.Killed)])
+    bus.run(lambda: False)
+    answers = [e for e in asker.heard if isinstance(e, events.Answered)]
+    assert answers[0] == events.Answered(bus.keys.weights_latest(), None)
+    assert answers[1] == events.Answered(bus.keys.info(), wire.Killed(id=1, pid=2))
