@@ -28,6 +28,7 @@ from collections import deque
 
 import numpy as np
 
+from learning.learned import LearnedPolicy
 from learning.training import Learner, Took, syncs_targets
 from sim.methods import make_agent_policy
 from step import rules
@@ -55,7 +56,7 @@ class AgentLogic:
         self.pos: tuple[int, int] | None = None
         self.block = np.empty(0)
         self.gone: set[int] = set()
-        self.heard: dict[tuple[int, int], float] = {}   # (step, id) -> priority
+        self.heard: dict[tuple[int, int], float] = {}  # (step, id) -> priority
         self.waiting: list[int] = []
         self.priority, self.action, self.won, self.coordinated = 0.0, rules.STOP, False, False
 
@@ -84,7 +85,8 @@ class AgentLogic:
         if mine.size == 0 or tick.done:
             self.pos = None
             return False
-        self.pos = tuple(int(x) for x in pos[mine[0]])
+        r, c = pos[mine[0]]
+        self.pos = (int(r), int(c))
         index = rules.occupancy(*rules.one_run(pos), self.labeled.shape)
         occ = np.where(index != rules.EMPTY, ids[np.maximum(index, 0)], rules.EMPTY)
         self.block = rules.around(occ, np.array([[self.pos]]))  # agent ids, (1, 1, 9)
@@ -94,9 +96,16 @@ class AgentLogic:
         """What the agent knows this step: attractor, neighbours, state (step.view.perceive).
         Draws use (seed, id, step), or in a training session (its seed, id, its t)."""
         seed, step = (self.seed, self.t) if self.session is None else (self.session.seed, self.session.t)
-        return View.perceived(step=step, seeds=np.array([seed], dtype=np.uint64), ids=self.ids,
-                              pos=np.array([[self.pos]], dtype=np.int64), block=self.block,
-                              window=window[None, None], labeled=self.labeled, cfg=self.cfg)
+        return View.perceived(
+            step=step,
+            seeds=np.array([seed], dtype=np.uint64),
+            ids=self.ids,
+            pos=np.array([[self.pos]], dtype=np.int64),
+            block=self.block,
+            window=window[None, None],
+            labeled=self.labeled,
+            cfg=self.cfg,
+        )
 
     def decide(self, view: View, coordinated: bool) -> wire.Coord:
         """Priority and action; the priority to publish. With `coordinated` False the agent
@@ -123,13 +132,17 @@ class AgentLogic:
         """Conflict avoidance over the priorities heard (a silent neighbour counts as absent)."""
         heard = [i for i in self.waiting if (self.t, i) in self.heard]
         their_p = np.array([self.heard[(self.t, i)] for i in heard], dtype=np.float64)
-        self.won = self.coordinated and bool(rules.outranks(self.priority, self.id, their_p,
-                                                            np.array(heard, dtype=np.int64),
-                                                            np.ones(len(heard), dtype=bool)))
-        return wire.Intent(step=self.t, id=self.id, action=self.action if self.won else rules.STOP,
-                           priority=self.priority)
+        self.won = self.coordinated and bool(
+            rules.outranks(
+                self.priority, self.id, their_p, np.array(heard, dtype=np.int64), np.ones(len(heard), dtype=bool)
+            )
+        )
+        return wire.Intent(
+            step=self.t, id=self.id, action=self.action if self.won else rules.STOP, priority=self.priority
+        )
 
     def target(self, action: int) -> tuple[int, int]:
+        assert self.pos is not None, "target of an agent not placed"
         dr, dc = rules.MOVES[action]
         return self.pos[0] + int(dr), self.pos[1] + int(dc)
 
@@ -139,27 +152,39 @@ class AgentCore:
     steps, each waiting in turn for its tick, its window, its neighbours' priorities and,
     in training, the weights of the last update."""
 
-    def __init__(self, agent: int, method: str, pid: int, keys: wire.Keys,
-                 coord_timeout: float = 2.0, sense_timeout: float = 5.0):
+    def __init__(
+        self, agent: int, method: str, pid: int, keys: wire.Keys, coord_timeout: float = 2.0, sense_timeout: float = 5.0
+    ):
         self.id, self.method, self.pid, self.keys = agent, method, pid, keys
         self.coord_timeout, self.sense_timeout = coord_timeout, sense_timeout
         self.logic: AgentLogic | None = None
         self.learner: Learner | None = None
-        self.listening: set[tuple[int, int]] = set()   # coord cells subscribed
-        self.ticks: deque[wire.Tick] = deque()         # a tick waits until the step before it is done
-        self.windows: dict[int, np.ndarray] = {}       # step -> window, of this step or the next
-        self.sensing = self.sense_late = False         # waiting for the window / it did not come
-        self.listening_for = self.coord_late = False   # waiting for the neighbours / they did not all answer
-        self.view: View | None = None                  # perceived, not yet decided
-        self.decided: View | None = None               # the view of the step being decided
-        self.took: Took | None = None                  # training: the step to learn from
-        self.owed: int | None = None                   # training, an agent without nets: the step it answers for
-        self.need, self.synced_round = 0, 0            # training: weights version to decide with; targets' round
+        self.listening: set[tuple[int, int]] = set()  # coord cells subscribed
+        self.ticks: deque[wire.Tick] = deque()  # a tick waits until the step before it is done
+        self.windows: dict[int, np.ndarray] = {}  # step -> window, of this step or the next
+        self.sensing = self.sense_late = False  # waiting for the window / it did not come
+        self.listening_for = self.coord_late = False  # waiting for the neighbours / they did not all answer
+        self.view: View | None = None  # perceived, not yet decided
+        self.decided: View | None = None  # the view of the step being decided
+        self.took: Took | None = None  # training: the step to learn from
+        self.owed: int | None = None  # training, an agent without nets: the step it answers for
+        self.need, self.synced_round = 0, 0  # training: weights version to decide with; targets' round
         self.coordinated = False
 
     @property
     def policy(self) -> Policy:
-        return self.logic.policy
+        return self._logic().policy
+
+    @property
+    def nets(self) -> LearnedPolicy:
+        """The policy, when it has nets (it takes the virtual agent's weights)."""
+        assert isinstance(self.policy, LearnedPolicy), f"{self.method}: a policy without nets"
+        return self.policy
+
+    def _logic(self) -> AgentLogic:
+        """The step logic, there from the swarm's `info` on (every event of a member)."""
+        assert self.logic is not None, f"agent {self.id}: not joined yet"
+        return self.logic
 
     def start(self) -> list[events.Effect]:
         return [events.Ask(self.keys.info(), wire.Empty(), wire.Info)]
@@ -176,24 +201,24 @@ class AgentCore:
             case events.Answered(_, wire.Info() as info) if logic is None:
                 return self._joined(info)
             case events.Answered(_, wire.Weights() as w) if self.learner is None:
-                self.policy.load_parameters(w.tensors(), w.version)
-                self.policy.brain.sync_targets()  # the target nets start as the weights served, as in process
-                self.learner = Learner(self.policy.brain, self.policy.variant, logic.cfg)
+                self.nets.load_parameters(w.tensors(), w.version)
+                self.nets.brain.sync_targets()  # the target nets start as the weights served, as in process
+                self.learner = Learner(self.nets.brain, self.nets.variant, self._logic().cfg)
                 return self._member()
             case events.Asked(key, _, query) if key == k.kill(self.id):
                 return [events.Answer(query, key, wire.Killed(id=self.id, pid=self.pid)), events.Exit()]
             case events.Received(_, wire.Tick() as tick):
                 self.ticks.append(tick)
-            case events.Received(_, wire.Window() as w) if w.id == self.id and w.step >= logic.t:
+            case events.Received(_, wire.Window() as w) if w.id == self.id and w.step >= self._logic().t:
                 self.windows[w.step] = w.array()
                 if len(self.windows) > 2:
                     del self.windows[min(self.windows)]
             case events.Received(_, wire.Coord() as c):
-                logic.hear(c)
+                self._logic().hear(c)
             case events.Received(_, wire.Event() as ev):
-                logic.forget(ev.id)
-            case events.Received(_, wire.Weights() as w) if w.version > self.policy.version:
-                self.policy.load_parameters(w.tensors(), w.version)
+                self._logic().forget(ev.id)
+            case events.Received(_, wire.Weights() as w) if w.version > self.nets.version:
+                self.nets.load_parameters(w.tensors(), w.version)
             case events.Fired("sense") if self.sensing:
                 self.sense_late = True
             case events.Fired("coord") if self.listening_for:
@@ -212,19 +237,25 @@ class AgentCore:
 
     def _member(self) -> list[events.Effect]:
         """Subscribe to what a member needs, then show itself to the world (its token)."""
-        k, out = self.keys, []
+        k, logic = self.keys, self._logic()
+        out: list[events.Effect] = []
         if self.learner is not None:
             out.append(events.Subscribe(k.weights(), wire.Weights))
-        out += [events.Subscribe(k.tick(), wire.Tick), events.Subscribe(k.sense(self.id), wire.Window),
-                events.Subscribe(k.event("left"), wire.Event), events.Serve(k.kill(self.id), wire.Empty)]
-        if self.logic.start is not None:
-            out += self._listen(self.logic.ring(self.logic.start), keep=False)
+        out += [
+            events.Subscribe(k.tick(), wire.Tick),
+            events.Subscribe(k.sense(self.id), wire.Window),
+            events.Subscribe(k.event("left"), wire.Event),
+            events.Serve(k.kill(self.id), wire.Empty),
+        ]
+        if logic.start is not None:
+            out += self._listen(logic.ring(logic.start), keep=False)
         return out + [events.Token(k.alive_agent(self.id, self.pid))]
 
     def _listen(self, cells: set[tuple[int, int]], keep: bool) -> list[events.Effect]:
         """Subscribe to the coord cells `cells`; with `keep`, drop every other one."""
-        out: list[events.Effect] = [events.Subscribe(self.keys.coord(*c), wire.Coord)
-                                    for c in sorted(cells - self.listening)]
+        out: list[events.Effect] = [
+            events.Subscribe(self.keys.coord(*c), wire.Coord) for c in sorted(cells - self.listening)
+        ]
         self.listening |= cells
         if keep:
             out += [events.Unsubscribe(self.keys.coord(*c)) for c in sorted(self.listening - cells)]
@@ -240,15 +271,17 @@ class AgentCore:
 
     def _next(self, out: list[events.Effect]) -> bool:
         """One move of the step protocol, appended to `out`; False when it must wait."""
-        k, logic = self.keys, self.logic
+        k, logic = self.keys, self._logic()
         if not (self.sensing or self.view is not None or self.listening_for) and self.ticks:
             if logic.on_tick(self.ticks.popleft()):
+                assert logic.pos is not None  # placed on this tick
                 ring = logic.ring(logic.pos)
                 self.coordinated = ring <= self.listening
                 out += self._listen(ring, keep=True)
                 if logic.session is not None and logic.session.phase == Phase.PLACE:
-                    out.append(events.Put(k.intent(), wire.Intent(step=logic.t, id=self.id, action=rules.STOP,
-                                                                  priority=0.0)))
+                    out.append(
+                        events.Put(k.intent(), wire.Intent(step=logic.t, id=self.id, action=rules.STOP, priority=0.0))
+                    )
                 else:
                     self.sensing = True
                     out.append(events.Arm("sense", self.sense_timeout))
@@ -256,7 +289,7 @@ class AgentCore:
         if self.sensing and (logic.t in self.windows or self.sense_late):
             self._perceive(out)
             return True
-        if self.view is not None and (self.learner is None or self.policy.version >= self.need):
+        if self.view is not None and (self.learner is None or self.nets.version >= self.need):
             self._decide(out)
             return True
         if self.listening_for and (self.coord_late or not logic.missing()):
@@ -266,7 +299,7 @@ class AgentCore:
 
     def _perceive(self, out: list[events.Effect]) -> None:
         """The window is in (or late): the view; in training, the gradient of the step before."""
-        k, logic = self.keys, self.logic
+        k, logic = self.keys, self._logic()
         if logic.t not in self.windows:
             log.warning("agent %d: no pheromone window for step %d", self.id, logic.t)
         side = 2 * logic.cfg.sensing.radius + 1
@@ -277,18 +310,21 @@ class AgentCore:
             out.append(events.Put(k.grad(), wire.Grad.of(self.owed, self.id, 0, None)))
             self.owed = None
         if self.took is not None:  # the result of the step it took: its gradient to the virtual agent
+            assert self.learner is not None and logic.tick is not None and logic.tick.si is not None
             grads = self.learner.gradient(self.took, view, logic.tick.si)
-            out.append(events.Put(k.grad(), wire.Grad.of(self.took.step, self.id, self.policy.version, grads)))
-            self.need, self.took = self.policy.version + 1, None
+            out.append(events.Put(k.grad(), wire.Grad.of(self.took.step, self.id, self.nets.version, grads)))
+            self.need, self.took = self.nets.version + 1, None
         self.view = None if logic.session is not None and logic.session.phase == Phase.LEARN else view
 
     def _decide(self, out: list[events.Effect]) -> None:
-        logic, session = self.logic, self.logic.session
+        logic = self._logic()
+        session = logic.session
         if session is not None and self.learner is not None:  # Evaluation: greedy; Behavior: sampled
-            self.policy.greedy = session.kind == Kind.EVALUATION
+            self.nets.greedy = session.kind == Kind.EVALUATION
             if syncs_targets(session.round, logic.cfg.train.target_period) and session.round > self.synced_round:
-                self.policy.brain.sync_targets()
+                self.nets.brain.sync_targets()
                 self.synced_round = session.round
+        assert self.view is not None and logic.pos is not None  # perceived, on a placed cell
         coord = logic.decide(self.view, self.coordinated)
         if logic.exchanges:
             out.append(events.Put(self.keys.coord(*logic.pos), coord))
@@ -298,7 +334,7 @@ class AgentCore:
 
     def _act(self, out: list[events.Effect]) -> None:
         """Conflict avoidance is settled (or timed out): the intent, and what training remembers."""
-        logic = self.logic
+        logic = self._logic()
         if logic.missing():
             log.warning("agent %d: no priority from %s at step %d", self.id, logic.missing(), logic.t)
         intent = logic.intent()
@@ -308,7 +344,10 @@ class AgentCore:
         if logic.session is not None and self.learner is None:
             self.owed = logic.t
         elif logic.session is not None:
-            self.took = self.learner.took(logic.t, logic.session.kind, self.decided, logic.action, logic.won,
-                                          logic.tick.si)
+            assert self.learner is not None and self.decided is not None
+            assert logic.tick is not None and logic.tick.si is not None
+            self.took = self.learner.took(
+                logic.t, logic.session.kind, self.decided, logic.action, logic.won, logic.tick.si
+            )
         self.listening_for = self.coord_late = False
         out.append(events.Disarm("coord"))

@@ -25,4 +25,5 @@ def main(argv: list[str] | None = None) -> int:
 def run(cfg: AgentConfig) -> int:
     def body(node: bus.Node) -> None:
         bus.drive(node, AgentCore(cfg.id, cfg.method, os.getpid(), node.keys, cfg.coord_timeout, cfg.sense_timeout))
+
     return bus.run_node(f"agent-{cfg.id}", cfg, body)

@@ -26,9 +26,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from deploy.evaluate import evaluate  # noqa: E402
 from sim.methods import make_policy  # noqa: E402
+from sim.simulator import Simulator  # noqa: E402
 from step.config import SirlConfig  # noqa: E402
 from step.shapes import PAPER_ORDER, load_shape  # noqa: E402
-from sim.simulator import Simulator  # noqa: E402
 
 
 def cpu_model() -> str:
@@ -93,7 +93,7 @@ def main() -> None:
         print(f"| {key} | `{value}` |" if key == "command" else f"| {key} | {value} |")
     print("\nOther processes may share these cores: figures are lower bounds of what the code does.\n")
 
-    print(f"## Simulator speed, shape \"0\" (179 agents), best of {args.repeats} x {args.steps} steps\n")
+    print(f'## Simulator speed, shape "0" (179 agents), best of {args.repeats} x {args.steps} steps\n')
     print("| policy | R (runs) | agent-steps / s | ms per step (all R runs) |")
     print("|---|---:|---:|---:|")
     for method in ("dc", "random"):

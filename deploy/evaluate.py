@@ -16,17 +16,18 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from sim import methods
-from sim.methods import MethodError, make_policy
 from learning.checkpoint import CheckpointError
+from sim import methods
 from sim.bounds import lower_bounds
+from sim.methods import MethodError, make_policy
+from sim.simulator import Simulator
 from step.config import ConfigError, SirlConfig
 from step.shapes import Shape, ShapeError, load_shape
-from sim.simulator import Simulator
 
 
-def evaluate(method: str, shape: Shape, runs: int, steps: int, seed: int, cfg: SirlConfig,
-             checkpoint: str | None = None) -> dict:
+def evaluate(
+    method: str, shape: Shape, runs: int, steps: int, seed: int, cfg: SirlConfig, checkpoint: str | Path | None = None
+) -> dict:
     """The report of `runs` runs seeded seed, seed + 1, ...: deterministic in its arguments."""
     seeds = np.arange(seed, seed + runs)
     sim = Simulator(shape, cfg, seeds)
@@ -61,26 +62,44 @@ def evaluate(method: str, shape: Shape, runs: int, steps: int, seed: int, cfg: S
 
 
 def summary_table(report: dict, wall_s: float) -> Table:
-    table = Table(title=f"{report['method']} on shape {report['shape']} ({report['agents']} agents, "
-                        f"{report['steps']} steps) in {wall_s:.2f} s")
+    table = Table(
+        title=f"{report['method']} on shape {report['shape']} ({report['agents']} agents, "
+        f"{report['steps']} steps) in {wall_s:.2f} s"
+    )
     for col in ("seed", "final SI", "steps to 95%", "steps to 99%", "moves", "bound moves", "bound makespan"):
         table.add_column(col, justify="right")
     for run in report["runs"]:
-        table.add_row(str(run["seed"]), f"{run['final_si']:.3f}", str(run["steps_to_95"] or "-"),
-                      str(run["steps_to_99"] or "-"), str(run["total_moves"]),
-                      str(run["lower_bound"]["total_moves"]), str(run["lower_bound"]["makespan"]))
+        table.add_row(
+            str(run["seed"]),
+            f"{run['final_si']:.3f}",
+            str(run["steps_to_95"] or "-"),
+            str(run["steps_to_99"] or "-"),
+            str(run["total_moves"]),
+            str(run["lower_bound"]["total_moves"]),
+            str(run["lower_bound"]["makespan"]),
+        )
     mean = lambda key: np.mean([r[key] for r in report["runs"]])
-    table.add_row("mean", f"{mean('final_si'):.3f}", "", "", f"{mean('total_moves'):.0f}",
-                  f"{np.mean(report['lower_bound']['total_moves']):.0f}",
-                  f"{np.mean(report['lower_bound']['makespan']):.1f}", style="bold")
+    table.add_row(
+        "mean",
+        f"{mean('final_si'):.3f}",
+        "",
+        "",
+        f"{mean('total_moves'):.0f}",
+        f"{np.mean(report['lower_bound']['total_moves']):.0f}",
+        f"{np.mean(report['lower_bound']['makespan']):.1f}",
+        style="bold",
+    )
     return table
 
 
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m deploy.evaluate", description=__doc__.split("\n\n")[0])
     bundled = ", ".join(m.name for m in methods.METHODS if m.bundled)
-    ap.add_argument("--method", required=True, help=f"learned: {', '.join(methods.learned())}; hand-set and "
-                                                    f"central: {', '.join(methods.baselines())}")
+    ap.add_argument(
+        "--method",
+        required=True,
+        help=f"learned: {', '.join(methods.learned())}; hand-set and central: {', '.join(methods.baselines())}",
+    )
     ap.add_argument("--checkpoint", help=f"weights of a learned method (default for {bundled}: the bundled one)")
     ap.add_argument("--shape", default="4", help="4 | mnist:<index> | png:PATH | txt:PATH")
     ap.add_argument("--mnist-dir", help="directory with the t10k IDX files, for mnist:<index> not shipped")

@@ -23,8 +23,11 @@ OBSERVER = "tap"
 
 def collect(node: bus.Node, timeout: float = 3.0) -> list[wire.Load]:
     """The counters of every process of the swarm that answers."""
-    return [m for m in node.get(node.keys.load_all(), wire.Empty(), wire.Load, timeout=timeout)
-            if not m.process.startswith(OBSERVER)]
+    return [
+        m
+        for m in node.get(node.keys.load_all(), wire.Empty(), wire.Load, timeout=timeout)
+        if not m.process.startswith(OBSERVER)
+    ]
 
 
 class Book:
@@ -33,7 +36,8 @@ class Book:
     `agent_steps`: the agent-steps seen when the latest answers were taken."""
 
     def __init__(self, every_s: float = 5.0):
-        self.every_s, self.latest, self.taken, self.agent_steps = every_s, {}, -float("inf"), 0
+        self.every_s, self.taken, self.agent_steps = every_s, -float("inf"), 0
+        self.latest: dict[str, wire.Load] = {}
 
     def due(self) -> bool:
         return time.monotonic() - self.taken >= self.every_s
@@ -64,16 +68,27 @@ def per_agent_step(table: dict[str, list[int]], agent_steps: int, processes: int
     """The figures of the report: messages (counted once, at the sender), payload bytes, and
     deliveries (counted at each receiver), per agent per step, by key class and in total."""
     n = max(agent_steps, 1)
-    by_class = {cls: {"messages": row[wire.SENT_MSGS] / n, "bytes": row[wire.SENT_BYTES] / n,
-                      "received_messages": row[wire.RECV_MSGS] / n, "received_bytes": row[wire.RECV_BYTES] / n,
-                      "dropped": row[wire.DROPPED]}
-                for cls, row in sorted(table.items())}
+    by_class = {
+        cls: {
+            "messages": row[wire.SENT_MSGS] / n,
+            "bytes": row[wire.SENT_BYTES] / n,
+            "received_messages": row[wire.RECV_MSGS] / n,
+            "received_bytes": row[wire.RECV_BYTES] / n,
+            "dropped": row[wire.DROPPED],
+        }
+        for cls, row in sorted(table.items())
+    }
     total = lambda key: sum(v[key] for v in by_class.values())  # noqa: E731
-    return {"messages_per_agent_step": total("messages"), "bytes_per_agent_step": total("bytes"),
-            "received_messages_per_agent_step": total("received_messages"),
-            "received_bytes_per_agent_step": total("received_bytes"),
-            "dropped": total("dropped"), "agent_steps": agent_steps, "processes": processes,
-            "by_key_class": by_class}
+    return {
+        "messages_per_agent_step": total("messages"),
+        "bytes_per_agent_step": total("bytes"),
+        "received_messages_per_agent_step": total("received_messages"),
+        "received_bytes_per_agent_step": total("received_bytes"),
+        "dropped": total("dropped"),
+        "agent_steps": agent_steps,
+        "processes": processes,
+        "by_key_class": by_class,
+    }
 
 
 def table(load: dict, title: str) -> Table:
@@ -81,11 +96,23 @@ def table(load: dict, title: str) -> Table:
     for col in ("class", "msgs/agent/step", "bytes/agent/step", "recv msgs", "recv bytes", "dropped"):
         t.add_column(col, justify="right")
     for cls, v in load["by_key_class"].items():
-        t.add_row(cls, f"{v['messages']:.2f}", f"{v['bytes']:.0f}", f"{v['received_messages']:.2f}",
-                  f"{v['received_bytes']:.0f}", str(v["dropped"]))
-    t.add_row("total", f"{load['messages_per_agent_step']:.2f}", f"{load['bytes_per_agent_step']:.0f}",
-              f"{load['received_messages_per_agent_step']:.2f}", f"{load['received_bytes_per_agent_step']:.0f}",
-              str(load["dropped"]), style="bold")
+        t.add_row(
+            cls,
+            f"{v['messages']:.2f}",
+            f"{v['bytes']:.0f}",
+            f"{v['received_messages']:.2f}",
+            f"{v['received_bytes']:.0f}",
+            str(v["dropped"]),
+        )
+    t.add_row(
+        "total",
+        f"{load['messages_per_agent_step']:.2f}",
+        f"{load['bytes_per_agent_step']:.0f}",
+        f"{load['received_messages_per_agent_step']:.2f}",
+        f"{load['received_bytes_per_agent_step']:.0f}",
+        str(load["dropped"]),
+        style="bold",
+    )
     return t
 
 
@@ -108,8 +135,12 @@ def tap(cfg: LoadConfig, node: bus.Node) -> None:
             continue
         loads = collect(node)
         now = totals(loads)
-        console.print(table(per_agent_step(difference(now, before), agent_steps, len(loads)),
-                            f"swarm {cfg.swarm}: last {cfg.interval:g} s, {agent_steps} agent-steps"))
+        console.print(
+            table(
+                per_agent_step(difference(now, before), agent_steps, len(loads)),
+                f"swarm {cfg.swarm}: last {cfg.interval:g} s, {agent_steps} agent-steps",
+            )
+        )
         before, agent_steps, printed, mark = now, 0, printed + 1, time.monotonic()
 
 

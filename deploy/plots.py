@@ -33,9 +33,14 @@ def _si_figure(shape: str, reports: list[dict], path: Path) -> Path:
     for report in reports:
         si = np.array([run["si"] for run in report["runs"]], dtype=float)
         steps = np.arange(1, si.shape[1] + 1)
-        line, = ax.plot(steps, si.mean(axis=0), label=f"{report['method']} ({len(si)} runs)")
+        (line,) = ax.plot(steps, si.mean(axis=0), label=f"{report['method']} ({len(si)} runs)")
         ax.fill_between(steps, si.min(axis=0), si.max(axis=0), color=line.get_color(), alpha=0.2, linewidth=0)
-    ax.set(xlabel="step", ylabel="SI", ylim=(0, 1.02), title=f"SI over steps, shape {shape} ({reports[0]['agents']} agents)")
+    ax.set(
+        xlabel="step",
+        ylabel="SI",
+        ylim=(0, 1.02),
+        title=f"SI over steps, shape {shape} ({reports[0]['agents']} agents)",
+    )
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right")
     fig.tight_layout()
@@ -53,10 +58,17 @@ def _formation_figure(report: dict, path: Path) -> Path:
     fig, ax = plt.subplots(figsize=(5, 5 * h / w + 0.6), dpi=DPI)
     ax.imshow(target, cmap="Greys", vmin=0, vmax=2.5, interpolation="nearest", extent=(-0.5, w - 0.5, h - 0.5, -0.5))
     ax.scatter(pos[on, 1], pos[on, 0], s=max(4.0, 1800 / max(h, w) ** 1.5), c=ON, label=f"on target ({on.sum()})")
-    ax.scatter(pos[~on, 1], pos[~on, 0], s=max(4.0, 1800 / max(h, w) ** 1.5), c=OFF, label=f"off target ({(~on).sum()})")
-    ax.set(xlim=(-0.5, w - 0.5), ylim=(h - 0.5, -0.5), xticks=[], yticks=[],
-           title=f"{report['method']} on {report['shape']}: SI {run['final_si']:.3f} after {report['steps']} steps"
-                 f" (seed {run['seed']})")
+    ax.scatter(
+        pos[~on, 1], pos[~on, 0], s=max(4.0, 1800 / max(h, w) ** 1.5), c=OFF, label=f"off target ({(~on).sum()})"
+    )
+    ax.set(
+        xlim=(-0.5, w - 0.5),
+        ylim=(h - 0.5, -0.5),
+        xticks=[],
+        yticks=[],
+        title=f"{report['method']} on {report['shape']}: SI {run['final_si']:.3f} after {report['steps']} steps"
+        f" (seed {run['seed']})",
+    )
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.01), ncol=2, frameon=False)
     fig.tight_layout()
     fig.savefig(path)

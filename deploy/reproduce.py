@@ -35,11 +35,14 @@ GAMMA2 = [0.0, 0.9]
 # Paper's Table III, final SI in %, by shape digit
 PAPER = {
     "sirl": {1: 96.6, 4: 97.5, 2: 97.5, 0: 95.1, 6: 96.0, 8: 96.4},
-    "jl": {1: 84.3, 4: 85.7, 2: 82.1}, "irl": {1: 84.9, 4: 83.2, 2: 81.9},
-    "jl-o": {1: 35.4, 4: 49.6, 2: 41.0}, "irl-o": {1: 33.9, 4: 46.7, 2: 37.9},
+    "jl": {1: 84.3, 4: 85.7, 2: 82.1},
+    "irl": {1: 84.9, 4: 83.2, 2: 81.9},
+    "jl-o": {1: 35.4, 4: 49.6, 2: 41.0},
+    "irl-o": {1: 33.9, 4: 46.7, 2: 37.9},
     "dc": {1: 99.7, 4: 98.3, 2: 94.5, 0: 84.8, 6: 88.4, 8: 86.9},
     "cs": {1: 94.2, 4: 95.1, 2: 87.8, 0: 57.2, 6: 74.4, 8: 75.3},
-    "sirl-a": {0: 97.0, 6: 95.4, 8: 95.3}, "sirl-ws": {0: 85.7, 6: 87.8, 8: 88.7},
+    "sirl-a": {0: 97.0, 6: 95.4, 8: 95.3},
+    "sirl-ws": {0: 85.7, 6: 87.8, 8: 88.7},
 }
 
 
@@ -73,7 +76,10 @@ def table_iii(reports: dict) -> str:
 
 
 def moves_table(reports: dict) -> str:
-    lines = ["| shape | SIRL moves | Oracle moves | optimal bound | SIRL / bound | Oracle / bound |", "|---|---|---|---|---|---|"]
+    lines = [
+        "| shape | SIRL moves | Oracle moves | optimal bound | SIRL / bound | Oracle / bound |",
+        "|---|---|---|---|---|---|",
+    ]
     for d in PAPER_ORDER:
         s = np.mean([r["total_moves"] for r in reports["sirl", d]["runs"]])
         o = np.mean([r["total_moves"] for r in reports["oracle", d]["runs"]])
@@ -100,11 +106,13 @@ def curves(runs: dict[str, Path], path: Path, title: str) -> Path:
 def moves_figure(reports: dict, path: Path) -> Path:
     fig, ax = plt.subplots(figsize=(7, 4))
     x = np.arange(len(PAPER_ORDER))
-    for i, (label, get) in enumerate([
-        ("SIRL", lambda d: np.mean([r["total_moves"] for r in reports["sirl", d]["runs"]])),
-        ("Oracle", lambda d: np.mean([r["total_moves"] for r in reports["oracle", d]["runs"]])),
-        ("optimal bound", lambda d: np.mean(reports["oracle", d]["lower_bound"]["total_moves"])),
-    ]):
+    for i, (label, get) in enumerate(
+        [
+            ("SIRL", lambda d: np.mean([r["total_moves"] for r in reports["sirl", d]["runs"]])),
+            ("Oracle", lambda d: np.mean([r["total_moves"] for r in reports["oracle", d]["runs"]])),
+            ("optimal bound", lambda d: np.mean(reports["oracle", d]["lower_bound"]["total_moves"])),
+        ]
+    ):
         ax.bar(x + (i - 1) * 0.27, [get(d) for d in PAPER_ORDER], width=0.27, label=label)
     ax.set_xticks(x, [str(d) for d in PAPER_ORDER])
     ax.set(xlabel="shape", ylabel="total successful moves (mean of runs)", title="Fig. 11: total moves")
@@ -126,10 +134,11 @@ def main(argv: list[str] | None = None) -> int:
     out, train_dir = Path(args.out), Path(args.train_dir)
     (out / "reports").mkdir(parents=True, exist_ok=True)
     ckpts = {m: ensure_trained(m, train_dir / m, args.rounds) for m in LEARNED}
-    sweep = {g: (train_dir / "sirl" if g == SirlConfig().train.gamma2 else train_dir / f"sirl-gamma2-{g}")
-             for g in GAMMA2}
-    for g, d in sweep.items():
-        ensure_trained("sirl", d, args.rounds, g)
+    sweep = {
+        g: (train_dir / "sirl" if g == SirlConfig().train.gamma2 else train_dir / f"sirl-gamma2-{g}") for g in GAMMA2
+    }
+    for g, run_dir in sweep.items():
+        ensure_trained("sirl", run_dir, args.rounds, g)
     cfg = SirlConfig()
     reports = {}
     for method in LEARNED + HANDSET:
@@ -155,7 +164,9 @@ def write_readme(out: Path, reports: dict, args) -> None:
     verdicts = []
     for d in PAPER_ORDER:
         ours, paper = mean_si(reports["sirl", d]), PAPER["sirl"][d]
-        verdicts.append(f"shape {d}: SIRL {ours:.1f}% vs paper {paper}% ({'at or above' if ours >= paper else 'below'})")
+        verdicts.append(
+            f"shape {d}: SIRL {ours:.1f}% vs paper {paper}% ({'at or above' if ours >= paper else 'below'})"
+        )
     notes = out / "notes.md"  # the hand-written why, kept beside the generated tables
     analysis = notes.read_text() if notes.exists() else ""
     text = f"""# Reproduction of the paper's results

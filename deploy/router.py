@@ -35,8 +35,9 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(sig, lambda *_: stop.set())
     zenoh.init_log_from_env_or("off")
     with zenoh.open(bus.router_config([cfg.listen], [cfg.connect] if cfg.connect else [])):
-        print(f"router listening on {cfg.listen}" + (f", connected to {cfg.connect}" if cfg.connect else ""),
-              flush=True)
+        print(
+            f"router listening on {cfg.listen}" + (f", connected to {cfg.connect}" if cfg.connect else ""), flush=True
+        )
         stop.wait()
     return 0
 

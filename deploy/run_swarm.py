@@ -27,6 +27,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 if __package__ in (None, ""):  # run as a script: make the repository importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -39,28 +40,44 @@ from rich.live import Live  # noqa: E402
 from rich.text import Text  # noqa: E402
 
 from deploy import load  # noqa: E402
-from transport import bus, wire  # noqa: E402
-from sim import methods  # noqa: E402
-from sim.methods import MethodError  # noqa: E402
 from learning.checkpoint import CheckpointError, check_fits, restore  # noqa: E402
+from sim import methods  # noqa: E402
 from sim import samples as sample_set  # noqa: E402
+from sim.methods import MethodError  # noqa: E402
 from step.config import ConfigError, NetConfig, SirlConfig  # noqa: E402
-from world.process import SwarmSpec, WorldConfig, load_plan  # noqa: E402
 from step.shapes import ShapeError, load_shape  # noqa: E402
+from transport import bus, wire  # noqa: E402
+from world.process import SwarmSpec, WorldConfig, load_plan  # noqa: E402
 
-PRELOAD = ["numpy", "torch", "zenoh", "transport.bus", "agent.process", "world.process",
-           "pheromone_server.process", "virtual_agent.process"]
-SERVICES = {"world": "world.process:main", "pheromone_server": "pheromone_server.process:main",
-            "virtual_agent": "virtual_agent.process:main"}
+PRELOAD = [
+    "numpy",
+    "torch",
+    "zenoh",
+    "transport.bus",
+    "agent.process",
+    "world.process",
+    "pheromone_server.process",
+    "virtual_agent.process",
+]
+SERVICES = {
+    "world": "world.process:main",
+    "pheromone_server": "pheromone_server.process:main",
+    "virtual_agent": "virtual_agent.process:main",
+}
 AGENT = "agent.process:main"
 GRACE_S = 3.0
 
 
 class RunConfig(SwarmSpec):
     method: str = Field("sirl", description="policy of every agent (sim.methods.make_agent_policy)")
-    checkpoint: str | None = Field(None, description="weights the virtual agent serves (default for sirl: the bundled checkpoint)")
-    listen: str | None = Field(None, description="also let the embedded router listen here for other hosts' "
-                                                 "routers (python -m deploy.router), e.g. tcp/10.0.0.1:7447")
+    checkpoint: str | None = Field(
+        None, description="weights the virtual agent serves (default for sirl: the bundled checkpoint)"
+    )
+    listen: str | None = Field(
+        None,
+        description="also let the embedded router listen here for other hosts' "
+        "routers (python -m deploy.router), e.g. tcp/10.0.0.1:7447",
+    )
     report: str = Field("out/run_swarm.json", description="JSON report; the PNG goes next to it")
     record: bool = Field(False, description="put the positions of every step in the report")
     quiet: bool = Field(False, description="no live grid: one line every --every steps")
@@ -68,7 +85,9 @@ class RunConfig(SwarmSpec):
     measure_load: bool = Field(False, description="show the message load live")
     train: bool = Field(False, description="federal training (Algorithm 1) over the bus instead of a formation run")
     rounds: int = Field(10, ge=1, description="with --train: rounds of Algorithm 1")
-    samples: str | None = Field(None, description="with --train: sample set (default runs/samples-<shape>.npz, made if missing)")
+    samples: str | None = Field(
+        None, description="with --train: sample set (default runs/samples-<shape>.npz, made if missing)"
+    )
     out: str = Field("runs/bus-train", description="with --train: directory for the virtual agent's checkpoint.pt")
 
 
@@ -101,7 +120,9 @@ class Children:
                 p.join(1.0)
 
 
-def pss_mb(pid: int) -> float | None:
+def pss_mb(pid: int | None) -> float | None:
+    if pid is None:  # a process not started
+        return None
     try:
         for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
             if line.startswith("Pss:"):
@@ -111,8 +132,10 @@ def pss_mb(pid: int) -> float | None:
     return None
 
 
-def cpu_s(pid: int) -> float | None:
+def cpu_s(pid: int | None) -> float | None:
     """User + system CPU seconds of a process so far."""
+    if pid is None:  # a process not started
+        return None
     try:
         fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     except OSError:
@@ -163,8 +186,9 @@ class Run:
         self.agent_steps = 0
         self.positions: list[list[list[int]]] = []
         self.last: wire.Tick | None = None
-        self.t0 = self.t_end = None
-        self.training = {"sessions": 0, "updates": 0, "session_si": []}
+        self.t0: float | None = None
+        self.t_end: float | None = None
+        self.training: dict[str, Any] = {"sessions": 0, "updates": 0, "session_si": []}
 
     def tick(self, tick: wire.Tick, record: bool) -> None:
         if self.last is not None and tick.step <= self.last.step:
@@ -206,8 +230,10 @@ class Run:
             return "waiting for the world's first tick..."
         si = f"{t.si:.3f}" if t.si is not None else "-"
         where = f"  round {t.session.round} {t.session.kind} {t.session.phase} t={t.session.t}" if t.session else ""
-        return (f"step {t.step}/{self.steps or '?'}{where}  SI {si}  moves {self.moves}  agents {t.agents}  "
-                f"{self.rate():.1f} steps/s")
+        return (
+            f"step {t.step}/{self.steps or '?'}{where}  SI {si}  moves {self.moves}  agents {t.agents}  "
+            f"{self.rate():.1f} steps/s"
+        )
 
 
 def training_files(cfg: RunConfig, sirl: SirlConfig, shape, console: Console) -> tuple[str, Path]:
@@ -242,6 +268,7 @@ def launch(cfg: RunConfig, console: Console) -> dict:
     method = methods.get(cfg.method)
     method.agent_policy(NetConfig())  # refuses a method no single agent can run
     sirl = SirlConfig.load(cfg.config)
+    ckpt: str | Path | None
     if cfg.train:
         samples, ckpt = training_files(cfg, sirl, shape, console)
     else:
@@ -277,15 +304,26 @@ def launch(cfg: RunConfig, console: Console) -> dict:
         loads = book.all()
         cpu = [c for p in children.agents().values() if (c := cpu_s(p.pid)) is not None]
         out = {
-            "shape": shape.name, "method": cfg.method, "seed": cfg.seed, "steps": cfg.steps,
-            "agents": agents, "final_agents": run.last.agents if run.last else 0,
-            "final_si": run.si[-1] if run.si else None, "si": run.si, "total_moves": run.moves,
-            "steps_per_s": run.rate(), "wall_s": time.monotonic() - started, "endpoint": endpoint,
+            "shape": shape.name,
+            "method": cfg.method,
+            "seed": cfg.seed,
+            "steps": cfg.steps,
+            "agents": agents,
+            "final_agents": run.last.agents if run.last else 0,
+            "final_si": run.si[-1] if run.si else None,
+            "si": run.si,
+            "total_moves": run.moves,
+            "steps_per_s": run.rate(),
+            "wall_s": time.monotonic() - started,
+            "endpoint": endpoint,
             "message_load": load.per_agent_step(load.totals(loads), book.agent_steps, len(loads)),
             "memory": memory,
             "cpu_ms_per_agent_step": 1000 * sum(cpu) / max(run.agent_steps, 1),
-            "cpu_s": {"agents": sum(cpu), "launcher": cpu_s(os.getpid()),
-                      **{n: cpu_s(children.procs[n].pid) for n in SERVICES}},
+            "cpu_s": {
+                "agents": sum(cpu),
+                "launcher": cpu_s(os.getpid()),
+                **{n: cpu_s(children.procs[n].pid) for n in SERVICES},
+            },
             "final_positions": [[int(i), int(r), int(c)] for i, (r, c) in zip(*run.last.arrays())] if run.last else [],
             "interrupted": interrupted,
         }
@@ -298,20 +336,27 @@ def launch(cfg: RunConfig, console: Console) -> dict:
     try:
         node.listen(keys.tick(), "tick", wire.Tick)
         node.serve(keys.add(), "add", wire.AddRequest)
-        world_argv = ["--shape", cfg.shape, "--seed", str(cfg.seed), "--steps", str(cfg.steps),
-                      "--agents", str(agents)]
+        world_argv = ["--shape", cfg.shape, "--seed", str(cfg.seed), "--steps", str(cfg.steps), "--agents", str(agents)]
         world_argv += ["--mnist-dir", cfg.mnist_dir] if cfg.mnist_dir else []
         world_argv += ["--config", cfg.config] if cfg.config else []
-        world_argv += ["--train", cfg.method.lower(), "--rounds", str(cfg.rounds), "--samples", samples] if cfg.train else []
+        world_argv += (
+            ["--train", cfg.method.lower(), "--rounds", str(cfg.rounds), "--samples", samples] if cfg.train else []
+        )
         children.start("world", SERVICES["world"], world_argv)
         children.start("pheromone_server", SERVICES["pheromone_server"], [])
-        children.start("virtual_agent", SERVICES["virtual_agent"],
-                       ["--method", cfg.method.lower()] + (["--checkpoint", str(ckpt)] if ckpt else []))
+        children.start(
+            "virtual_agent",
+            SERVICES["virtual_agent"],
+            ["--method", cfg.method.lower()] + (["--checkpoint", str(ckpt)] if ckpt else []),
+        )
         for i in range(agents):
             children.start(f"agent-{i}", AGENT, ["--id", str(i), "--method", cfg.method])
         before_load = None
-        live = None if cfg.quiet else Live(render(shape.labeled, None, run.line()), console=console,
-                                           auto_refresh=False, transient=False)
+        live = (
+            None
+            if cfg.quiet
+            else Live(render(shape.labeled, None, run.line()), console=console, auto_refresh=False, transient=False)
+        )
         shown = 0.0
         with live or contextlib.nullcontext():
             while not run.done:
@@ -333,9 +378,12 @@ def launch(cfg: RunConfig, console: Console) -> dict:
                 if book.due():
                     book.update(load.collect(node, timeout=1.0), run.agent_steps)
                 if msg.step == (20 if cfg.train else cfg.steps // 2) and not memory:
-                    memory |= {"agent_pss_mb": stats([m for p in children.agents().values()
-                                                     if (m := pss_mb(p.pid)) is not None]),
-                              "service_pss_mb": {n: pss_mb(children.procs[n].pid) for n in SERVICES}}
+                    memory |= {
+                        "agent_pss_mb": stats(
+                            [m for p in children.agents().values() if (m := pss_mb(p.pid)) is not None]
+                        ),
+                        "service_pss_mb": {n: pss_mb(children.procs[n].pid) for n in SERVICES},
+                    }
                 if cfg.quiet:
                     if msg.step % cfg.every == 0 or msg.done:
                         console.print(run.line(), highlight=False)
@@ -344,11 +392,15 @@ def launch(cfg: RunConfig, console: Console) -> dict:
                     if cfg.measure_load:
                         now = load.totals(load.collect(node, timeout=0.5))
                         if before_load is not None:
-                            lp = load.per_agent_step(load.difference(now, before_load[0]),
-                                                     run.agent_steps - before_load[1], 0)
-                            line += (f"\nload: {lp['messages_per_agent_step']:.2f} msgs, "
-                                     f"{lp['bytes_per_agent_step']:.0f} B per agent-step")
+                            lp = load.per_agent_step(
+                                load.difference(now, before_load[0]), run.agent_steps - before_load[1], 0
+                            )
+                            line += (
+                                f"\nload: {lp['messages_per_agent_step']:.2f} msgs, "
+                                f"{lp['bytes_per_agent_step']:.0f} B per agent-step"
+                            )
                         before_load = (now, run.agent_steps)
+                    assert live is not None  # not quiet
                     live.update(render(shape.labeled, msg, line), refresh=True)
                     shown = time.monotonic()
         if cfg.train:
@@ -387,10 +439,12 @@ def main(argv: list[str] | None = None) -> int:
     write_png(path.with_suffix(".png"), shape.labeled, pos)
     ml = report["message_load"]
     si = f"{report['final_si']:.4f}" if report["final_si"] is not None else "-"
-    console.print(f"{'interrupted: last' if report['interrupted'] else 'final'} SI {si}, {report['total_moves']} moves, "
-                  f"{report['steps_per_s']:.1f} steps/s, {ml['messages_per_agent_step']:.2f} msgs and "
-                  f"{ml['bytes_per_agent_step']:.0f} B per agent-step; wrote {path} and {path.with_suffix('.png')}",
-                  highlight=False)
+    console.print(
+        f"{'interrupted: last' if report['interrupted'] else 'final'} SI {si}, {report['total_moves']} moves, "
+        f"{report['steps_per_s']:.1f} steps/s, {ml['messages_per_agent_step']:.2f} msgs and "
+        f"{ml['bytes_per_agent_step']:.0f} B per agent-step; wrote {path} and {path.with_suffix('.png')}",
+        highlight=False,
+    )
     return 130 if report["interrupted"] else 0
 
 

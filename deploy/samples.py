@@ -1,6 +1,6 @@
 """Make the training sample set of Algorithm 1 (sim.samples): DC runs of the digit "4".
 
-  python -m deploy.samples --seed 0 --out runs/samples-4.npz
+python -m deploy.samples --seed 0 --out runs/samples-4.npz
 """
 
 from __future__ import annotations
@@ -24,8 +24,10 @@ def main(argv: list[str] | None = None) -> None:
     cfg = SirlConfig.load(args.config)
     samples = sample_set.generate(args.seed, cfg, runs=args.runs, steps=args.steps, every=args.every)
     sample_set.save(samples, args.out, args.seed)
-    print(f"wrote {args.out}: {len(samples)} samples of {samples.pos.shape[1]} agents, "
-          f"{Path(args.out).stat().st_size / 1e6:.1f} MB")
+    print(
+        f"wrote {args.out}: {len(samples)} samples of {samples.pos.shape[1]} agents, "
+        f"{Path(args.out).stat().st_size / 1e6:.1f} MB"
+    )
 
 
 if __name__ == "__main__":

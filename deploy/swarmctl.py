@@ -20,7 +20,7 @@ def alive(node: bus.Node) -> list[tuple[int, int]]:
     """(id, pid) of every agent whose liveliness token is up."""
     out = []
     for reply in node.session.liveliness().get(node.keys.alive_agents(), timeout=3.0):
-        if reply.ok is not None and (who := node.keys.agent_of_token(reply.ok.key_expr)) is not None:
+        if reply.ok is not None and (who := node.keys.agent_of_token(str(reply.ok.key_expr))) is not None:
             out.append(who)
     return sorted(out)
 
@@ -55,9 +55,9 @@ def main(argv: list[str] | None = None) -> int:
                 print("added " + " ".join(map(str, r.ids)))
         else:
             for agent in args.ids:
-                replies = node.get(node.keys.kill(agent), wire.Empty(), wire.Killed, timeout=3.0)
-                if replies:
-                    print(f"killed agent {agent} (pid {replies[0].pid})")
+                killed = node.get(node.keys.kill(agent), wire.Empty(), wire.Killed, timeout=3.0)
+                if killed:
+                    print(f"killed agent {agent} (pid {killed[0].pid})")
                 else:
                     status.append(f"agent {agent}: no answer (not alive?)")
 

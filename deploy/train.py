@@ -25,10 +25,10 @@ import torch
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from sim import methods
-from sim.training import Trainer
-from sim import samples as sample_set
 from learning import checkpoint
+from sim import methods
+from sim import samples as sample_set
+from sim.training import Trainer
 from step.config import ConfigError, SirlConfig
 from step.shapes import load_shape
 
@@ -65,7 +65,9 @@ def train(args, console: Console) -> Path:
     out = Path(args.out)
     ckpt, log_path = out / "checkpoint.pt", out / "log.jsonl"
     samples = sample_set.ensure(args.samples, cfg, "4", console.print)
-    trainer = Trainer(methods.get(args.method).variant, cfg, samples, load_shape("4"), args.seed)
+    variant = methods.get(args.method).variant
+    assert variant is not None  # --method offers the learned methods only
+    trainer = Trainer(variant, cfg, samples, load_shape("4"), args.seed)
     if args.resume:
         trainer.brain, trainer.va, trainer.round, trainer.average = checkpoint.resume(ckpt, args.method, cfg, args.seed)
         kept = [ln for ln in log_path.read_text().splitlines() if json.loads(ln)["round"] < trainer.round]
@@ -75,8 +77,13 @@ def train(args, console: Console) -> Path:
         log_path.write_text("")
     command = "python -m deploy.train " + shlex.join(sys.argv[1:])
     start, rounds = time.perf_counter(), cfg.train.rounds
-    columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-               TextColumn("{task.fields[status]}")]
+    columns = [
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("{task.fields[status]}"),
+    ]
     with Progress(*columns, console=console, disable=args.quiet) as bar, log_path.open("a") as log:
         task = bar.add_task(f"train {args.method}", total=rounds, completed=trainer.round, status="")
         test_si = None
@@ -84,18 +91,33 @@ def train(args, console: Console) -> Path:
             row = trainer.play_round()
             if trainer.round % args.test_every == 0 or trainer.round == rounds:
                 row["test_si"] = test_si = trainer.test(runs=args.test_runs)
-                checkpoint.save(ckpt, method=args.method, cfg=cfg, brain=trainer.brain, va=trainer.va,
-                                round=trainer.round, seed=args.seed, command=command, average=trainer.average)
+                checkpoint.save(
+                    ckpt,
+                    method=args.method,
+                    cfg=cfg,
+                    brain=trainer.brain,
+                    va=trainer.va,
+                    round=trainer.round,
+                    seed=args.seed,
+                    command=command,
+                    average=trainer.average,
+                )
             row["wall_s"] = round(time.perf_counter() - start, 2)
             log.write(json.dumps(row) + "\n")
             log.flush()
             losses = " ".join(f"{k}={row[k]:.3f}" for k in ("eval_loss", "behavior_loss") if k in row)
-            bar.update(task, completed=trainer.round,
-                       status=f"{losses} test SI={test_si:.3f}" if test_si is not None else losses)
-    deployed = (f"the mean of {trainer.average.count} snapshots of the nets" if trainer.average.count
-                else "the last nets")
-    console.print(f"{args.method}: {rounds} rounds, {time.perf_counter() - start:.0f} s this run; {ckpt} deploys "
-                  f"{deployed}, test SI {trainer.test(runs=args.test_runs, deployed=True):.3f}")
+            bar.update(
+                task,
+                completed=trainer.round,
+                status=f"{losses} test SI={test_si:.3f}" if test_si is not None else losses,
+            )
+    deployed = (
+        f"the mean of {trainer.average.count} snapshots of the nets" if trainer.average.count else "the last nets"
+    )
+    console.print(
+        f"{args.method}: {rounds} rounds, {time.perf_counter() - start:.0f} s this run; {ckpt} deploys "
+        f"{deployed}, test SI {trainer.test(runs=args.test_runs, deployed=True):.3f}"
+    )
     return ckpt
 
 

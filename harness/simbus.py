@@ -20,6 +20,7 @@ import itertools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -32,9 +33,9 @@ from transport.bus import ASK_TIMEOUT_S, Core
 class Faults:
     """What the simulated network does to each delivery (one put to one subscriber)."""
 
-    latency: float = 1e-4   # seconds, every delivery
-    delay: float = 0.0      # extra seconds, uniform in [0, delay]: deliveries overtake each other
-    loss: float = 0.0       # probability that a delivery is lost
+    latency: float = 1e-4  # seconds, every delivery
+    delay: float = 0.0  # extra seconds, uniform in [0, delay]: deliveries overtake each other
+    loss: float = 0.0  # probability that a delivery is lost
     duplicate: float = 0.0  # probability that a delivery arrives twice
     classes: frozenset[str] | None = None  # key classes the faults hit (None: all); others only see latency
 
@@ -63,7 +64,7 @@ class Process:
     serves: dict[str, type[wire.Message]] = field(default_factory=dict)
     watches: list[str] = field(default_factory=list)
     tokens: list[str] = field(default_factory=list)
-    timers: dict[str, int] = field(default_factory=dict)   # name -> generation armed
+    timers: dict[str, int] = field(default_factory=dict)  # name -> generation armed
     alive: bool = True
 
 
@@ -78,8 +79,8 @@ class SimBus:
         self._seq = itertools.count()
         self._queries = itertools.count()
         self._pending: dict[int, tuple[str, str, type[wire.Message]]] = {}  # query -> asker, key, model
-        self._exact: dict[str, dict[str, Process]] = {}   # key -> subscribers by name, in declaration order
-        self._wild: dict[tuple[str, str], Process] = {}   # (name, key expression) -> subscriber
+        self._exact: dict[str, dict[str, Process]] = {}  # key -> subscribers by name, in declaration order
+        self._wild: dict[tuple[str, str], Process] = {}  # (name, key expression) -> subscriber
         self.handled = 0
 
     # ------------------------------------------------------------ driving
@@ -98,7 +99,7 @@ class SimBus:
             return
         proc.alive = False
         for token in proc.tokens:
-            self.at(self.now + self.lease, lambda token=token: self._presence(token, False))
+            self.at(self.now + self.lease, partial(self._presence, token, False))
         self._forget(proc)
 
     def at(self, time: float, action: Callable[[], None]) -> None:
@@ -152,7 +153,7 @@ class SimBus:
                     self._ask(proc, key, msg, model)
                 case events.Arm(timer, seconds):
                     gen = proc.timers[timer] = next(self._seq)
-                    self.at(self.now + seconds, lambda t=timer, g=gen: self._fire(proc, t, g))
+                    self.at(self.now + seconds, partial(self._fire, proc, timer, gen))
                 case events.Disarm(timer):
                     proc.timers.pop(timer, None)
                 case events.Drop(cls, why):
@@ -183,7 +184,7 @@ class SimBus:
         targets += [(p, sub) for (_, sub), p in self._wild.items() if intersects(sub, key)]
         for proc, sub in targets:
             for delay in self._delays(wire.key_class(key)):
-                self.at(self.now + delay, lambda p=proc, s=sub: self._receive(p, s, key, payload))
+                self.at(self.now + delay, partial(self._receive, proc, sub, key, payload))
 
     def _receive(self, proc: Process, sub: str, key: str, payload: bytes) -> None:
         """Decoded by the receiver, as a node does: a bad payload is counted and dropped there."""
@@ -201,20 +202,27 @@ class SimBus:
         payload = wire.encode(msg)
         cls = wire.key_class(key)
         asker.counters.sent(cls, len(payload))
-        servers = [(p, model_in) for p in self.procs.values() if p.alive
-                   for served, model_in in p.serves.items() if intersects(served, key)]
+        servers = [
+            (p, model_in)
+            for p in self.procs.values()
+            if p.alive
+            for served, model_in in p.serves.items()
+            if intersects(served, key)
+        ]
         if not servers:
             self._deliver(asker, events.Answered(key, None))
             return
         query = next(self._queries)
         self._pending[query] = (asker.name, key, model)
         for server, model_in in servers:
+
             def arrive(server=server, model_in=model_in):
                 if not server.alive:
                     return
                 got = wire.decode(model_in, payload, cls, server.counters)
                 if got is not None:
                     self._handle(server, events.Asked(key, got, query))
+
             self.at(self.now + self.faults.latency, arrive)
         self.at(self.now + ASK_TIMEOUT_S, lambda: self._resolve(query, None))
 

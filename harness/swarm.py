@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from agent.core import AgentCore
+from harness.simbus import Faults, SimBus
 from learning.training import sessions
 from pheromone_server.core import PheromoneCore
 from sim import methods
@@ -24,7 +25,6 @@ from step.shapes import Shape
 from transport import events, wire
 from virtual_agent.core import VirtualAgentCore
 from world.core import Plan, World, WorldCore
-from harness.simbus import Faults, SimBus
 
 START_TIMEOUT_S = 120.0
 
@@ -81,9 +81,18 @@ class Swarm:
         return self.tap
 
 
-def build(shape: Shape, method: str, seed: int, steps: int, cfg: SirlConfig | None = None,
-          agents: int | None = None, checkpoint: str | Path | None = None, plan: Plan | None = None,
-          faults: Faults = Faults(), bus_seed: int = 0) -> Swarm:
+def build(
+    shape: Shape,
+    method: str,
+    seed: int,
+    steps: int,
+    cfg: SirlConfig | None = None,
+    agents: int | None = None,
+    checkpoint: str | Path | None = None,
+    plan: Plan | None = None,
+    faults: Faults = Faults(),
+    bus_seed: int = 0,
+) -> Swarm:
     """A swarm as run_swarm.py starts it: the services, then agents 0..agents-1. A learned
     method's virtual agent serves `checkpoint` (default: the bundled one; a training run
     starts from fresh nets seeded by `seed`)."""
@@ -111,11 +120,22 @@ def formation(shape: Shape, method: str, seed: int, steps: int, **kwargs) -> Rec
     return build(shape, method, seed, steps, **kwargs).run()
 
 
-def training(shape: Shape, method: str, samples: Samples, rounds: int, seed: int, cfg: SirlConfig,
-             checkpoint: str | Path | None = None, **kwargs) -> Swarm:
+def training(
+    shape: Shape,
+    method: str,
+    samples: Samples,
+    rounds: int,
+    seed: int,
+    cfg: SirlConfig,
+    checkpoint: str | Path | None = None,
+    **kwargs,
+) -> Swarm:
     """Federal training over the simulated bus: `rounds` rounds of Algorithm 1 from fresh nets,
     the virtual agent writing `checkpoint` if given; returns once its last update is made."""
-    plan = Plan(samples, sessions(methods.get(method).variant, rounds), seed, cfg.train.t_max)
+    variant = methods.get(method).variant
+    if variant is None:
+        raise methods.MethodError(f"--method {method}: has no nets to train")
+    plan = Plan(samples, sessions(variant, rounds), seed, cfg.train.t_max)
     swarm = build(shape, method, seed, 1, cfg=cfg, checkpoint=checkpoint, plan=plan, **kwargs)
     swarm.run()
     swarm.bus.run(lambda: False)  # the last gradients, and the update they make

@@ -16,9 +16,9 @@ from pathlib import Path
 import torch
 from pydantic import ValidationError
 
+from learning.federal import FederalAverager, WeightAverage
 from learning.learned import VARIANTS, LearnedPolicy, Variant
 from learning.nets import Brain
-from learning.federal import FederalAverager, WeightAverage
 from step.config import SirlConfig
 
 FORMAT = 3  # 2: the state's attractor offset is divided by net.offset_scale; 3: the weight average
@@ -29,14 +29,36 @@ class CheckpointError(ValueError):
     """A checkpoint that cannot be used; the message names the file and why."""
 
 
-def save(path: str | Path, *, method: str, cfg: SirlConfig, brain: Brain, va: FederalAverager,
-         round: int, seed: int, command: str, average: WeightAverage | None = None) -> None:
+def save(
+    path: str | Path,
+    *,
+    method: str,
+    cfg: SirlConfig,
+    brain: Brain,
+    va: FederalAverager,
+    round: int,
+    seed: int,
+    command: str,
+    average: WeightAverage | None = None,
+) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save({"format": FORMAT, "method": method, "config": cfg.model_dump_json(), "brain": brain.state_dict(),
-                "velocity": va.velocity, "version": va.version, "round": round, "seed": seed,
-                "command": command, "average": (average or WeightAverage()).state()}, tmp)
+    torch.save(
+        {
+            "format": FORMAT,
+            "method": method,
+            "config": cfg.model_dump_json(),
+            "brain": brain.state_dict(),
+            "velocity": va.velocity,
+            "version": va.version,
+            "round": round,
+            "seed": seed,
+            "command": command,
+            "average": (average or WeightAverage()).state(),
+        },
+        tmp,
+    )
     tmp.replace(path)  # never leave a half-written checkpoint behind
 
 
@@ -47,7 +69,9 @@ def read(path: str | Path) -> dict:
     except FileNotFoundError as exc:
         raise CheckpointError(f"checkpoint {path}: no such file") from exc
     except Exception as exc:  # torch raises many types for a file that is not a checkpoint
-        raise CheckpointError(f"checkpoint {path}: not a readable torch checkpoint ({type(exc).__name__}: {exc})") from exc
+        raise CheckpointError(
+            f"checkpoint {path}: not a readable torch checkpoint ({type(exc).__name__}: {exc})"
+        ) from exc
     if not isinstance(data, dict) or not KEYS <= set(data):
         missing = sorted(KEYS - set(data)) if isinstance(data, dict) else sorted(KEYS)
         raise CheckpointError(f"checkpoint {path}: not a SIRL checkpoint (missing {', '.join(missing)})")
@@ -60,7 +84,9 @@ def read(path: str | Path) -> dict:
     except (ValidationError, json.JSONDecodeError, TypeError) as exc:
         raise CheckpointError(f"checkpoint {path}: invalid config ({exc})") from exc
     average = data["average"]
-    if not (isinstance(average, dict) and isinstance(average.get("params"), dict) and isinstance(average.get("count"), int)):
+    if not (
+        isinstance(average, dict) and isinstance(average.get("params"), dict) and isinstance(average.get("count"), int)
+    ):
         raise CheckpointError(f"checkpoint {path}: invalid weight average (want params and count)")
     return data
 
@@ -79,26 +105,32 @@ def restore(path: str | Path, method: str | None = None, deployed: bool = True) 
         trainable = brain.trainable()
         if average["count"]:
             held = average["params"]
-            wrong = sorted(set(held) ^ set(trainable)) or [k for k, p in trainable.items()
-                                                           if getattr(held[k], "shape", None) != p.shape]
+            wrong = sorted(set(held) ^ set(trainable)) or [
+                k for k, p in trainable.items() if getattr(held[k], "shape", None) != p.shape
+            ]
             if wrong:
                 raise KeyError(f"the weight average does not fit at {wrong[0]!r}")
         if deployed and average["count"]:
             brain.load_trainable(average["params"])
     except (RuntimeError, KeyError) as exc:
-        raise CheckpointError(f"checkpoint {path}: nets do not fit {variant.name} with {data['config'].net} ({exc})") from exc
+        raise CheckpointError(
+            f"checkpoint {path}: nets do not fit {variant.name} with {data['config'].net} ({exc})"
+        ) from exc
     return brain, variant, data
 
 
-def resume(path: str | Path, method: str, cfg: SirlConfig, seed: int) -> tuple[Brain, FederalAverager, int, WeightAverage]:
+def resume(
+    path: str | Path, method: str, cfg: SirlConfig, seed: int
+) -> tuple[Brain, FederalAverager, int, WeightAverage]:
     """Trained nets, virtual agent, next round and weight average of a training run, refusing
     a checkpoint made with another method, config or seed (resuming it would silently train
     something else)."""
     brain, variant, data = restore(path, method, deployed=False)
     if data["config"] != cfg:
         diff = {k: (v, cfg.model_dump()[k]) for k, v in data["config"].model_dump().items() if cfg.model_dump()[k] != v}
-        raise CheckpointError(f"checkpoint {path}: trained with another config; differing sections "
-                              f"(checkpoint, now): {diff}")
+        raise CheckpointError(
+            f"checkpoint {path}: trained with another config; differing sections (checkpoint, now): {diff}"
+        )
     if data["seed"] != seed:
         raise CheckpointError(f"checkpoint {path}: trained with --seed {data['seed']}, not {seed}")
     va = FederalAverager.for_training(brain.trainable(), cfg.train)
@@ -116,8 +148,10 @@ def check_fits(data: dict, cfg: SirlConfig, path: str | Path) -> None:
     for section in ("net", "sensing"):
         mine, theirs = getattr(data["config"], section), getattr(cfg, section)
         if mine != theirs:
-            raise CheckpointError(f"checkpoint {path}: trained with {section} {mine}; this run has {theirs} "
-                                  f"(pass a --config with the checkpoint's, or train for this one)")
+            raise CheckpointError(
+                f"checkpoint {path}: trained with {section} {mine}; this run has {theirs} "
+                f"(pass a --config with the checkpoint's, or train for this one)"
+            )
 
 
 def policy(path: str | Path, method: str | None = None, cfg: SirlConfig | None = None) -> LearnedPolicy:

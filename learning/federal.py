@@ -11,6 +11,8 @@ deploys (train.average_from).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import torch
 
 from step.config import TrainConfig
@@ -19,14 +21,20 @@ from step.config import TrainConfig
 class FederalAverager:
     """The master copy of the nets and the momentum step on the mean of the agents' gradients."""
 
-    def __init__(self, params: dict[str, torch.Tensor], lr: float, momentum: float, version: int = 0,
-                 max_norm: float | None = None):
+    def __init__(
+        self,
+        params: Mapping[str, torch.Tensor],
+        lr: float,
+        momentum: float,
+        version: int = 0,
+        max_norm: float | None = None,
+    ):
         self.params = {k: v.detach().clone() for k, v in params.items()}
         self.velocity = {k: torch.zeros_like(v) for k, v in self.params.items()}
         self.lr, self.momentum, self.version, self.max_norm = lr, momentum, version, max_norm
 
     @classmethod
-    def for_training(cls, params: dict[str, torch.Tensor], train: TrainConfig) -> "FederalAverager":
+    def for_training(cls, params: Mapping[str, torch.Tensor], train: TrainConfig) -> FederalAverager:
         return cls(params, train.lr, train.momentum, max_norm=train.max_grad_norm)
 
     def apply(self, grads: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
@@ -43,8 +51,11 @@ class FederalAverager:
             missing = [i for i, g in enumerate(grads) if name not in g]
             if name in names and missing:
                 raise ValueError(f"gradient of agent #{missing[0]} lacks parameter {name!r}")
-            mean[name] = (torch.stack([g[name].to(theta.dtype) for g in grads]).mean(dim=0) if name in names
-                          else torch.zeros_like(theta))
+            mean[name] = (
+                torch.stack([g[name].to(theta.dtype) for g in grads]).mean(dim=0)
+                if name in names
+                else torch.zeros_like(theta)
+            )
         return self.step(mean)
 
     def step(self, mean: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -52,11 +63,14 @@ class FederalAverager:
         the mean over agents in one backward pass, which is the same quantity)."""
         for name, theta in self.params.items():
             if mean[name].shape != theta.shape:
-                raise ValueError(f"gradient for {name!r} has shape {tuple(mean[name].shape)}, "
-                                 f"parameter {tuple(theta.shape)}")
+                raise ValueError(
+                    f"gradient for {name!r} has shape {tuple(mean[name].shape)}, parameter {tuple(theta.shape)}"
+                )
         scale = 1.0
         if self.max_norm is not None:
-            norm = float(torch.sqrt(sum((g.double() ** 2).sum() for g in mean.values())))
+            norm = float(
+                torch.sqrt(sum(((g.double() ** 2).sum() for g in mean.values()), torch.zeros((), dtype=torch.float64)))
+            )
             scale = min(1.0, self.max_norm / max(norm, 1e-12))
         for name, theta in self.params.items():
             self.velocity[name].mul_(self.momentum).sub_(self.lr * scale * mean[name])
@@ -73,8 +87,10 @@ class FederalAverager:
                 raise ValueError(f"checkpoint {key} hold {sorted(state[key])}, the nets need {sorted(self.params)}")
             for name, value in state[key].items():
                 if value.shape != self.params[name].shape:
-                    raise ValueError(f"checkpoint {key}[{name!r}] has shape {tuple(value.shape)}, "
-                                     f"the nets need {tuple(self.params[name].shape)}")
+                    raise ValueError(
+                        f"checkpoint {key}[{name!r}] has shape {tuple(value.shape)}, "
+                        f"the nets need {tuple(self.params[name].shape)}"
+                    )
         self.params = {k: v.clone() for k, v in state["params"].items()}
         self.velocity = {k: v.clone() for k, v in state["velocity"].items()}
         self.version = int(state["version"])
@@ -87,11 +103,11 @@ class WeightAverage:
     two from one test to the next, and which test scores best on "4" says nothing about the
     other shapes); the mean of the late snapshots sits nearer the middle of that circle."""
 
-    def __init__(self, params: dict[str, torch.Tensor] | None = None, count: int = 0):
+    def __init__(self, params: Mapping[str, torch.Tensor] | None = None, count: int = 0):
         self.params = {k: v.detach().clone() for k, v in (params or {}).items()}
         self.count = count
 
-    def fold(self, params: dict[str, torch.Tensor]) -> None:
+    def fold(self, params: Mapping[str, torch.Tensor]) -> None:
         self.count += 1
         if self.count == 1:
             self.params = {k: v.detach().clone() for k, v in params.items()}

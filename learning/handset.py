@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from step import rng, rules
+from step.config import Neighbourhood
 from step.view import View
 
 # Table IV of the paper: moving priority from the number of occupied 4-neighbours and the
@@ -62,16 +63,16 @@ class DC:
     """Distributed control (paper's baseline): Table IV priority, Moore conflict avoidance,
     circular approach to the attractor; with no attractor in range it explores at random."""
 
-    neighbourhood = "moore"
+    neighbourhood: Neighbourhood = "moore"
 
-    def decide(self, view: View):
+    def decide(self, view: View) -> tuple[np.ndarray, np.ndarray]:
         return table_iv_priority(view), approach(view, circle=True)
 
 
 class RandomWalk:
     """The floor: every agent takes a uniformly random action every step."""
 
-    neighbourhood = "none"
+    neighbourhood: Neighbourhood = "none"
 
-    def decide(self, view: View):
+    def decide(self, view: View) -> tuple[np.ndarray, np.ndarray]:
         return view.uniform(rng.CENTRAL), random_actions(view)

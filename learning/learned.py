@@ -9,13 +9,14 @@ and which reward the Behavior Module learns from.
 from __future__ import annotations
 
 from dataclasses import dataclass
+
 import numpy as np
 import torch
 
-from step import state as local
 from learning.handset import random_actions
 from learning.nets import Brain
 from step import rng, rules
+from step import state as local
 from step.config import Neighbourhood
 from step.view import View
 
@@ -43,15 +44,18 @@ class Variant:
         return 9 * local.SIZE if self.block else local.SIZE
 
 
-VARIANTS = {v.name: v for v in [
-    Variant("sirl", "moore", evaluation=True),
-    Variant("sirl-a", "von_neumann", evaluation=True),
-    Variant("sirl-ws", "none", evaluation=True),
-    Variant("irl", "none", evaluation=False),
-    Variant("jl", "none", evaluation=False, block=True),
-    Variant("irl-o", "none", evaluation=False, stigmergy=False),
-    Variant("jl-o", "none", evaluation=False, stigmergy=False, block=True),
-]}
+VARIANTS = {
+    v.name: v
+    for v in [
+        Variant("sirl", "moore", evaluation=True),
+        Variant("sirl-a", "von_neumann", evaluation=True),
+        Variant("sirl-ws", "none", evaluation=True),
+        Variant("irl", "none", evaluation=False),
+        Variant("jl", "none", evaluation=False, block=True),
+        Variant("irl-o", "none", evaluation=False, stigmergy=False),
+        Variant("jl-o", "none", evaluation=False, stigmergy=False, block=True),
+    ]
+}
 
 
 def inputs(view: View, variant: Variant) -> np.ndarray:
@@ -91,7 +95,7 @@ class LearnedPolicy:
         self.brain.load_trainable(params)
         self.version = version
 
-    def decide(self, view: View):
+    def decide(self, view: View) -> tuple[np.ndarray, np.ndarray]:
         x = torch.from_numpy(inputs(view, self.variant))
         priority, logits = self.brain.priority_and_logits(x)
         if self.greedy:
@@ -101,5 +105,5 @@ class LearnedPolicy:
                 action = np.where(lost & view.inside, rules.STOP, np.where(lost, random_actions(view), action))
         else:
             action = sample_actions(logits, view)
-        priority = rounded(priority) if self.variant.evaluation else np.zeros(action.shape)
-        return priority, action
+        published = rounded(priority) if self.variant.evaluation else np.zeros(action.shape)
+        return published, action

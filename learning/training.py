@@ -31,12 +31,13 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from learning.federal import FederalAverager
 from learning.learned import Variant, inputs
 from learning.nets import Brain
-from learning.federal import FederalAverager
 from step import rules
 from step.config import SirlConfig, TrainConfig
 from step.sessions import Kind
+from step.view import View
 
 TEST_SEED = 1_000_000  # held-out starts: the sample set is drawn from seeds below this
 
@@ -45,19 +46,20 @@ TEST_SEED = 1_000_000  # held-out starts: the sample set is drawn from seeds bel
 class Step:
     """One step of a session, every run and agent: (R, N, ...) tensors."""
 
-    x: torch.Tensor       # inputs
+    x: torch.Tensor  # inputs
     action: torch.Tensor
     reward: torch.Tensor
     x_next: torch.Tensor
-    mask: torch.Tensor    # the agent acted in a run whose session is still going
+    mask: torch.Tensor  # the agent acted in a run whose session is still going
 
 
 def step_reward(variant: Variant, cfg: SirlConfig, view, pos, now_in, dsi) -> np.ndarray:
     """Each agent's reward for the step it took from `view` to `pos` (see the module
     docstring); `dsi` (R,) is the step's change of SI, which only Table II reads."""
     if variant.stigmergy:
-        return rules.medium_reward(view.pos, pos, view.attractor, view.has_attractor, view.inside, now_in,
-                                   view.radius, cfg.reward)
+        return rules.medium_reward(
+            view.pos, pos, view.attractor, view.has_attractor, view.inside, now_in, view.radius, cfg.reward
+        )
     return rules.table2_reward(view.inside, now_in, np.asarray(dsi, dtype=np.float64).reshape(-1), cfg.reward)
 
 
@@ -133,8 +135,8 @@ class Took:
     """What an agent remembers of the step it just took, to learn from once it sees the result."""
 
     step: int
-    kind: str
-    view: object
+    kind: Kind
+    view: View
     action: int
     acted: bool
     si: float
@@ -148,16 +150,24 @@ class Learner:
     def __init__(self, brain: Brain, variant: Variant, cfg: SirlConfig):
         self.brain, self.variant, self.cfg = brain, variant, cfg
 
-    def took(self, step: int, kind: Kind, view, action: int, acted: bool, si: float) -> Took:
+    def took(self, step: int, kind: Kind, view: View, action: int, acted: bool, si: float) -> Took:
         return Took(step, kind, view, action, acted, si)
 
-    def gradient(self, took: Took, view, si: float) -> dict[str, torch.Tensor] | None:
+    def gradient(self, took: Took, view: View, si: float) -> dict[str, torch.Tensor] | None:
         if not took.acted:
             return None
         reward = step_reward(self.variant, self.cfg, took.view, view.pos, view.inside, np.array([si - took.si]))
-        s = Step(torch.from_numpy(inputs(took.view, self.variant)), torch.tensor([[took.action]]), torch.from_numpy(reward).float(),
-                 torch.from_numpy(inputs(view, self.variant)), torch.ones(1, 1))
+        s = Step(
+            torch.from_numpy(inputs(took.view, self.variant)),
+            torch.tensor([[took.action]]),
+            torch.from_numpy(reward).float(),
+            torch.from_numpy(inputs(view, self.variant)),
+            torch.ones(1, 1),
+        )
         tc = self.cfg.train
-        loss = (evaluation_loss(self.brain, s, tc.gamma2) if took.kind == Kind.EVALUATION
-                else behavior_loss(self.brain, s, tc.gamma, tc.entropy))
+        loss = (
+            evaluation_loss(self.brain, s, tc.gamma2)
+            if took.kind == Kind.EVALUATION
+            else behavior_loss(self.brain, s, tc.gamma, tc.entropy)
+        )
         return gradients(self.brain, loss)

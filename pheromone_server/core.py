@@ -82,5 +82,9 @@ class PheromoneCore:
                 except ValueError as exc:
                     return [events.Drop("tick", str(exc))]
                 if fresh and not tick.done and not (tick.session and tick.session.phase == Phase.PLACE):
-                    return [events.Put(k.sense(agent), self.map.window(agent)) for agent in self.map.windows]
+                    return [
+                        events.Put(k.sense(agent), w)
+                        for agent in self.map.windows
+                        if (w := self.map.window(agent)) is not None
+                    ]
         return []

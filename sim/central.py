@@ -9,6 +9,7 @@ import numpy as np
 
 from learning.handset import approach, step_toward
 from step import rng, rules
+from step.config import Neighbourhood
 from step.view import View
 
 
@@ -18,12 +19,12 @@ class CS:
     shape; response s^2 / (s^2 + theta^2); the movers are a weighted draw without replacement
     (Efraimidis-Spirakis keys u^(1/p)). Movers step toward their attractor."""
 
-    neighbourhood = "none"
+    neighbourhood: Neighbourhood = "none"
 
     def __init__(self, fraction: float = 0.1, theta: float = 1.0):
         self.fraction, self.theta = fraction, theta
 
-    def decide(self, view: View):
+    def decide(self, view: View) -> tuple[np.ndarray, np.ndarray]:
         gap = np.abs(view.attractor - view.pos).sum(axis=-1)
         stimulus = np.where(view.has_attractor, gap, 0) + ~view.inside
         response = stimulus**2 / (stimulus**2 + self.theta**2)
@@ -52,8 +53,9 @@ def greedy_fill(pos: np.ndarray, labeled: np.ndarray) -> np.ndarray:
     if len(vac) == 0 or len(free) == 0:
         return target
     cost = np.abs(pos[free, None, :] - vac[None, :, :]).sum(axis=-1)
-    order = np.lexsort((np.repeat(free[:, None], len(vac), 1).ravel(), np.tile(np.arange(len(vac)), len(free)),
-                        cost.ravel()))
+    order = np.lexsort(
+        (np.repeat(free[:, None], len(vac), 1).ravel(), np.tile(np.arange(len(vac)), len(free)), cost.ravel())
+    )
     agent_used = np.zeros(len(free), dtype=bool)
     vac_used = np.zeros(len(vac), dtype=bool)
     for flat in order:
@@ -75,12 +77,12 @@ class Oracle:
     walker takes its place; two walkers facing each other turn back.
     Nearer agents move first (priority -distance), so queues drain front to back."""
 
-    neighbourhood = "none"
+    neighbourhood: Neighbourhood = "none"
 
-    def __init__(self):
+    def __init__(self) -> None:
         self.targets: np.ndarray | None = None
 
-    def decide(self, view: View):
+    def decide(self, view: View) -> tuple[np.ndarray, np.ndarray]:
         if self.targets is None or view.step == 0:
             self.targets = np.stack([greedy_fill(p, view.labeled) for p in view.pos])
         self._swap_blocked(view)
@@ -93,6 +95,7 @@ class Oracle:
         to the walker's target and the swap shortens the plan, or keeps it and b is parked.
         Only a strict gain may move a walking b, or two walkers would swap back and forth."""
         t, pos = self.targets, view.pos
+        assert t is not None  # decide set them
         dist = np.abs(t - pos).sum(axis=-1)
         ahead = step_toward(t - pos, np.zeros_like(view.nbrs))
         for r, a in zip(*np.nonzero((dist > 0) & view.alive)):

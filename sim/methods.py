@@ -19,10 +19,10 @@ from importlib import resources
 from pathlib import Path
 from typing import Literal
 
+from learning import checkpoint
 from learning.handset import DC, RandomWalk
 from learning.learned import VARIANTS, LearnedPolicy, Variant
 from learning.nets import Brain
-from learning import checkpoint
 from sim.central import CS, Oracle
 from step.config import NetConfig, SirlConfig
 from step.view import Policy
@@ -70,21 +70,27 @@ class Method:
         if not self.learned:
             if checkpoint_path is not None:
                 raise MethodError(f"--method {self.name}: a {self.kind} method takes no --checkpoint")
+            assert self.make is not None  # __post_init__: any method but a learned one has a make
             return self.make()
         path = checkpoint_path or self.checkpoint
         if path is None:
-            raise MethodError(f"--method {self.name}: no bundled checkpoint; train one (python -m deploy.train "
-                              f"--method {self.name} --out DIR) and pass --checkpoint DIR/checkpoint.pt")
+            raise MethodError(
+                f"--method {self.name}: no bundled checkpoint; train one (python -m deploy.train "
+                f"--method {self.name} --out DIR) and pass --checkpoint DIR/checkpoint.pt"
+            )
         return checkpoint.policy(path, self.name, cfg)
 
     def agent_policy(self, net: NetConfig) -> Policy:
         """The policy of one agent process: a learned one starts from fresh nets and takes its
         weights from the virtual agent."""
         if not self.one_agent:
-            raise MethodError(f"--method {self.name}: needs more than one agent can sense; it runs in-process only "
-                              f"(python -m deploy.evaluate)")
-        if self.learned:
+            raise MethodError(
+                f"--method {self.name}: needs more than one agent can sense; it runs in-process only "
+                f"(python -m deploy.evaluate)"
+            )
+        if self.variant is not None:  # learned (__post_init__: exactly the learned ones have a variant)
             return LearnedPolicy(Brain(self.variant.input_size, net), self.variant)
+        assert self.make is not None
         return self.make()
 
 
@@ -93,20 +99,36 @@ def _learned(name: str, description: str, bundled: str | None = None) -> Method:
 
 
 METHODS: tuple[Method, ...] = (
-    _learned("sirl", "the paper's method: stigmergy (attractor from the pheromone map), learned priorities "
-                     "for Moore conflict avoidance, federal training", bundled="data/sirl.pt"),
+    _learned(
+        "sirl",
+        "the paper's method: stigmergy (attractor from the pheromone map), learned priorities "
+        "for Moore conflict avoidance, federal training",
+        bundled="data/sirl.pt",
+    ),
     _learned("sirl-a", "SIRL with conflict avoidance among the 4 (von Neumann) neighbours"),
     _learned("sirl-ws", "SIRL without conflict avoidance: every agent acts every step"),
     _learned("irl", "independent RL: Behavior Module only, no conflict avoidance"),
     _learned("jl", "joint learning: the input is the Moore block of 9 local states (63 numbers)"),
     _learned("irl-o", "IRL without stigmergy: own coordinates replace the attractor, Table II reward"),
     _learned("jl-o", "JL without stigmergy: own coordinates replace the attractor, Table II reward"),
-    Method("dc", "hand-set", "distributed control: Table IV priorities, Moore conflict avoidance, circular "
-                             "approach to the attractor", make=DC),
-    Method("cs", "central", "central selection: 10 % of the agents a step, by a response-threshold rule, "
-                            "step toward their attractors", make=CS),
-    Method("oracle", "central", "a centre that knows every position fills each vacancy with the nearest free "
-                                "agent (greedy)", make=Oracle),
+    Method(
+        "dc",
+        "hand-set",
+        "distributed control: Table IV priorities, Moore conflict avoidance, circular approach to the attractor",
+        make=DC,
+    ),
+    Method(
+        "cs",
+        "central",
+        "central selection: 10 % of the agents a step, by a response-threshold rule, step toward their attractors",
+        make=CS,
+    ),
+    Method(
+        "oracle",
+        "central",
+        "a centre that knows every position fills each vacancy with the nearest free agent (greedy)",
+        make=Oracle,
+    ),
     Method("random", "hand-set", "the floor: a uniformly random action every step", make=RandomWalk),
 )
 _BY_NAME = {m.name: m for m in METHODS}

@@ -22,8 +22,9 @@ that outside multi-agent RL code can train on exactly the project's rules.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import gymnasium
 import numpy as np
@@ -31,12 +32,12 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from learning.handset import table_iv_priority
-from step.state import SIZE
+from sim.simulator import Simulator
 from step import rules
 from step.config import Neighbourhood, SirlConfig
 from step.shapes import Shape, load_shape, validate
+from step.state import SIZE
 from step.view import View
-from sim.simulator import Simulator
 
 PriorityRule = Callable[[View], np.ndarray]
 
@@ -50,11 +51,17 @@ PRIORITIES: dict[str, PriorityRule] = {"table_iv": table_iv_priority, "id": id_p
 
 
 class SirlParallelEnv(ParallelEnv):
-    metadata = {"name": "sirl_swarm_v0", "render_modes": ["ansi"], "is_parallelizable": True}
+    metadata: dict[str, Any] = {"name": "sirl_swarm_v0", "render_modes": ["ansi"], "is_parallelizable": True}
 
-    def __init__(self, shape: str | Shape = "4", cfg: SirlConfig | None = None,
-                 neighbourhood: Neighbourhood | None = None, priority: str | PriorityRule = "table_iv",
-                 render_mode: str | None = None, mnist_dir: str | Path | None = None):
+    def __init__(
+        self,
+        shape: str | Shape = "4",
+        cfg: SirlConfig | None = None,
+        neighbourhood: Neighbourhood | None = None,
+        priority: str | PriorityRule = "table_iv",
+        render_mode: str | None = None,
+        mnist_dir: str | Path | None = None,
+    ):
         self.shape = validate(shape) if isinstance(shape, Shape) else load_shape(shape, mnist_dir)
         self.cfg = cfg or SirlConfig()
         if neighbourhood not in (None, *rules.NEIGHBOURHOODS):
@@ -96,7 +103,9 @@ class SirlParallelEnv(ParallelEnv):
             for i, agent in enumerate(self.possible_agents):
                 self._act_spaces[agent].seed(int(seed) * 1_000_003 + i)
         elif self._next_seed is None:
-            self._next_seed = int(np.random.SeedSequence().entropy % 2**63)
+            entropy = np.random.SeedSequence().entropy  # an int when none is given (numpy's stub is wider)
+            assert isinstance(entropy, int)
+            self._next_seed = int(entropy % 2**63)
         run_seed, self._next_seed = self._next_seed, self._next_seed + 1
         options = options or {}
         self._priority = self._rule(options["priority"]) if "priority" in options else self._default_priority
@@ -116,11 +125,20 @@ class SirlParallelEnv(ParallelEnv):
             if not 0 <= int(act) < 5:
                 raise ValueError(f"{agent}: action {act!r} is not in Discrete(5)")
             action[0, self.agent_name_mapping[agent]] = int(act)
+        assert self.sim is not None and self.view is not None  # agents: reset() made them
         view, cfg = self.view, self.cfg
         priority = np.asarray(self._priority(view), dtype=np.float64).reshape(1, -1)
         out = self.sim.advance(view, priority, action, self.neighbourhood)
-        reward = rules.medium_reward(out.prev_pos, out.pos, view.attractor, view.has_attractor, out.was_in,
-                                     out.now_in, cfg.sensing.radius, cfg.reward)
+        reward = rules.medium_reward(
+            out.prev_pos,
+            out.pos,
+            view.attractor,
+            view.has_attractor,
+            out.was_in,
+            out.now_in,
+            cfg.sensing.radius,
+            cfg.reward,
+        )
         self.view = self.sim.sense()
         si = float(out.si[0])
         terminated = si >= 1.0
@@ -128,8 +146,15 @@ class SirlParallelEnv(ParallelEnv):
         agents = self.agents
         obs = self._observations()
         rewards = {a: float(reward[0, i]) for i, a in enumerate(agents)}
-        infos = {a: {"si": si, "acted": bool(out.acted[0, i]), "moved": bool(out.moved[0, i]),
-                     "priority": float(priority[0, i])} for i, a in enumerate(agents)}
+        infos = {
+            a: {
+                "si": si,
+                "acted": bool(out.acted[0, i]),
+                "moved": bool(out.moved[0, i]),
+                "priority": float(priority[0, i]),
+            }
+            for i, a in enumerate(agents)
+        }
         terms = dict.fromkeys(agents, terminated)
         truncs = dict.fromkeys(agents, truncated)
         if terminated or truncated:
@@ -137,6 +162,7 @@ class SirlParallelEnv(ParallelEnv):
         return obs, rewards, terms, truncs, infos
 
     def _observations(self) -> dict[str, np.ndarray]:
+        assert self.view is not None
         state = self.view.state[0]
         return {a: state[i].copy() for i, a in enumerate(self.possible_agents)}
 

@@ -22,9 +22,9 @@ from pathlib import Path
 import numpy as np
 
 from learning.handset import DC
+from sim.simulator import Simulator
 from step.config import SirlConfig
 from step.shapes import load_shape
-from sim.simulator import Simulator
 
 FORMAT = 2
 
@@ -32,16 +32,15 @@ FORMAT = 2
 @dataclass
 class Samples:
     shape: str
-    pos: np.ndarray        # (S, N, 2) int64
+    pos: np.ndarray  # (S, N, 2) int64
     pheromone: np.ndarray  # (S, H, W) float64
-    made_with: str = ""    # the medium and sensing config of the runs, JSON
+    made_with: str = ""  # the medium and sensing config of the runs, JSON
 
     def __len__(self) -> int:
         return len(self.pos)
 
 
-def generate(seed: int, cfg: SirlConfig, shape: str = "4", runs: int = 75, steps: int = 400,
-             every: int = 4) -> Samples:
+def generate(seed: int, cfg: SirlConfig, shape: str = "4", runs: int = 75, steps: int = 400, every: int = 4) -> Samples:
     sim = Simulator(load_shape(shape), cfg, np.arange(runs) + seed * 1000)
     policy, pos, pher = DC(), [], []
     for t in range(steps):
@@ -51,8 +50,12 @@ def generate(seed: int, cfg: SirlConfig, shape: str = "4", runs: int = 75, steps
         view = sim.sense()
         sim.advance(view, *policy.decide(view), policy.neighbourhood)
     n = sim.pos.shape[1]
-    return Samples(shape, np.concatenate(pos).reshape(-1, n, 2),
-                   np.concatenate(pher).reshape(-1, *sim.labeled.shape), made_with(cfg))
+    return Samples(
+        shape,
+        np.concatenate(pos).reshape(-1, n, 2),
+        np.concatenate(pher).reshape(-1, *sim.labeled.shape),
+        made_with(cfg),
+    )
 
 
 def made_with(cfg: SirlConfig) -> str:
@@ -61,8 +64,15 @@ def made_with(cfg: SirlConfig) -> str:
 
 def save(samples: Samples, path: str | Path, seed: int) -> None:
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(path, format=FORMAT, shape=samples.shape, seed=seed, pos=samples.pos.astype(np.uint8),
-                        pheromone=samples.pheromone.astype(np.float16), made_with=samples.made_with)
+    np.savez_compressed(
+        path,
+        format=FORMAT,
+        shape=samples.shape,
+        seed=seed,
+        pos=samples.pos.astype(np.uint8),
+        pheromone=samples.pheromone.astype(np.float16),
+        made_with=samples.made_with,
+    )
 
 
 def load(path: str | Path, cfg: SirlConfig) -> Samples:
@@ -70,14 +80,22 @@ def load(path: str | Path, cfg: SirlConfig) -> Samples:
     try:
         with np.load(path) as data:
             if int(data["format"]) != FORMAT:
-                raise ValueError(f"format {int(data['format'])}, expected {FORMAT} (remake it: python -m deploy.samples)")
-            samples = Samples(str(data["shape"]), data["pos"].astype(np.int64), data["pheromone"].astype(np.float64),
-                              str(data["made_with"]))
+                raise ValueError(
+                    f"format {int(data['format'])}, expected {FORMAT} (remake it: python -m deploy.samples)"
+                )
+            samples = Samples(
+                str(data["shape"]),
+                data["pos"].astype(np.int64),
+                data["pheromone"].astype(np.float64),
+                str(data["made_with"]),
+            )
     except (OSError, KeyError, ValueError) as exc:
         raise ValueError(f"sample set {path}: {exc}") from exc
     if samples.made_with != made_with(cfg):
-        raise ValueError(f"sample set {path}: made with {samples.made_with}, this config has {made_with(cfg)} "
-                         f"(remake it: python -m deploy.samples --out {path})")
+        raise ValueError(
+            f"sample set {path}: made with {samples.made_with}, this config has {made_with(cfg)} "
+            f"(remake it: python -m deploy.samples --out {path})"
+        )
     return samples
 
 

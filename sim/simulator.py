@@ -33,8 +33,9 @@ class Outcome:
 
 
 class Simulator:
-    def __init__(self, shape: Shape, cfg: SirlConfig, seeds, start: np.ndarray | None = None,
-                 pheromone: np.ndarray | None = None):
+    def __init__(
+        self, shape: Shape, cfg: SirlConfig, seeds, start: np.ndarray | None = None, pheromone: np.ndarray | None = None
+    ):
         """R = len(seeds) runs; `start` (R, N, 2) and `pheromone` (R, H, W) resume recorded
         configurations (training samples), else random starts and the initial map."""
         self.shape, self.cfg = shape, cfg
@@ -46,8 +47,11 @@ class Simulator:
         self.pos = np.asarray(start, dtype=np.int64).reshape(runs, -1, 2).copy()
         self.ids = np.arange(self.pos.shape[1], dtype=np.int64)
         self.alive = np.ones(self.pos.shape[:2], dtype=bool)
-        self.pheromone = (medium.initial_map(self.labeled, runs, cfg.medium) if pheromone is None
-                          else np.asarray(pheromone, dtype=np.float64).copy())
+        self.pheromone = (
+            medium.initial_map(self.labeled, runs, cfg.medium)
+            if pheromone is None
+            else np.asarray(pheromone, dtype=np.float64).copy()
+        )
         self.t = 0
 
     @property
@@ -58,13 +62,14 @@ class Simulator:
         return rules.similarity(self.labeled, self.pos, self.alive)
 
     def sense(self) -> View:
-        return sense(self.t, self.seeds, self.ids, self.pos, self.alive, self.occ, self.labeled,
-                     self.pheromone, self.cfg)
+        return sense(
+            self.t, self.seeds, self.ids, self.pos, self.alive, self.occ, self.labeled, self.pheromone, self.cfg
+        )
 
-    def advance(self, view: View, priority: np.ndarray, action: np.ndarray,
-                neighbourhood: Neighbourhood) -> Outcome:
+    def advance(self, view: View, priority: np.ndarray, action: np.ndarray, neighbourhood: Neighbourhood) -> Outcome:
         acted = rules.winners(priority, self.ids, view.block, view.alive, neighbourhood)
         action = np.where(acted, action, rules.STOP)
+        assert view.occ is not None  # the in-process view has the whole world
         new_pos, moved = rules.resolve_moves(view.pos, action, priority, self.ids, view.occ, view.alive)
         occupied = rules.occupancy(new_pos, self.alive, self.labeled.shape) != rules.EMPTY
         self.pheromone = medium.update(self.pheromone, occupied, self.labeled, self.cfg.medium)
@@ -79,7 +84,7 @@ class Simulator:
         priority, action = policy.decide(view)
         return view, priority, action, self.advance(view, priority, action, policy.neighbourhood)
 
-    def run(self, policy: Policy, steps: int, record: bool = False) -> "Trajectory":
+    def run(self, policy: Policy, steps: int, record: bool = False) -> Trajectory:
         si = np.zeros((len(self.seeds), steps))
         moves = np.zeros(len(self.seeds), dtype=np.int64)
         frames = [self.pos.copy()] if record else []
@@ -94,9 +99,9 @@ class Simulator:
 
 @dataclass
 class Trajectory:
-    si: np.ndarray               # (R, T) SI after each step
-    moves: np.ndarray            # (R,) successful moves in total
-    frames: np.ndarray | None    # (R, T + 1, N, 2) positions, when recorded
+    si: np.ndarray  # (R, T) SI after each step
+    moves: np.ndarray  # (R,) successful moves in total
+    frames: np.ndarray | None  # (R, T + 1, N, 2) positions, when recorded
 
     def steps_to(self, level: float) -> list[int | None]:
         """First step (1-based) at which SI reached `level`, per run; None if never."""

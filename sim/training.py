@@ -13,17 +13,27 @@ import torch
 from learning.federal import FederalAverager, WeightAverage
 from learning.learned import LearnedPolicy, Variant, inputs
 from learning.nets import Brain
-from learning.training import (TEST_SEED, Step, averages_at, behavior_loss, evaluation_loss, federal_step,
-                               round_draw, step_reward, syncs_targets)
-from step.sessions import Kind, session_neighbourhood
+from learning.training import (
+    TEST_SEED,
+    Step,
+    averages_at,
+    behavior_loss,
+    evaluation_loss,
+    federal_step,
+    round_draw,
+    step_reward,
+    syncs_targets,
+)
 from sim.samples import Samples
 from sim.simulator import Simulator
 from step.config import SirlConfig
+from step.sessions import Kind, session_neighbourhood
 from step.shapes import Shape
 
 
-def play(brain: Brain, variant: Variant, shape: Shape, cfg: SirlConfig, seeds, start, pheromone,
-         kind: Kind) -> Iterator[Step]:
+def play(
+    brain: Brain, variant: Variant, shape: Shape, cfg: SirlConfig, seeds, start, pheromone, kind: Kind
+) -> Iterator[Step]:
     """One session from recorded configurations, a step at a time (see the module
     docstring); the caller learns from each step before the next is played."""
     sim = Simulator(shape, cfg, seeds, start=start, pheromone=pheromone)
@@ -39,14 +49,18 @@ def play(brain: Brain, variant: Variant, shape: Shape, cfg: SirlConfig, seeds, s
         reward = step_reward(variant, cfg, view, out.pos, out.now_in, out.si - prev_si)
         view = sim.sense()
         x_next = inputs(view, variant)
-        yield Step(torch.from_numpy(x), torch.from_numpy(action).long(), torch.from_numpy(reward).float(),
-                   torch.from_numpy(x_next), torch.from_numpy(out.acted & ~done[:, None]).float())
+        yield Step(
+            torch.from_numpy(x),
+            torch.from_numpy(action).long(),
+            torch.from_numpy(reward).float(),
+            torch.from_numpy(x_next),
+            torch.from_numpy(out.acted & ~done[:, None]).float(),
+        )
         done |= out.si - si0 > 0
         prev_si = out.si
         x = x_next
         if done.all():
             return
-
 
 
 class Trainer:
@@ -65,13 +79,17 @@ class Trainer:
         tc = self.cfg.train
         idx, seeds = round_draw(self.seed, self.round, len(self.samples), tc.runs)
         args = (self.shape, self.cfg, seeds, self.samples.pos[idx], self.samples.pheromone[idx])
-        row = {"round": self.round}
+        row: dict[str, float] = {"round": self.round}
         if self.variant.evaluation:
-            losses = [self._learn(evaluation_loss(self.brain, step, tc.gamma2))
-                      for step in play(self.brain, self.variant, *args, kind=Kind.EVALUATION)]
+            losses = [
+                self._learn(evaluation_loss(self.brain, step, tc.gamma2))
+                for step in play(self.brain, self.variant, *args, kind=Kind.EVALUATION)
+            ]
             row.update(eval_loss=float(np.mean(losses)), eval_steps=len(losses))
-        losses = [self._learn(behavior_loss(self.brain, step, tc.gamma, tc.entropy))
-                  for step in play(self.brain, self.variant, *args, kind=Kind.BEHAVIOR)]
+        losses = [
+            self._learn(behavior_loss(self.brain, step, tc.gamma, tc.entropy))
+            for step in play(self.brain, self.variant, *args, kind=Kind.BEHAVIOR)
+        ]
         row.update(behavior_loss=float(np.mean(losses)), behavior_steps=len(losses), version=self.va.version)
         self.round += 1
         if syncs_targets(self.round, tc.target_period):

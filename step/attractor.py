@@ -8,17 +8,17 @@ underflows (a tiny c1), that window is redone in the log domain shifted by its m
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 
-from step.grid import window_offsets
 from step.config import SensingConfig
+from step.grid import window_offsets
 
 NONE = -1
 
 
-@lru_cache(maxsize=None)
+@cache
 def log_kernel(cfg: SensingConfig) -> np.ndarray:
     """log D(d) for every offset of the window: constant, since d depends on the offset only
     (cached, read-only)."""
@@ -29,7 +29,7 @@ def log_kernel(cfg: SensingConfig) -> np.ndarray:
     return out
 
 
-@lru_cache(maxsize=None)
+@cache
 def _kernel(cfg: SensingConfig, dtype: np.dtype) -> np.ndarray:
     side = 2 * cfg.radius + 1
     out = np.exp(log_kernel(cfg)).astype(dtype).reshape(side, side)

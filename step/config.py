@@ -42,7 +42,9 @@ class RewardConfig(_Strict):
     rho1: float = Field(6.0, ge=0, description="scale of the approach reward (eq. 9)")
     si_weight: float = Field(2.0, ge=0, description="weight of the agent's own share of dSI (times N)")
     inside_approach: Literal["always", "arrival"] = Field(
-        "arrival", description="eq. 9 for an agent in the labeled area: every step, or only the step reaching its attractor")
+        "arrival",
+        description="eq. 9 for an agent in the labeled area: every step, or only the step reaching its attractor",
+    )
     move_cost: float = Field(0.1, ge=0, description="subtracted from the reward of every move made")
     a3: float = Field(1.0, description="Table II: reward on entering the shape")
     b3: float = Field(10.0, description="Table II: weight of max(dSI, 0) inside the shape")
@@ -70,9 +72,15 @@ class TrainConfig(_Strict):
     max_grad_norm: float | None = Field(1.0, gt=0, description="the mean gradient is scaled down to this norm")
     t_max: int = Field(30, ge=1, description="longest session, in steps")
     target_period: int = Field(10, ge=1, description="rounds between target-net syncs")
-    average_from: float = Field(0.7, ge=0, le=1, description=(
-        "share of the rounds after which snapshots of the nets are averaged into the deployed nets (SWA); "
-        "1: the last nets"))
+    average_from: float = Field(
+        0.7,
+        ge=0,
+        le=1,
+        description=(
+            "share of the rounds after which snapshots of the nets are averaged into the deployed nets (SWA); "
+            "1: the last nets"
+        ),
+    )
     average_every: int = Field(10, ge=1, description="rounds between two snapshots of the average")
     rounds: int = Field(1000, ge=1, description="rounds of Algorithm 1 (1000: the bundled checkpoint)")
     runs: int = Field(16, ge=1, description="samples played side by side in one round")
@@ -89,7 +97,7 @@ class SirlConfig(_Strict):
     steps: int = Field(400, ge=1, description="test iterations (Algorithm 2)")
 
     @classmethod
-    def load(cls, path: str | Path | None) -> "SirlConfig":
+    def load(cls, path: str | Path | None) -> SirlConfig:
         """Read a JSON config (no path: the defaults); a bad file names itself and the field
         that is wrong."""
         if not path:

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
 
-@lru_cache(maxsize=None)
+@cache
 def window_offsets(radius: int) -> np.ndarray:
     """(K, 2) row/col offsets of the (2r+1)^2 window, row-major (K // 2 is the centre).
     Cached and read-only: an agent process asks for it every step."""
@@ -28,6 +28,6 @@ def windows(grid: np.ndarray, pos: np.ndarray, radius: int, fill=0) -> np.ndarra
     side = 2 * radius + 1
     runs, h, w = grid.shape
     padded = np.full((runs, h + 2 * radius, w + 2 * radius), fill, dtype=grid.dtype)
-    padded[:, radius:radius + h, radius:radius + w] = grid
+    padded[:, radius : radius + h, radius : radius + w] = grid
     view = sliding_window_view(padded, (side, side), axis=(1, 2))
     return view[np.arange(grid.shape[0])[:, None], pos[..., 0], pos[..., 1]]

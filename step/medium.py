@@ -29,7 +29,7 @@ def _ring_sum(grid: np.ndarray) -> np.ndarray:
     padded = np.pad(grid, [(0, 0)] * (grid.ndim - 2) + [(1, 1), (1, 1)])
     out = np.zeros_like(grid)
     for dr, dc in RING:
-        out += padded[..., 1 + dr: 1 + dr + h, 1 + dc: 1 + dc + w]
+        out += padded[..., 1 + dr : 1 + dr + h, 1 + dc : 1 + dc + w]
     return out
 
 

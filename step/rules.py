@@ -69,8 +69,9 @@ def outranks(priority, ids, their_p, their_id, present) -> np.ndarray:
     return ~(present & beaten).any(axis=-1)
 
 
-def winners(priority: np.ndarray, ids: np.ndarray, block: np.ndarray, alive: np.ndarray,
-            neighbourhood: Neighbourhood) -> np.ndarray:
+def winners(
+    priority: np.ndarray, ids: np.ndarray, block: np.ndarray, alive: np.ndarray, neighbourhood: Neighbourhood
+) -> np.ndarray:
     """Conflict avoidance: an alive agent acts iff it outranks every neighbour it has."""
     if neighbourhood == "none":
         return alive.copy()
@@ -82,8 +83,9 @@ def winners(priority: np.ndarray, ids: np.ndarray, block: np.ndarray, alive: np.
     return alive & outranks(mine, np.broadcast_to(ids, alive.shape), their_p, ids[safe], present)
 
 
-def resolve_moves(pos: np.ndarray, action: np.ndarray, priority: np.ndarray, ids: np.ndarray,
-                  occ: np.ndarray, alive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def resolve_moves(
+    pos: np.ndarray, action: np.ndarray, priority: np.ndarray, ids: np.ndarray, occ: np.ndarray, alive: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """All moves of a step at once. A move succeeds when its target is on the grid, free at
     the start of the step, and the mover outranks every other claimant of that cell.
 
@@ -134,8 +136,7 @@ def si_share(was_in: np.ndarray, now_in: np.ndarray) -> np.ndarray:
     return now_in.astype(np.float64) - was_in
 
 
-def medium_reward(prev_pos, new_pos, attractor, has_attractor, was_in, now_in, radius,
-                  cfg: RewardConfig) -> np.ndarray:
+def medium_reward(prev_pos, new_pos, attractor, has_attractor, was_in, now_in, radius, cfg: RewardConfig) -> np.ndarray:
     """Each agent's reward for one step of the stigmergic methods: eq. 9, plus si_weight
     times its share of N * dSI, minus move_cost for a move it made.
 

@@ -14,14 +14,14 @@ class Kind(StrEnum):
     """The two sessions of a round of Algorithm 1."""
 
     EVALUATION = "evaluation"  # the Behavior Module frozen and greedy; V_e learns
-    BEHAVIOR = "behavior"      # the Evaluation Module frozen; policy and V_b learn
+    BEHAVIOR = "behavior"  # the Evaluation Module frozen; policy and V_b learn
 
 
 class Phase(StrEnum):
     """Where a session played over the bus stands (transport.wire.Session)."""
 
     PLACE = "place"  # the sample's configuration is laid out; nobody moves
-    ACT = "act"      # one step of the session
+    ACT = "act"  # one step of the session
     LEARN = "learn"  # the session ended with the previous step: learn from it, nobody acts
 
 

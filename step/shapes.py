@@ -58,7 +58,7 @@ def read_idx(path: str | Path) -> np.ndarray:
     header = 4 + 4 * ndim
     if ndim == 0 or len(raw) < header:
         raise ShapeError(f"{path}: truncated IDX header")
-    dims = tuple(int.from_bytes(raw[4 + 4 * i: 8 + 4 * i], "big") for i in range(ndim))
+    dims = tuple(int.from_bytes(raw[4 + 4 * i : 8 + 4 * i], "big") for i in range(ndim))
     if len(raw) - header != int(np.prod(dims)):
         raise ShapeError(f"{path}: IDX body holds {len(raw) - header} bytes, dims {dims} need {int(np.prod(dims))}")
     return np.frombuffer(raw, dtype=np.uint8, offset=header).reshape(dims)
@@ -101,7 +101,9 @@ def _mnist(index: int, mnist_dir: str | Path | None) -> np.ndarray:
     table = shipped()
     hit = np.flatnonzero(table["index"] == index)
     if hit.size == 0:
-        raise ShapeError(f"mnist:{index} is not shipped with the project; pass --mnist-dir DIR holding the t10k IDX files")
+        raise ShapeError(
+            f"mnist:{index} is not shipped with the project; pass --mnist-dir DIR holding the t10k IDX files"
+        )
     return table["labeled"][hit[0]]
 
 
@@ -162,5 +164,7 @@ def validate(shape: Shape, agents: int | None = None) -> Shape:
     if shape.agents == 0:
         raise ShapeError(f"shape {shape.name}: no labeled cell (nothing to form)")
     if count >= cells:
-        raise ShapeError(f"shape {shape.name}: {count} agents do not fit a {shape.grid[0]}x{shape.grid[1]} grid with a free cell")
+        raise ShapeError(
+            f"shape {shape.name}: {count} agents do not fit a {shape.grid[0]}x{shape.grid[1]} grid with a free cell"
+        )
     return shape

@@ -12,10 +12,9 @@ from typing import Protocol
 import numpy as np
 
 from step import attractor as attr
-from step import rng, rules
+from step import medium, rng, rules
 from step.config import Neighbourhood, SirlConfig
 from step.grid import window_offsets, windows
-from step import medium
 from step.state import local_state
 
 
@@ -32,24 +31,37 @@ class View:
     Build it with `View.perceived`."""
 
     step: int
-    seeds: np.ndarray        # (R,)
-    ids: np.ndarray          # (N,)
-    pos: np.ndarray          # (R, N, 2)
-    alive: np.ndarray        # (R, N)
-    occ: np.ndarray | None   # (R, H, W) agent index or EMPTY
-    block: np.ndarray        # (R, N, 9) agent index in each 3x3 block (rules.around)
-    labeled: np.ndarray      # (H, W)
+    seeds: np.ndarray  # (R,)
+    ids: np.ndarray  # (N,)
+    pos: np.ndarray  # (R, N, 2)
+    alive: np.ndarray  # (R, N)
+    occ: np.ndarray | None  # (R, H, W) agent index or EMPTY
+    block: np.ndarray  # (R, N, 9) agent index in each 3x3 block (rules.around)
+    labeled: np.ndarray  # (H, W)
     pheromone: np.ndarray | None  # (R, H, W)
-    attractor: np.ndarray    # (R, N, 2) absolute cell, valid where has_attractor
+    attractor: np.ndarray  # (R, N, 2) absolute cell, valid where has_attractor
     has_attractor: np.ndarray
-    nbrs: np.ndarray         # (R, N, 4)
-    inside: np.ndarray       # (R, N) standing in the labeled area
-    state: np.ndarray        # (R, N, 7) float32
+    nbrs: np.ndarray  # (R, N, 4)
+    inside: np.ndarray  # (R, N) standing in the labeled area
+    state: np.ndarray  # (R, N, 7) float32
     radius: int
 
     @classmethod
-    def perceived(cls, *, step: int, seeds, ids, pos, block, window, labeled, cfg: SirlConfig,
-                  alive=None, occ=None, pheromone=None) -> "View":
+    def perceived(
+        cls,
+        *,
+        step: int,
+        seeds,
+        ids,
+        pos,
+        block,
+        window,
+        labeled,
+        cfg: SirlConfig,
+        alive=None,
+        occ=None,
+        pheromone=None,
+    ) -> View:
         """The view of agents that sense `block` (R, N, 9, rules.around) and `window`
         (R, N, side, side, candidate pheromone) at `pos` (R, N, 2) on the map `labeled`:
         their labeled bit, then `perceive`. `alive` defaults to every agent; `occ` and
@@ -57,9 +69,23 @@ class View:
         alive = np.ones(np.shape(pos)[:2], dtype=bool) if alive is None else alive
         inside = rules.on_labeled(labeled, pos)
         target, has, nbrs, state = perceive(step, seeds, ids, pos, alive, block, inside, window, cfg)
-        return cls(step=step, seeds=seeds, ids=ids, pos=pos, alive=alive, occ=occ, block=block, labeled=labeled,
-                   pheromone=pheromone, attractor=target, has_attractor=has, nbrs=nbrs, inside=inside,
-                   state=state, radius=cfg.sensing.radius)
+        return cls(
+            step=step,
+            seeds=seeds,
+            ids=ids,
+            pos=pos,
+            alive=alive,
+            occ=occ,
+            block=block,
+            labeled=labeled,
+            pheromone=pheromone,
+            attractor=target,
+            has_attractor=has,
+            nbrs=nbrs,
+            inside=inside,
+            state=state,
+            radius=cfg.sensing.radius,
+        )
 
     def uniform(self, stream: int) -> np.ndarray:
         """(R, N): every agent's draw of `stream` this step, from (run seed, id, step)."""
@@ -93,5 +119,16 @@ def perceive(step: int, seeds, ids, pos, alive, block, inside, window, cfg: Sirl
 def sense(step, seeds, ids, pos, alive, occ, labeled, pheromone, cfg: SirlConfig) -> View:
     """Every alive agent's view of this step, from the whole world (in-process backend)."""
     window = windows(medium.candidates(pheromone, occ != rules.EMPTY), pos, cfg.sensing.radius)
-    return View.perceived(step=step, seeds=seeds, ids=ids, pos=pos, block=rules.around(occ, pos), window=window,
-                          labeled=labeled, cfg=cfg, alive=alive, occ=occ, pheromone=pheromone)
+    return View.perceived(
+        step=step,
+        seeds=seeds,
+        ids=ids,
+        pos=pos,
+        block=rules.around(occ, pos),
+        window=window,
+        labeled=labeled,
+        cfg=cfg,
+        alive=alive,
+        occ=occ,
+        pheromone=pheromone,
+    )

@@ -7,14 +7,14 @@ import math
 import numpy as np
 import pytest
 
+from learning.handset import DC
+from sim.simulator import Simulator
 from step import attractor as attr
 from step import medium, rng, rules
 from step.config import SensingConfig, SirlConfig
 from step.grid import window_offsets, windows
-from step.view import View
 from step.shapes import load_shape
-from sim.simulator import Simulator
-from learning.handset import DC
+from step.view import View
 
 R2 = SensingConfig(radius=2)  # a2 = 1, b2 = 0, c1 = 0.25: D = exp(-2 (dr^2 + dc^2))
 
@@ -51,8 +51,8 @@ def test_log_kernel_by_hand() -> None:
     assert k[0, 2] == pytest.approx(-8) and k[0, 0] == pytest.approx(-16)
     cfg = SensingConfig(radius=2, a2=3.0, b2=0.5, c1=0.5)
     k = attr.log_kernel(cfg).reshape(5, 5)
-    assert k[1, 2] == pytest.approx(math.log(3.0))                      # d = 0.5 = b2
-    assert k[2, 2] == pytest.approx(math.log(3.0) - 0.25 / 0.5)         # d = 0
+    assert k[1, 2] == pytest.approx(math.log(3.0))  # d = 0.5 = b2
+    assert k[2, 2] == pytest.approx(math.log(3.0) - 0.25 / 0.5)  # d = 0
     assert k[3, 1] == pytest.approx(math.log(3.0) - (math.sqrt(2) / 2 - 0.5) ** 2 / 0.5)
 
 
@@ -86,7 +86,7 @@ def test_choose_inverse_cdf_edges() -> None:
     window = np.stack([_window(CELLS)] * 3)
     pick = attr.choose(window, np.array([0.0, 1 - 2**-53, 0.5]), R2)
     assert pick[0] == flat(-2, -2)  # the first positive cell in row-major order
-    assert pick[1] == flat(1, 1)    # the last one
+    assert pick[1] == flat(1, 1)  # the last one
     p = _hand()
     assert (p[pick] > 0).all()
     # leading zero rows and cells: row 0 empty, row 1 starts with zeros
@@ -112,11 +112,12 @@ def test_choose_batched_equals_one_agent_at_a_time() -> None:
     """The simulator draws for (R, N) windows at once, an agent process for one: same picks."""
     gen = np.random.default_rng(5)
     cfg = SensingConfig(radius=5)
-    window = (gen.random((4, 300, 11, 11)) * (gen.random((4, 300, 11, 11)) < 0.2))
+    window = gen.random((4, 300, 11, 11)) * (gen.random((4, 300, 11, 11)) < 0.2)
     u = gen.random((4, 300))
     batched = attr.choose(window, u, cfg)
-    one = np.array([[attr.choose(window[r, n][None, None], u[r, n][None, None], cfg)[0, 0] for n in range(300)]
-                    for r in range(4)])
+    one = np.array(
+        [[attr.choose(window[r, n][None, None], u[r, n][None, None], cfg)[0, 0] for n in range(300)] for r in range(4)]
+    )
     assert (batched == one).all()
 
 
@@ -180,9 +181,16 @@ def test_one_agent_view_equals_its_row_of_the_simulators() -> None:
     window = windows(medium.candidates(view.pheromone, view.occ != rules.EMPTY), view.pos, cfg.sensing.radius)
     for r in range(2):
         for i in range(0, shape.agents, 7):
-            one = View.perceived(step=view.step, seeds=view.seeds[r:r + 1], ids=view.ids[i:i + 1],
-                                 pos=view.pos[r:r + 1, i:i + 1], block=view.block[r:r + 1, i:i + 1],
-                                 window=window[r:r + 1, i:i + 1], labeled=shape.labeled, cfg=cfg)
+            one = View.perceived(
+                step=view.step,
+                seeds=view.seeds[r : r + 1],
+                ids=view.ids[i : i + 1],
+                pos=view.pos[r : r + 1, i : i + 1],
+                block=view.block[r : r + 1, i : i + 1],
+                window=window[r : r + 1, i : i + 1],
+                labeled=shape.labeled,
+                cfg=cfg,
+            )
             assert one.occ is None and one.pheromone is None and one.alive.tolist() == [[True]]
             for field in ("attractor", "has_attractor", "nbrs", "inside", "state"):
                 np.testing.assert_array_equal(getattr(one, field)[0, 0], getattr(view, field)[r, i], err_msg=field)

@@ -8,19 +8,29 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from learning.handset import DC, DC_PRIORITY, RandomWalk, random_actions, step_toward
 from deploy.evaluate import evaluate
-from sim.methods import MethodError, make_policy, names
-from step import rules
+from learning.handset import DC, DC_PRIORITY, RandomWalk, random_actions, step_toward
 from sim.central import CS, Oracle, greedy_fill
+from sim.methods import MethodError, make_policy, names
+from sim.simulator import Simulator
+from step import rules
 from step.config import SirlConfig
 from step.rules import DOWN, LEFT, RIGHT, STOP, UP
 from step.shapes import Shape, load_shape
-from sim.simulator import Simulator
 
 # Table IV of the paper, as written there: (occupied 4-neighbours, inside) -> priority
-TABLE_IV = {(4, True): 0, (4, False): 0, (3, True): 4, (3, False): 12, (2, True): 8, (2, False): 8,
-            (1, True): 8, (1, False): 12, (0, True): 12, (0, False): 12}
+TABLE_IV = {
+    (4, True): 0,
+    (4, False): 0,
+    (3, True): 4,
+    (3, False): 12,
+    (2, True): 8,
+    (2, False): 8,
+    (1, True): 8,
+    (1, False): 12,
+    (0, True): 12,
+    (0, False): 12,
+}
 FOUR = [(-1, 0), (0, 1), (1, 0), (0, -1)]
 
 
@@ -63,12 +73,12 @@ def _toward(delta, blocked=(), circle=False) -> int:
 
 def test_step_toward() -> None:
     assert _toward((-3, 1)) == UP and _toward((1, -3)) == LEFT and _toward((0, 2)) == RIGHT
-    assert _toward((2, 2)) == DOWN                        # equal axes: the row first
+    assert _toward((2, 2)) == DOWN  # equal axes: the row first
     assert _toward((0, 0)) == STOP and _toward((0, 0), circle=True) == STOP
-    assert _toward((-3, 1), blocked=[UP]) == RIGHT        # the shorter axis next
+    assert _toward((-3, 1), blocked=[UP]) == RIGHT  # the shorter axis next
     assert _toward((-3, 1), blocked=[UP, RIGHT]) == STOP
     assert _toward((-3, 1), blocked=[UP, RIGHT], circle=True) == DOWN  # clockwise from Up
-    assert _toward((-3, 0), blocked=[UP]) == STOP         # no shorter axis to use
+    assert _toward((-3, 0), blocked=[UP]) == STOP  # no shorter axis to use
     assert _toward((-3, 0), blocked=[UP], circle=True) == RIGHT
     assert _toward((0, -2), blocked=[LEFT, UP], circle=True) == RIGHT
     assert _toward((1, 0), blocked=[DOWN, LEFT, UP, RIGHT], circle=True) == STOP

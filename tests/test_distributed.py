@@ -23,14 +23,26 @@ import numpy as np
 import pytest
 
 from sim.methods import make_policy
+from sim.simulator import Simulator
 from step.config import SirlConfig
 from step.shapes import load_shape
-from sim.simulator import Simulator
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
-SMALL = "\n".join(["..........", "..####....", "..#..#....", "..#..#....", "..####....",
-                   ".....#....", ".....#....", "..####....", "..........", ".........."])
+SMALL = "\n".join(
+    [
+        "..........",
+        "..####....",
+        "..#..#....",
+        "..#..#....",
+        "..####....",
+        ".....#....",
+        ".....#....",
+        "..####....",
+        "..........",
+        "..........",
+    ]
+)
 
 
 class Swarm:
@@ -42,10 +54,30 @@ class Swarm:
         self.shape = f"txt:{tmp / 'small.txt'}"
         self.report = tmp / "report.json"
         self.proc = subprocess.Popen(
-            [PY, str(ROOT / "deploy/run_swarm.py"), "--swarm", self.name, "--shape", self.shape,
-             "--steps", str(steps), "--quiet", "--every", str(every), "--report", str(self.report),
-             "--method", "dc", *extra],  # a later --method in extra wins
-            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+            [
+                PY,
+                str(ROOT / "deploy/run_swarm.py"),
+                "--swarm",
+                self.name,
+                "--shape",
+                self.shape,
+                "--steps",
+                str(steps),
+                "--quiet",
+                "--every",
+                str(every),
+                "--report",
+                str(self.report),
+                "--method",
+                "dc",
+                *extra,
+            ],  # a later --method in extra wins
+            cwd=ROOT,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+            start_new_session=True,
+        )
         self.step, self.lines = -1, []
         threading.Thread(target=self._read, daemon=True).start()
 
@@ -63,8 +95,13 @@ class Swarm:
             time.sleep(0.05)
 
     def ctl(self, *args: str) -> str:
-        out = subprocess.run([PY, "-m", "deploy.swarmctl", "--swarm", self.name, *args], cwd=ROOT,
-                             capture_output=True, text=True, timeout=30)
+        out = subprocess.run(
+            [PY, "-m", "deploy.swarmctl", "--swarm", self.name, *args],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
         assert out.returncode == 0, out.stderr
         return out.stdout
 
@@ -111,6 +148,7 @@ def swarm(tmp_path):
     def start(steps, *extra, every=5):
         made.append(Swarm(tmp_path, steps, *extra, every=every))
         return made[-1]
+
     yield start
     for s in made:
         s.kill_all()
@@ -149,10 +187,10 @@ def test_federal_training_over_the_bus_equals_in_process(swarm, tmp_path):
     sessions play the same steps and the weights end where the in-process trainer's do."""
     import torch
 
-    from learning.learned import VARIANTS
-    from sim.training import Trainer
-    from sim import samples as sample_set
     from learning import checkpoint
+    from learning.learned import VARIANTS
+    from sim import samples as sample_set
+    from sim.training import Trainer
 
     (tmp_path / "small.txt").write_text(SMALL)
     cfg = SirlConfig.model_validate({"train": {"runs": 1, "t_max": 6}})
@@ -160,8 +198,22 @@ def test_federal_training_over_the_bus_equals_in_process(swarm, tmp_path):
     shape = load_shape(f"txt:{tmp_path / 'small.txt'}")
     samples = sample_set.generate(0, cfg, shape.name, runs=2, steps=40, every=4)
     sample_set.save(samples, tmp_path / "samples.npz", 0)
-    s = swarm(1, "--train", "--method", "sirl", "--rounds", "3", "--samples", str(tmp_path / "samples.npz"),
-              "--config", str(tmp_path / "cfg.json"), "--out", str(tmp_path / "out"), "--seed", "4")
+    s = swarm(
+        1,
+        "--train",
+        "--method",
+        "sirl",
+        "--rounds",
+        "3",
+        "--samples",
+        str(tmp_path / "samples.npz"),
+        "--config",
+        str(tmp_path / "cfg.json"),
+        "--out",
+        str(tmp_path / "out"),
+        "--seed",
+        "4",
+    )
     report = s.finish()
     trainer = Trainer(VARIANTS["sirl"], cfg, sample_set.load(tmp_path / "samples.npz", cfg), shape, 4)
     rows = [trainer.play_round() for _ in range(3)]
@@ -193,8 +245,8 @@ def test_kill_and_add_agents_mid_run(swarm):
     ids_per_step = [[p[0] for p in step] for step in report["positions"]]
     assert sorted(ids_per_step[-1]) == sorted(set(range(20)) - {3, 7, 11})
     for step, ids in zip(report["positions"], ids_per_step):
-        assert len(set(ids)) == len(ids)                                  # nobody duplicated
-        assert len({(r, c) for _, r, c in step}) == len(step)             # one agent per cell
+        assert len(set(ids)) == len(ids)  # nobody duplicated
+        assert len({(r, c) for _, r, c in step}) == len(step)  # one agent per cell
     last_seen = {i: max(t for t, ids in enumerate(ids_per_step) if i in ids) for i in (3, 7, 11)}
     assert all(t < len(ids_per_step) - 1 for t in last_seen.values())
     assert report["final_si"] > 0.5
@@ -211,8 +263,14 @@ def spray(swarm_name: str, rows: int, cols: int) -> None:
     from transport import bus, wire
 
     keys = wire.Keys(swarm_name)
-    garbage = [b"", b"\xff\x00garbage", msgpack.packb([1, 2]), msgpack.packb({"v": 9}),
-               msgpack.packb({"v": 1, "step": -4, "id": "x"}), os.urandom(3000)]
+    garbage = [
+        b"",
+        b"\xff\x00garbage",
+        msgpack.packb([1, 2]),
+        msgpack.packb({"v": 9}),
+        msgpack.packb({"v": 1, "step": -4, "id": "x"}),
+        os.urandom(3000),
+    ]
     session = zenoh.open(bus.client_config(bus.read_endpoint(swarm_name)))
     try:
         subs = [keys.tick(), keys.intent(), keys.event("left"), keys.event("joined"), keys.weights(), keys.stop()]
@@ -234,14 +292,23 @@ def spray(swarm_name: str, rows: int, cols: int) -> None:
 def test_garbage_on_every_key_is_dropped(swarm):
     s = swarm(100000, "--record", "--seed", "1", every=10)  # stopped with Ctrl-C after the spray
     s.wait_step(10)
-    out = subprocess.run([PY, "-c", f"import sys; sys.path.insert(0, {str(ROOT / 'tests')!r}); "
-                                    f"from test_distributed import spray; spray({s.name!r}, 10, 10)"],
-                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    out = subprocess.run(
+        [
+            PY,
+            "-c",
+            f"import sys; sys.path.insert(0, {str(ROOT / 'tests')!r}); "
+            f"from test_distributed import spray; spray({s.name!r}, 10, 10)",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert out.returncode == 0, out.stderr
     assert s.proc.poll() is None and len(s.agents()) == 18
     after = s.step
-    s.wait_step(after + 20)   # still stepping
-    report = s.interrupt()    # its load snapshot is taken after the spray
+    s.wait_step(after + 20)  # still stepping
+    report = s.interrupt()  # its load snapshot is taken after the spray
     by = report["message_load"]["by_key_class"]
     for cls in ("tick", "intent", "coord", "sense", "info", "weights", "ctl", "grad"):
         assert by[cls]["dropped"] > 0, (cls, by.get(cls))

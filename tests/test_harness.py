@@ -19,9 +19,26 @@ from step.config import SirlConfig
 from step.shapes import Shape, load_shape
 from transport import events, wire
 
-SMALL = Shape("small", np.array([[c == "#" for c in row] for row in [
-    "..........", "..####....", "..#..#....", "..#..#....", "..####....",
-    ".....#....", ".....#....", "..####....", "..........", ".........."]]))
+SMALL = Shape(
+    "small",
+    np.array(
+        [
+            [c == "#" for c in row]
+            for row in [
+                "..........",
+                "..####....",
+                "..#..#....",
+                "..#..#....",
+                "..####....",
+                ".....#....",
+                ".....#....",
+                "..####....",
+                "..........",
+                "..........",
+            ]
+        ]
+    ),
+)
 
 
 def simulated(shape: Shape, method: str, seed: int, steps: int):
@@ -130,8 +147,13 @@ def test_garbage_is_counted_and_queries_without_a_server_answer_empty():
     assert echo.heard == [] and bus.procs["echo"].counters.table["tick"][wire.DROPPED] == 1
     asker = Echo(bus.keys)
     bus.add("asker", asker)
-    bus._execute(bus.procs["asker"], [events.Ask(bus.keys.weights_latest(), wire.Empty(), wire.Weights),
-                                      events.Ask(bus.keys.info(), wire.Empty(), wire.Killed)])
+    bus._execute(
+        bus.procs["asker"],
+        [
+            events.Ask(bus.keys.weights_latest(), wire.Empty(), wire.Weights),
+            events.Ask(bus.keys.info(), wire.Empty(), wire.Killed),
+        ],
+    )
     bus.run(lambda: False)
     answers = [e for e in asker.heard if isinstance(e, events.Answered)]
     assert answers[0] == events.Answered(bus.keys.weights_latest(), None)

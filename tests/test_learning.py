@@ -6,24 +6,26 @@ import numpy as np
 import pytest
 import torch
 
+from learning import checkpoint
+from learning.federal import FederalAverager, WeightAverage
 from learning.handset import random_actions
 from learning.learned import VARIANTS, LearnedPolicy, inputs
 from learning.nets import Brain
-from sim.training import Trainer
 from sim import samples as sample_set
 from sim.methods import MethodError, make_policy
-from learning import checkpoint
-from learning.federal import FederalAverager, WeightAverage
+from sim.simulator import Simulator
+from sim.training import Trainer
+from step import rules
 from step.config import NetConfig, SirlConfig
 from step.shapes import Shape, load_shape
-from step import rules
-from sim.simulator import Simulator
 
 
 def test_federal_update_is_the_hand_computed_momentum_step():
     va = FederalAverager({"w": torch.tensor([1.0, -2.0]), "b": torch.tensor([0.5])}, lr=0.1, momentum=0.9)
-    grads = [{"w": torch.tensor([1.0, 3.0]), "b": torch.tensor([2.0])},
-             {"w": torch.tensor([3.0, -1.0]), "b": torch.tensor([0.0])}]
+    grads = [
+        {"w": torch.tensor([1.0, 3.0]), "b": torch.tensor([2.0])},
+        {"w": torch.tensor([3.0, -1.0]), "b": torch.tensor([0.0])},
+    ]
     va.apply(grads)  # mean g: w (2, 1), b (1); v = -0.1 g; theta += v
     assert torch.allclose(va.params["w"], torch.tensor([0.8, -2.1]))
     assert torch.allclose(va.params["b"], torch.tensor([0.4]))
@@ -89,8 +91,17 @@ def small_trainer(tmp_path, method="sirl", seed=0, **train) -> Trainer:
 
 
 def save(tr: Trainer, path):
-    checkpoint.save(path, method=tr.variant.name, cfg=tr.cfg, brain=tr.brain, va=tr.va, round=tr.round,
-                    seed=tr.seed, command="test", average=tr.average)
+    checkpoint.save(
+        path,
+        method=tr.variant.name,
+        cfg=tr.cfg,
+        brain=tr.brain,
+        va=tr.va,
+        round=tr.round,
+        seed=tr.seed,
+        command="test",
+        average=tr.average,
+    )
 
 
 def test_checkpoint_round_trip_and_resume_equals_uninterrupted(tmp_path):
@@ -184,7 +195,9 @@ def test_bad_checkpoints_are_refused_with_the_reason(tmp_path):
     wider = SirlConfig.model_validate({**tr.cfg.model_dump(), "sensing": {"radius": tr.cfg.sensing.radius - 1}})
     with pytest.raises(checkpoint.CheckpointError, match="trained with sensing"):  # its inputs would mean else
         checkpoint.policy(tmp_path / "ok.pt", "sirl", wider)
-    coarser = SirlConfig.model_validate({**tr.cfg.model_dump(), "net": {**tr.cfg.net.model_dump(), "offset_scale": 12.0}})
+    coarser = SirlConfig.model_validate(
+        {**tr.cfg.model_dump(), "net": {**tr.cfg.net.model_dump(), "offset_scale": 12.0}}
+    )
     with pytest.raises(checkpoint.CheckpointError, match="trained with net"):
         checkpoint.policy(tmp_path / "ok.pt", "sirl", coarser)
     assert checkpoint.policy(tmp_path / "ok.pt", "sirl", tr.cfg).variant.name == "sirl"

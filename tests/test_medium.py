@@ -26,19 +26,21 @@ def test_update_by_hand() -> None:
     # A (1,1) and B (1,2) inside and side by side; C (2,3) outside; D (4,0) inside, a corner
     occupied = _grid([(1, 1), (1, 2), (2, 3), (4, 0)])
     before = np.zeros((5, 5))
-    before[0, 4] = 3.0   # free, far: untouched
-    before[2, 2] = 1.0   # free labeled cell: gets diffusion from A and B, no decay
-    before[2, 3] = 1.5   # C's cell
+    before[0, 4] = 3.0  # free, far: untouched
+    before[2, 2] = 1.0  # free labeled cell: gets diffusion from A and B, no decay
+    before[2, 3] = 1.5  # C's cell
     # 1. deposits: A and B add 2 at their cells and 0.5 on their rings; D adds 2 and 0.5
     #    on the 3 ring cells inside the grid. Sums: (0,1) (0,2) (2,1) get 0.5 from both.
     # 2. C's cell: (1.5 + 0.5 from B) * b1 = 1.0.   3. decay 0.9 on A, B, C, D.
-    expected = np.array([
-        [0.5, 1.0, 1.0, 0.5, 3.0],
-        [0.5, (2 + 0.5) * 0.9, (2 + 0.5) * 0.9, 0.5, 0.0],
-        [0.5, 1.0, 1.0 + 0.5 + 0.5, 1.0 * 0.9, 0.0],
-        [0.5, 0.5, 0.0, 0.0, 0.0],
-        [2 * 0.9, 0.5, 0.0, 0.0, 0.0],
-    ])
+    expected = np.array(
+        [
+            [0.5, 1.0, 1.0, 0.5, 3.0],
+            [0.5, (2 + 0.5) * 0.9, (2 + 0.5) * 0.9, 0.5, 0.0],
+            [0.5, 1.0, 1.0 + 0.5 + 0.5, 1.0 * 0.9, 0.0],
+            [0.5, 0.5, 0.0, 0.0, 0.0],
+            [2 * 0.9, 0.5, 0.0, 0.0, 0.0],
+        ]
+    )
     got = medium.update(before[None], occupied[None], labeled, CFG)
     np.testing.assert_allclose(got[0], expected, rtol=0, atol=1e-12)
     assert before[2, 3] == 1.5, "update must not write into its input"

@@ -36,7 +36,11 @@ def test_registry_order_and_kinds():
     assert methods.learned() == ["sirl", "sirl-a", "sirl-ws", "irl", "jl", "irl-o", "jl-o"]
     assert methods.baselines() == ["dc", "cs", "oracle", "random"]
     assert {m.name: m.kind for m in methods.METHODS if not m.learned} == {
-        "dc": "hand-set", "cs": "central", "oracle": "central", "random": "hand-set"}
+        "dc": "hand-set",
+        "cs": "central",
+        "oracle": "central",
+        "random": "hand-set",
+    }
     assert sorted(methods.names()) == sorted(m.name for m in methods.METHODS)
     assert len({m.name for m in methods.METHODS}) == len(methods.METHODS)
 
@@ -90,8 +94,11 @@ def test_agent_process_refuses_central_and_block_input_methods():
 
 
 def test_unknown_method_names_the_choices():
-    for call in (lambda: make_policy("sirl-zz"), lambda: methods.get("sirl-zz"),
-                 lambda: make_agent_policy("sirl-zz", NetConfig())):
+    for call in (
+        lambda: make_policy("sirl-zz"),
+        lambda: methods.get("sirl-zz"),
+        lambda: make_agent_policy("sirl-zz", NetConfig()),
+    ):
         with pytest.raises(MethodError, match="'sirl-zz': unknown; choose from cs, dc, oracle, random, irl") as err:
             call()
         assert all(name in str(err.value) for name in methods.names())

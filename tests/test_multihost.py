@@ -19,7 +19,6 @@ import uuid
 from pathlib import Path
 
 import pytest
-
 from test_distributed import SMALL
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -53,9 +52,19 @@ def hosts():
     procs: list[subprocess.Popen] = []
 
     def start(ns: str, *cmd: str, **kw) -> subprocess.Popen:
-        procs.append(subprocess.Popen(["ip", "netns", "exec", ns, PY, *cmd], cwd=ROOT, start_new_session=True,
-                                      stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, **kw))
+        procs.append(
+            subprocess.Popen(
+                ["ip", "netns", "exec", ns, PY, *cmd],
+                cwd=ROOT,
+                start_new_session=True,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE,
+                text=True,
+                **kw,
+            )
+        )
         return procs[-1]
+
     yield a, b, start
     for p in procs:
         try:
@@ -71,16 +80,42 @@ def test_swarm_spans_two_hosts(hosts, tmp_path):
     a, b, start = hosts
     (tmp_path / "small.txt").write_text(SMALL)
     name, report_path = f"m{uuid.uuid4().hex[:6]}", tmp_path / "report.json"
-    swarm = start(a, "deploy/run_swarm.py", "--swarm", name, "--shape", f"txt:{tmp_path / 'small.txt'}",
-                  "--method", "dc", "--steps", "500", "--record", "--quiet", "--every", "5",
-                  "--listen", f"tcp/{A_IP}:{PORT}", "--report", str(report_path))
+    swarm = start(
+        a,
+        "deploy/run_swarm.py",
+        "--swarm",
+        name,
+        "--shape",
+        f"txt:{tmp_path / 'small.txt'}",
+        "--method",
+        "dc",
+        "--steps",
+        "500",
+        "--record",
+        "--quiet",
+        "--every",
+        "5",
+        "--listen",
+        f"tcp/{A_IP}:{PORT}",
+        "--report",
+        str(report_path),
+    )
     start(b, "-m", "deploy.router", "--listen", f"tcp/127.0.0.1:{PORT}", "--connect", f"tcp/{A_IP}:{PORT}")
-    remote = {i: start(b, "-m", "agent", "--connect", f"tcp/127.0.0.1:{PORT}", "--swarm", name, "--id", str(i),
-                       "--method", "dc") for i in (100, 101, 102)}
+    remote = {
+        i: start(
+            b, "-m", "agent", "--connect", f"tcp/127.0.0.1:{PORT}", "--swarm", name, "--id", str(i), "--method", "dc"
+        )
+        for i in (100, 101, 102)
+    }
 
     def listed() -> set[int]:
-        out = subprocess.run(["ip", "netns", "exec", a, PY, "-m", "deploy.swarmctl", "--swarm", name, "ls"],
-                             cwd=ROOT, capture_output=True, text=True, timeout=30)
+        out = subprocess.run(
+            ["ip", "netns", "exec", a, PY, "-m", "deploy.swarmctl", "--swarm", name, "ls"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
         return {int(x) for x in re.findall(r"agent (\d+) pid", out.stdout)}
 
     deadline = time.monotonic() + 90

@@ -10,12 +10,12 @@ import pytest
 from pettingzoo.test import parallel_api_test
 
 from learning.handset import DC
-from step import rules
 from sim.central import Oracle
-from step.config import RewardConfig, SirlConfig
 from sim.pettingzoo_env import SirlParallelEnv, parallel_env
-from step.shapes import load_shape
 from sim.simulator import Simulator
+from step import rules
+from step.config import RewardConfig, SirlConfig
+from step.shapes import load_shape
 
 GRID = "........\n.###....\n.#.#....\n.###..#.\n......#.\n........\n"
 
@@ -112,8 +112,9 @@ def test_rewards(shape_spec: str) -> None:
         moves += sum(i["moved"] for i in infos.values())
         si = now
     assert moves > 0
-    env = SirlParallelEnv(shape_spec, SirlConfig(reward=RewardConfig(rho1=3.0, si_weight=0.0, inside_approach="always",
-                                                                     move_cost=0.0)))
+    env = SirlParallelEnv(
+        shape_spec, SirlConfig(reward=RewardConfig(rho1=3.0, si_weight=0.0, inside_approach="always", move_cost=0.0))
+    )
     env.reset(seed=2)
     for _ in range(10):
         view = env.view
@@ -133,7 +134,7 @@ def test_terminates_at_si_one(shape_spec: str) -> None:
     oracle, chosen = Oracle(), {}
     env = SirlParallelEnv(shape_spec, SirlConfig(steps=200), priority=lambda view: chosen["priority"])
     env.reset(seed=0)
-    for t in range(200):
+    for t in range(200):  # noqa: B007 (t is read after the loop)
         chosen["priority"], action = oracle.decide(env.view)
         _, _, term, trunc, infos = env.step({a: int(action[0, i]) for i, a in enumerate(env.agents)})
         if any(term.values()):
@@ -147,7 +148,7 @@ def test_terminates_at_si_one(shape_spec: str) -> None:
 def test_truncates_at_cfg_steps(shape_spec: str) -> None:
     env = SirlParallelEnv(shape_spec, SirlConfig(steps=3))
     env.reset(seed=0)
-    for t in range(3):
+    for _ in range(3):
         assert env.agents
         _, _, term, trunc, _ = env.step({})  # no action given: every agent stops
     assert all(trunc.values()) and not any(term.values()) and env.agents == []

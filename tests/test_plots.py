@@ -79,23 +79,51 @@ def test_cli(tmp_path: Path, reports: list[dict]) -> None:
     for i, report in enumerate(reports[:2]):
         files.append(tmp_path / f"r{i}.json")
         files[-1].write_text(json.dumps(report))
-    proc = subprocess.run([sys.executable, "-m", "deploy.plots", *map(str, files), "--out", str(tmp_path / "o")],
-                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "deploy.plots", *map(str, files), "--out", str(tmp_path / "o")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 0, proc.stderr
     written = [Path(line.removeprefix("wrote ")) for line in proc.stdout.splitlines()]
     assert len(written) == 3
     for p in written:
         _check_png(p)
     (tmp_path / "bad.json").write_text("{")
-    proc = subprocess.run([sys.executable, "-m", "deploy.plots", str(tmp_path / "bad.json"), "--out", str(tmp_path)],
-                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "deploy.plots", str(tmp_path / "bad.json"), "--out", str(tmp_path)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2 and proc.stderr.startswith("error: ") and "Traceback" not in proc.stderr
 
 
 def test_evaluate_plot_flag(tmp_path: Path) -> None:
-    proc = subprocess.run([sys.executable, "-m", "deploy.evaluate", "--method", "oracle", "--shape", "1", "--runs", "1",
-                           "--steps", "20", "--plot", str(tmp_path / "p")], cwd=ROOT, capture_output=True, text=True,
-                          timeout=120)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "deploy.evaluate",
+            "--method",
+            "oracle",
+            "--shape",
+            "1",
+            "--runs",
+            "1",
+            "--steps",
+            "20",
+            "--plot",
+            str(tmp_path / "p"),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 0, proc.stderr
     assert sorted(p.name for p in (tmp_path / "p").iterdir()) == ["formation_oracle_1.png", "si_1.png"]
     for p in (tmp_path / "p").iterdir():

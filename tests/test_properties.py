@@ -11,15 +11,18 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from sim.methods import make_policy
+from sim.simulator import Simulator
 from step import rng, rules
 from step.config import MediumConfig, SensingConfig, SirlConfig
 from step.shapes import Shape
 from step.view import View
-from sim.simulator import Simulator
 
 SETTINGS = settings(max_examples=75, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-OFFSETS = {"moore": [(dr, dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if (dr, dc) != (0, 0)],
-           "von_neumann": [(-1, 0), (0, 1), (1, 0), (0, -1)], "none": []}
+OFFSETS = {
+    "moore": [(dr, dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if (dr, dc) != (0, 0)],
+    "von_neumann": [(-1, 0), (0, 1), (1, 0), (0, -1)],
+    "none": [],
+}
 
 
 @dataclass
@@ -46,8 +49,12 @@ def worlds(draw, min_side: int = 3, max_side: int = 7):
     if bits.all():
         bits.flat[draw(st.integers(0, h * w - 1))] = False
     cfg = SirlConfig(
-        medium=MediumConfig(a1=draw(st.floats(0.1, 3)), b1=draw(st.floats(0.05, 0.95)),
-                            diffusion=draw(st.floats(0, 1)), decay=draw(st.floats(0, 0.95))),
+        medium=MediumConfig(
+            a1=draw(st.floats(0.1, 3)),
+            b1=draw(st.floats(0.05, 0.95)),
+            diffusion=draw(st.floats(0, 1)),
+            decay=draw(st.floats(0, 0.95)),
+        ),
         sensing=SensingConfig(radius=draw(st.integers(1, 3)), c1=draw(st.sampled_from([0.25, 0.05, 1e-3]))),
     )
     return Shape("prop", bits), cfg
@@ -129,8 +136,9 @@ def _trajectory(shape, cfg, seeds, policy_factory, steps):
 
 
 @SETTINGS
-@given(worlds(), st.sampled_from(["dc", "cs", "oracle", "random", "uniform"]), st.integers(0, 2**40),
-       st.integers(1, 10))
+@given(
+    worlds(), st.sampled_from(["dc", "cs", "oracle", "random", "uniform"]), st.integers(0, 2**40), st.integers(1, 10)
+)
 def test_same_seed_same_trajectory(world, name, seed, steps) -> None:
     shape, cfg = world
     factory = (lambda: UniformPolicy(seed % 1000, "moore")) if name == "uniform" else (lambda: make_policy(name))
@@ -167,16 +175,21 @@ def test_rng_depends_on_every_key(seed, agent, step, stream) -> None:
     u = rng.uniform(seed, agent, step, stream)
     assert 0.0 <= float(u) < 1.0
     assert float(rng.uniform(seed, agent, step, stream)) == float(u)
-    others = [rng.uniform(seed ^ 1, agent, step, stream), rng.uniform(seed, agent + 1, step, stream),
-              rng.uniform(seed, agent, step + 1, stream), rng.uniform(seed, agent, step, stream % 4 + 1)]
+    others = [
+        rng.uniform(seed ^ 1, agent, step, stream),
+        rng.uniform(seed, agent + 1, step, stream),
+        rng.uniform(seed, agent, step + 1, stream),
+        rng.uniform(seed, agent, step, stream % 4 + 1),
+    ]
     assert all(float(o) != float(u) for o in others[:3])
     if stream % 4 + 1 != stream:
         assert float(others[3]) != float(u)
 
 
 @SETTINGS
-@given(st.lists(st.integers(0, 2**63), min_size=1, max_size=4), st.integers(1, 6), st.integers(0, 10**6),
-       st.integers(1, 4))
+@given(
+    st.lists(st.integers(0, 2**63), min_size=1, max_size=4), st.integers(1, 6), st.integers(0, 10**6), st.integers(1, 4)
+)
 def test_per_agent_draws_are_each_agents_own(seeds, agents, step, stream) -> None:
     """rng.per_agent (View.uniform) is (R, N) of the one-agent draws (seed, id, step)."""
     ids = np.arange(agents, dtype=np.int64) * 3

@@ -8,12 +8,12 @@ import math
 import numpy as np
 import pytest
 
-from step.state import SIZE, local_state, own_coordinates
+from sim.simulator import Simulator
 from step import rules
 from step.config import NetConfig, RewardConfig, SensingConfig, SirlConfig
 from step.rules import DOWN, EMPTY, LEFT, RIGHT, STOP, UP
 from step.shapes import Shape
-from sim.simulator import Simulator
+from step.state import SIZE, local_state, own_coordinates
 
 
 def _labeled(cells, shape=(5, 5)) -> np.ndarray:
@@ -25,6 +25,7 @@ def _labeled(cells, shape=(5, 5)) -> np.ndarray:
 
 # ---- local state ----------------------------------------------------------------------
 
+
 def test_local_state_by_hand() -> None:
     """Agents 0 (2,2) labeled, 1 (1,2) above it, 2 (2,1) left of it, 3 (3,3) diagonal to
     it; the only pheromone is at (0,4); sensing radius 2, offsets in the state over 2 cells."""
@@ -35,12 +36,15 @@ def test_local_state_by_hand() -> None:
     sim.pheromone[:] = 0.0
     sim.pheromone[0, 0, 4] = 1.0
     view = sim.sense()
-    expected = np.array([
-        [1, 0, 0, 1, -1.0, 1.0, 1],   # up and left occupied; attractor (-2, +2) / 2 cells; labeled
-        [0, 0, 1, 0, -0.5, 1.0, 0],   # agent 0 below; attractor (-1, +2) / 2
-        [0, 1, 0, 0, 0.0, 0.0, 0],    # agent 0 to the right; (0,4) is 3 columns away: none
-        [0, 0, 0, 0, 0.0, 0.0, 0],    # a diagonal neighbour is not a 4-neighbour bit
-    ], dtype=np.float32)
+    expected = np.array(
+        [
+            [1, 0, 0, 1, -1.0, 1.0, 1],  # up and left occupied; attractor (-2, +2) / 2 cells; labeled
+            [0, 0, 1, 0, -0.5, 1.0, 0],  # agent 0 below; attractor (-1, +2) / 2
+            [0, 1, 0, 0, 0.0, 0.0, 0],  # agent 0 to the right; (0,4) is 3 columns away: none
+            [0, 0, 0, 0, 0.0, 0.0, 0],  # a diagonal neighbour is not a 4-neighbour bit
+        ],
+        dtype=np.float32,
+    )
     assert view.state.shape == (1, 4, SIZE) and view.state.dtype == np.float32
     np.testing.assert_array_equal(view.state[0], expected)
     assert view.has_attractor[0].tolist() == [True, True, False, False]
@@ -68,6 +72,7 @@ def test_local_state_and_own_coordinates() -> None:
 
 # ---- occupancy and blocks -------------------------------------------------------------
 
+
 def test_occupancy_around_and_counts() -> None:
     pos = np.array([[[0, 0], [0, 1], [1, 1], [2, 2]]])
     alive = np.array([[True, True, True, False]])
@@ -80,6 +85,7 @@ def test_occupancy_around_and_counts() -> None:
 
 
 # ---- move resolution ------------------------------------------------------------------
+
 
 def _resolve(pos, action, priority, ids=None, alive=None, grid=(3, 4)):
     pos = np.asarray(pos)[None]
@@ -142,6 +148,7 @@ def test_dead_agents_neither_move_nor_block() -> None:
 
 # ---- conflict avoidance ---------------------------------------------------------------
 
+
 def _winners(priority, neighbourhood, ids=None, alive=None):
     """0 at (2,2); 1 at (1,1), diagonal to 0; 2 at (2,3), right of 0; 3 alone at (4,4)."""
     pos = np.array([[[2, 2], [1, 1], [2, 3], [4, 4]]])
@@ -168,7 +175,7 @@ def test_winners_none() -> None:
 
 
 def test_winners_ties() -> None:
-    assert _winners([5, 5, 5, 5], "moore") == [True, False, False, True]          # 0 has the lowest id
+    assert _winners([5, 5, 5, 5], "moore") == [True, False, False, True]  # 0 has the lowest id
     assert _winners([5, 5, 5, 5], "von_neumann") == [True, True, False, True]
     # ids decide, not array positions: 0 has id 9, 2 has id 4
     assert _winners([5, 5, 5, 5], "von_neumann", ids=[9, 1, 4, 3]) == [False, True, True, True]
@@ -181,6 +188,7 @@ def test_winners_dead_neighbour_does_not_count() -> None:
 
 # ---- SI -------------------------------------------------------------------------------
 
+
 def test_similarity() -> None:
     labeled = _labeled([(0, 0), (0, 1)], (2, 2))
     pos = np.array([[[0, 0], [0, 1], [1, 0], [1, 1]], [[0, 0], [1, 1], [1, 0], [0, 1]]])
@@ -190,6 +198,7 @@ def test_similarity() -> None:
 
 
 # ---- rewards --------------------------------------------------------------------------
+
 
 def test_distance_is_euclidean_over_radius() -> None:
     assert rules.distance(np.array([[0, 0]]), np.array([[3, 4]]), 5)[0] == pytest.approx(1.0)
@@ -240,8 +249,16 @@ def test_medium_reward_adds_eq9_the_si_share_and_the_move_cost() -> None:
     attractor = np.array([[[0, 2], [0, 0]]])
     has = np.array([[True, True]])
     was, now = np.array([[False, True]]), np.array([[True, True]])
-    got = rules.medium_reward(prev, new, attractor, has, was, now, 2,
-                              RewardConfig(rho1=2.0, si_weight=2.0, inside_approach="always", move_cost=0.25))[0]
+    got = rules.medium_reward(
+        prev,
+        new,
+        attractor,
+        has,
+        was,
+        now,
+        2,
+        RewardConfig(rho1=2.0, si_weight=2.0, inside_approach="always", move_cost=0.25),
+    )[0]
     np.testing.assert_allclose(got, [1.0 + 2.0 - 0.25, 0.0])
 
 
@@ -252,13 +269,25 @@ def test_medium_reward_inside_pays_eq9_only_on_arrival() -> None:
     attractor = np.array([[[0, 1], [3, 4]]])
     has = np.array([[True, True]])
     inside = np.array([[True, True]])
-    always = rules.medium_reward(prev, new, attractor, has, inside, inside, 2,
-                                 RewardConfig(rho1=2.0, inside_approach="always", move_cost=0.0))[0]
-    arrival = rules.medium_reward(prev, new, attractor, has, inside, inside, 2,
-                                  RewardConfig(rho1=2.0, inside_approach="arrival", move_cost=0.0))[0]
+    always = rules.medium_reward(
+        prev, new, attractor, has, inside, inside, 2, RewardConfig(rho1=2.0, inside_approach="always", move_cost=0.0)
+    )[0]
+    arrival = rules.medium_reward(
+        prev, new, attractor, has, inside, inside, 2, RewardConfig(rho1=2.0, inside_approach="arrival", move_cost=0.0)
+    )[0]
     np.testing.assert_allclose(always, [1.0, 1.0])
     np.testing.assert_allclose(arrival, [1.0, 0.0])
     outside = np.array([[False, False]])  # outside agents keep eq. 9 on every step
-    np.testing.assert_allclose(rules.medium_reward(prev, new, attractor, has, outside, outside, 2,
-                                                   RewardConfig(rho1=2.0, inside_approach="arrival", move_cost=0.0))[0],
-                               [1.0, 1.0])
+    np.testing.assert_allclose(
+        rules.medium_reward(
+            prev,
+            new,
+            attractor,
+            has,
+            outside,
+            outside,
+            2,
+            RewardConfig(rho1=2.0, inside_approach="arrival", move_cost=0.0),
+        )[0],
+        [1.0, 1.0],
+    )

@@ -5,16 +5,26 @@ from __future__ import annotations
 
 import gzip
 import json
+import os
 import subprocess
 import sys
-import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 from PIL import Image
 
-from step.shapes import PAPER_ORDER, PAPER_SHAPES, Shape, ShapeError, load_shape, read_idx, read_mnist_images, shipped, validate
+from step.shapes import (
+    PAPER_ORDER,
+    PAPER_SHAPES,
+    Shape,
+    ShapeError,
+    load_shape,
+    read_idx,
+    read_mnist_images,
+    shipped,
+    validate,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 # the t10k IDX files: $SIRL_MNIST_DIR, or the design notes' copy beside a developer's checkout
@@ -34,6 +44,7 @@ IMAGES = np.arange(2 * 3 * 4, dtype=np.uint8).reshape(2, 3, 4) * 10
 
 # ---- IDX --------------------------------------------------------------------------------
 
+
 def test_read_idx_raw_and_gzip(tmp_path: Path) -> None:
     raw, gz = tmp_path / "a.idx", tmp_path / "a.idx.gz"
     raw.write_bytes(idx_bytes(IMAGES))
@@ -47,12 +58,15 @@ def test_read_idx_raw_and_gzip(tmp_path: Path) -> None:
     assert read_idx(labels).tolist() == [7, 1, 2]
 
 
-@pytest.mark.parametrize("data, words", [
-    (b"\x00\x00\x09\x03" + b"\x00" * 12, "magic 00000903"),   # signed-byte type
-    (b"\x01\x00\x08\x01\x00\x00\x00\x01\x05", "magic 01000801"),
-    (b"", "magic missing"),
-    (b"\x00\x00", "magic 0000"),
-])
+@pytest.mark.parametrize(
+    "data, words",
+    [
+        (b"\x00\x00\x09\x03" + b"\x00" * 12, "magic 00000903"),  # signed-byte type
+        (b"\x01\x00\x08\x01\x00\x00\x00\x01\x05", "magic 01000801"),
+        (b"", "magic missing"),
+        (b"\x00\x00", "magic 0000"),
+    ],
+)
 def test_read_idx_wrong_magic(tmp_path: Path, data: bytes, words: str) -> None:
     path = tmp_path / "bad.idx"
     path.write_bytes(data)
@@ -100,6 +114,7 @@ def test_mnist_dir_from_a_small_idx(tmp_path: Path) -> None:
 
 # ---- paper and shipped shapes -----------------------------------------------------------
 
+
 def test_paper_shapes_agent_counts() -> None:
     counts = {d: load_shape(str(d)).agents for d in PAPER_ORDER}
     assert counts == {1: 65, 4: 119, 2: 161, 0: 179, 6: 128, 8: 163}
@@ -129,17 +144,24 @@ def test_mnist_dir_real() -> None:
     assert shape.grid == (28, 28) and 0 < shape.agents < 28 * 28
 
 
-@pytest.mark.parametrize("spec, words", [
-    ("3", "expected a paper digit"), ("", "expected a paper digit"), ("four", "expected a paper digit"),
-    ("mnist:-1", "non-negative integer"), ("mnist:x", "non-negative integer"),
-    ("jpg:/x.jpg", "unknown kind 'jpg'"),
-])
+@pytest.mark.parametrize(
+    "spec, words",
+    [
+        ("3", "expected a paper digit"),
+        ("", "expected a paper digit"),
+        ("four", "expected a paper digit"),
+        ("mnist:-1", "non-negative integer"),
+        ("mnist:x", "non-negative integer"),
+        ("jpg:/x.jpg", "unknown kind 'jpg'"),
+    ],
+)
 def test_bad_specs(spec: str, words: str) -> None:
     with pytest.raises(ShapeError, match=words):
         load_shape(spec)
 
 
 # ---- user shapes ------------------------------------------------------------------------
+
 
 def test_txt_shape(tmp_path: Path) -> None:
     path = tmp_path / "s.txt"
@@ -149,12 +171,18 @@ def test_txt_shape(tmp_path: Path) -> None:
     assert np.argwhere(shape.labeled).tolist() == [[0, 1], [1, 0], [1, 1], [1, 3]]
 
 
-@pytest.mark.parametrize("text, words", [
-    ("", "no rows"), ("\n\n", "no rows"),
-    ("..\n...\n", "row 2 has 3 cells, row 1 has 2"),
-    ("#.\n#x\n", r"row 2 holds \['x'\]"), ("# .\n", r"row 1 holds \[' '\]"),
-    ("....\n....\n", "no labeled cell"), ("##\n##\n", "do not fit a 2x2 grid"),
-])
+@pytest.mark.parametrize(
+    "text, words",
+    [
+        ("", "no rows"),
+        ("\n\n", "no rows"),
+        ("..\n...\n", "row 2 has 3 cells, row 1 has 2"),
+        ("#.\n#x\n", r"row 2 holds \['x'\]"),
+        ("# .\n", r"row 1 holds \[' '\]"),
+        ("....\n....\n", "no labeled cell"),
+        ("##\n##\n", "do not fit a 2x2 grid"),
+    ],
+)
 def test_txt_errors(tmp_path: Path, text: str, words: str) -> None:
     path = tmp_path / "s.txt"
     path.write_text(text)
@@ -202,9 +230,11 @@ def test_validate() -> None:
 
 # ---- the CLI ----------------------------------------------------------------------------
 
+
 def _cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "deploy.evaluate", *args], cwd=ROOT, capture_output=True,
-                          text=True, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "deploy.evaluate", *args], cwd=ROOT, capture_output=True, text=True, timeout=120
+    )
 
 
 def _one_line_error(proc: subprocess.CompletedProcess, words: str) -> None:
@@ -248,8 +278,20 @@ def test_cli_same_seed_same_json(tmp_path: Path) -> None:
     outs = []
     for name, seed in (("a", "3"), ("b", "3"), ("c", "4")):
         out = tmp_path / f"{name}.json"
-        proc = _cli("--method", "dc", "--shape", f"txt:{shape}", "--runs", "2", "--steps", "15", "--seed", seed,
-                    "--json", str(out))
+        proc = _cli(
+            "--method",
+            "dc",
+            "--shape",
+            f"txt:{shape}",
+            "--runs",
+            "2",
+            "--steps",
+            "15",
+            "--seed",
+            seed,
+            "--json",
+            str(out),
+        )
         assert proc.returncode == 0, proc.stderr
         outs.append(out.read_bytes())
     assert outs[0] == outs[1]

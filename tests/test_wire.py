@@ -8,24 +8,45 @@ import numpy as np
 import pytest
 import torch
 
-from learning.handset import DC
 from agent.core import AgentLogic
-from transport import wire
 from deploy.load import difference, per_agent_step, totals
+from learning.handset import DC
 from pheromone_server.core import PheromoneMap
-from virtual_agent.core import GradientLedger, WeightStore
 from step import rules
 from step.config import SirlConfig
-from world.core import World
 from step.shapes import Shape
+from transport import wire
+from virtual_agent.core import GradientLedger, WeightStore
+from world.core import World
 
-SMALL = np.array([[c == "#" for c in row] for row in [
-    "..........", "..####....", "..#..#....", "..#..#....", "..####....",
-    ".....#....", ".....#....", "..####....", "..........", ".........."]])
+SMALL = np.array(
+    [
+        [c == "#" for c in row]
+        for row in [
+            "..........",
+            "..####....",
+            "..#..#....",
+            "..#..#....",
+            "..####....",
+            ".....#....",
+            ".....#....",
+            "..####....",
+            "..........",
+            "..........",
+        ]
+    ]
+)
 
-GARBAGE = [b"", b"\xff\x00garbage", b"\xc1", msgpack.packb([1, 2, 3]), msgpack.packb({"v": 2}),
-           msgpack.packb({"v": 1, "step": "x", "id": -1}), msgpack.packb({"v": 1, "bogus": 1}),
-           bytes(range(256)) * 40]
+GARBAGE = [
+    b"",
+    b"\xff\x00garbage",
+    b"\xc1",
+    msgpack.packb([1, 2, 3]),
+    msgpack.packb({"v": 2}),
+    msgpack.packb({"v": 1, "step": "x", "id": -1}),
+    msgpack.packb({"v": 1, "bogus": 1}),
+    bytes(range(256)) * 40,
+]
 
 
 def info(labeled=SMALL, seed=0, steps=10) -> wire.Info:
@@ -42,8 +63,21 @@ def test_keys_are_spatial_and_namespaced():
         wire.Keys("a/b")
 
 
-@pytest.mark.parametrize("model", [wire.Tick, wire.Intent, wire.Coord, wire.Window, wire.Info,
-                                   wire.Event, wire.Weights, wire.AddRequest, wire.Empty, wire.Load])
+@pytest.mark.parametrize(
+    "model",
+    [
+        wire.Tick,
+        wire.Intent,
+        wire.Coord,
+        wire.Window,
+        wire.Info,
+        wire.Event,
+        wire.Weights,
+        wire.AddRequest,
+        wire.Empty,
+        wire.Load,
+    ],
+)
 def test_garbage_is_dropped_and_counted(model):
     c = wire.Counters("p")
     for raw in GARBAGE:
@@ -140,20 +174,24 @@ def test_federal_takes_owed_gradients_only_and_updates_when_all_are_in(tmp_path)
     store = WeightStore(SirlConfig(train=unclipped), "sirl", 0, None)
     fed = GradientLedger(store)
     session = wire.Session(kind="behavior", phase="act", round=0, seed=1)
-    tick = wire.Tick(step=4, ids=wire.array_bytes([0, 1, 2], wire.IDS),
-                     pos=wire.array_bytes([[1, 1], [1, 2], [1, 3]], wire.POS), session=session)
+    tick = wire.Tick(
+        step=4,
+        ids=wire.array_bytes([0, 1, 2], wire.IDS),
+        pos=wire.array_bytes([[1, 1], [1, 2], [1, 3]], wire.POS),
+        session=session,
+    )
     fed.tick(tick)
     ones = {k: torch.ones_like(v) for k, v in store.va.params.items() if k.startswith("policy.")}
-    assert fed.grad(wire.Grad.of(3, 0, 0, ones)) is not None                  # not the step waited for
-    assert fed.grad(wire.Grad.of(4, 9, 0, ones)) is not None                  # owes nothing
-    assert fed.grad(wire.Grad.of(4, 0, 5, ones)) is not None                  # another version
+    assert fed.grad(wire.Grad.of(3, 0, 0, ones)) is not None  # not the step waited for
+    assert fed.grad(wire.Grad.of(4, 9, 0, ones)) is not None  # owes nothing
+    assert fed.grad(wire.Grad.of(4, 0, 5, ones)) is not None  # another version
     assert fed.grad(wire.Grad.of(4, 0, 0, {"nope": torch.ones(2)})) is not None
     assert fed.grad(wire.Grad.of(4, 0, 0, {"policy.0.bias": torch.ones(3)})) is not None  # wrong shape
     assert fed.grad(wire.Grad.of(4, 0, 0, ones)) is None
-    assert fed.grad(wire.Grad.of(4, 0, 0, ones)) is not None                  # twice
+    assert fed.grad(wire.Grad.of(4, 0, 0, ones)) is not None  # twice
     assert fed.grad(wire.Grad.of(4, 1, 0, {"v_b.0.bias": torch.ones(64)})) is not None  # other modules
-    assert fed.grad(wire.Grad.of(4, 1, 0, None)) is None                      # did not act
-    assert fed.ready() == []                                                  # agent 2 still owes
+    assert fed.grad(wire.Grad.of(4, 1, 0, None)) is None  # did not act
+    assert fed.ready() == []  # agent 2 still owes
     fed.leave(2)
     before = {k: v.clone() for k, v in store.va.params.items()}
     (weights,) = fed.ready()

@@ -26,7 +26,7 @@ import sys
 import tempfile
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, Protocol, TypeVar
 
@@ -37,42 +37,54 @@ from transport import events, wire
 
 log = logging.getLogger("sirl.bus")
 BLOCK = zenoh.CongestionControl.BLOCK
+Tag = str | tuple[str, str]  # what an inbox item is for: a name, or drive's (kind, key)
 
 
 class BusConfig(BaseModel):
     """What every process needs to join a swarm."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
-    connect: str | None = Field(None, description="zenoh endpoint of a router, e.g. tcp/10.0.0.1:7447 "
-                                                  "(default: the endpoint file a local run_swarm wrote)")
+    connect: str | None = Field(
+        None,
+        description="zenoh endpoint of a router, e.g. tcp/10.0.0.1:7447 "
+        "(default: the endpoint file a local run_swarm wrote)",
+    )
     swarm: str = Field("swarm", description="swarm name: the key namespace sirl/<swarm>/...")
 
     def endpoint(self) -> str:
         return self.connect or read_endpoint(self.swarm)
 
 
-def router_config(listen: list[str], connect: list[str] = ()) -> zenoh.Config:
+def router_config(listen: list[str], connect: Sequence[str] = ()) -> zenoh.Config:
     """A router on `listen`, joined to the routers of other hosts on `connect` (retrying
     until they come up)."""
-    return zenoh.Config.from_json5(json.dumps({
-        "mode": "router",
-        "listen": {"endpoints": list(listen)},
-        "connect": {"endpoints": list(connect), "timeout_ms": -1},
-        "scouting": {"multicast": {"enabled": False}},
-        "transport": {"shared_memory": {"enabled": False}},  # as for clients
-    }))
+    return zenoh.Config.from_json5(
+        json.dumps(
+            {
+                "mode": "router",
+                "listen": {"endpoints": list(listen)},
+                "connect": {"endpoints": list(connect), "timeout_ms": -1},
+                "scouting": {"multicast": {"enabled": False}},
+                "transport": {"shared_memory": {"enabled": False}},  # as for clients
+            }
+        )
+    )
 
 
 def client_config(endpoint: str) -> zenoh.Config:
     """A client that waits for its router however late it starts (timeout_ms -1). Shared
     memory is off: zenoh would move every payload over 3 kB (the weights) through a 16 MB
     pool with a watchdog thread in each receiver, about 3 MB more per agent process."""
-    return zenoh.Config.from_json5(json.dumps({
-        "mode": "client",
-        "connect": {"endpoints": [endpoint], "timeout_ms": -1},
-        "scouting": {"multicast": {"enabled": False}},
-        "transport": {"shared_memory": {"enabled": False}},
-    }))
+    return zenoh.Config.from_json5(
+        json.dumps(
+            {
+                "mode": "client",
+                "connect": {"endpoints": [endpoint], "timeout_ms": -1},
+                "scouting": {"multicast": {"enabled": False}},
+                "transport": {"shared_memory": {"enabled": False}},
+            }
+        )
+    )
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -127,34 +139,47 @@ class Node:
         self.counters = wire.Counters(name)
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
         self._own = session is None
-        self.session = zenoh.open(client_config(endpoint)) if session is None else session
-        self._load = self.session.declare_queryable(self.keys.load(name), zenoh.handlers.Callback(
-            self._answer_load, indirect=False))
+        if session is None:
+            if endpoint is None:
+                raise ValueError(f"node {name}: an endpoint or a session")
+            session = zenoh.open(client_config(endpoint))
+        self.session = session
+        self._load = self.session.declare_queryable(
+            self.keys.load(name), zenoh.handlers.Callback(self._answer_load, indirect=False)
+        )
         self.listen(self.keys.stop(), "stop", wire.Empty)
 
     def _answer_load(self, query: zenoh.Query) -> None:
         with query:
             query.reply(self.keys.load(self.name), wire.encode(self.counters.snapshot()))
 
-    def listen(self, key: str, tag: str, model: type[wire.Message]) -> zenoh.Subscriber:
+    def listen(self, key: str, tag: Tag, model: type[wire.Message]) -> zenoh.Subscriber:
         cls, put = wire.key_class(key), self.inbox.put
-        return self.session.declare_subscriber(key, zenoh.handlers.Callback(
-            lambda s: put((tag, model, cls, s.payload.to_bytes(), None)), indirect=False))
 
-    def serve(self, key: str, tag: str, model: type[wire.Message]) -> zenoh.Queryable:
+        def on_sample(s: zenoh.Sample) -> None:
+            put((tag, model, cls, s.payload.to_bytes(), None))
+
+        return self.session.declare_subscriber(key, zenoh.handlers.Callback(on_sample, indirect=False))
+
+    def serve(self, key: str, tag: Tag, model: type[wire.Message]) -> zenoh.Queryable:
         """Queries on `key` arrive in the inbox as (query, message); answer with `reply`."""
         cls, put = wire.key_class(key), self.inbox.put
 
         def on_query(q: zenoh.Query) -> None:
             put((tag, model, cls, q.payload.to_bytes() if q.payload is not None else b"", q))
+
         return self.session.declare_queryable(key, zenoh.handlers.Callback(on_query, indirect=False))
 
-    def watch(self, key: str, tag: str) -> zenoh.Subscriber:
+    def watch(self, key: str, tag: Tag) -> zenoh.Subscriber:
         """Liveliness changes of tokens matching `key`: (appeared, key) in the inbox."""
         put = self.inbox.put
-        return self.session.liveliness().declare_subscriber(key, zenoh.handlers.Callback(
-            lambda s: put((tag, None, None, (s.kind == zenoh.SampleKind.PUT, str(s.key_expr)), None)),
-            indirect=False), history=True)
+
+        def on_change(s: zenoh.Sample) -> None:
+            put((tag, None, None, (s.kind == zenoh.SampleKind.PUT, str(s.key_expr)), None))
+
+        return self.session.liveliness().declare_subscriber(
+            key, zenoh.handlers.Callback(on_change, indirect=False), history=True
+        )
 
     def token(self, key: str) -> zenoh.LivelinessToken:
         return self.session.liveliness().declare_token(key)
@@ -202,8 +227,14 @@ class Node:
                     out.append(m)
         return out
 
-    def get_until(self, key: str, model: type[M], accept: Callable[[M], bool] = lambda _: True,
-                  timeout: float | None = None, retry_s: float = 0.2) -> M:
+    def get_until(
+        self,
+        key: str,
+        model: type[M],
+        accept: Callable[[M], bool] = lambda _: True,
+        timeout: float | None = None,
+        retry_s: float = 0.2,
+    ) -> M:
         """The first valid reply on `key` that `accept`s, asking again every `retry_s` until one
         comes (a get with no queryable up returns at once: without the pause this would spin);
         TimeoutError after `timeout` seconds, if given."""
@@ -315,8 +346,12 @@ def parse_config(model: type[C], argv: list[str] | None, prog: str, doc: str) ->
             ap.add_argument(flag, action="store_true", help=field.description)
         else:
             default = None if field.is_required() else field.default
-            ap.add_argument(flag, required=field.is_required(), default=default,
-                            help=f"{field.description or ''} (default: {default})")
+            ap.add_argument(
+                flag,
+                required=field.is_required(),
+                default=default,
+                help=f"{field.description or ''} (default: {default})",
+            )
     args = {k: v for k, v in vars(ap.parse_args(argv)).items() if v is not None}
     try:
         return model.model_validate(args)
@@ -327,8 +362,7 @@ def parse_config(model: type[C], argv: list[str] | None, prog: str, doc: str) ->
 def run_node(name: str, bus: BusConfig, body: Callable[[Node], None]) -> int:
     """Open a node, run `body` until it returns, a stop message, SIGINT or SIGTERM, then
     close the session (a zenoh callback thread otherwise keeps the interpreter alive)."""
-    logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {name} %(levelname)s %(message)s",
-                        stream=sys.stderr)
+    logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {name} %(levelname)s %(message)s", stream=sys.stderr)
     zenoh.init_log_from_env_or("off")  # RUST_LOG=zenoh=warn shows zenoh's own log
     signal.signal(signal.SIGTERM, _terminate)
     node = None

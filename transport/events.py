@@ -12,7 +12,7 @@ deaths a test chooses). Messages are already decoded: drivers drop and count bad
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Union
+from typing import Any
 
 from transport.wire import Message
 
@@ -59,7 +59,7 @@ class Presence:
     alive: bool
 
 
-Event = Union[Received, Asked, Answered, Fired, Presence]
+Event = Received | Asked | Answered | Fired | Presence
 
 # ---------------------------------------------------------------- effects (core -> driver)
 
@@ -145,7 +145,7 @@ class Exit:
     """The process ends (after the effects before this one)."""
 
 
-Effect = Union[Subscribe, Unsubscribe, Serve, Watch, Token, Put, Answer, Ask, Arm, Disarm, Drop, Exit]
+Effect = Subscribe | Unsubscribe | Serve | Watch | Token | Put | Answer | Ask | Arm | Disarm | Drop | Exit
 
 RETRY_S = 0.2  # a query that found nobody to answer returns at once: ask again after this pause
 

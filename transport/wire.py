@@ -20,8 +20,8 @@ import msgpack
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from step.sessions import Kind, Phase
 from step.config import SirlConfig
+from step.sessions import Kind, Phase
 from step.shapes import Shape
 
 log = logging.getLogger("sirl.wire")
@@ -114,6 +114,7 @@ def key_class(key: str) -> str:
 
 # ---------------------------------------------------------------- schemas
 
+
 class Message(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -135,11 +136,11 @@ class Info(Message):
     shape: str
     rows: int = Field(gt=0, le=4096)
     cols: int = Field(gt=0, le=4096)
-    labeled: bytes                     # np.packbits of the (rows, cols) bool map
+    labeled: bytes  # np.packbits of the (rows, cols) bool map
     seed: int = Field(ge=0)
-    agents: int = Field(ge=0)          # initial swarm size: ids 0..agents-1 start at random_start
+    agents: int = Field(ge=0)  # initial swarm size: ids 0..agents-1 start at random_start
     steps: int = Field(ge=1)
-    config: dict                       # step.config.SirlConfig.model_dump()
+    config: dict  # step.config.SirlConfig.model_dump()
 
     @model_validator(mode="after")
     def _check(self):
@@ -147,9 +148,17 @@ class Info(Message):
         return self
 
     @classmethod
-    def of(cls, shape: Shape, seed: int, agents: int, steps: int, cfg: SirlConfig) -> "Info":
-        return cls(shape=shape.name, rows=shape.grid[0], cols=shape.grid[1], labeled=np.packbits(shape.labeled).tobytes(),
-                   seed=seed, agents=agents, steps=steps, config=cfg.model_dump())
+    def of(cls, shape: Shape, seed: int, agents: int, steps: int, cfg: SirlConfig) -> Info:
+        return cls(
+            shape=shape.name,
+            rows=shape.grid[0],
+            cols=shape.grid[1],
+            labeled=np.packbits(shape.labeled).tobytes(),
+            seed=seed,
+            agents=agents,
+            steps=steps,
+            config=cfg.model_dump(),
+        )
 
     def sirl_config(self) -> SirlConfig:
         return SirlConfig.model_validate(self.config)
@@ -184,11 +193,11 @@ class Tick(Message):
 
     v: Literal[2] = 2
     step: int = Field(ge=0)
-    ids: bytes            # int32, ascending
-    pos: bytes            # int16 (n, 2) row, col in the order of ids
-    si: float | None = None      # SI after step - 1 (at a session's start: of its configuration)
+    ids: bytes  # int32, ascending
+    pos: bytes  # int16 (n, 2) row, col in the order of ids
+    si: float | None = None  # SI after step - 1 (at a session's start: of its configuration)
     moves: int = Field(0, ge=0)  # successful moves of step - 1
-    done: bool = False           # the run is over: nobody acts on this tick
+    done: bool = False  # the run is over: nobody acts on this tick
     session: Session | None = None
     pheromone: bytes | None = None  # float64 (rows, cols): the medium restarts from this map
 
@@ -265,7 +274,7 @@ class Event(Message):
 
 class Tensor(Message):
     shape: list[int]
-    data: bytes           # float32, C order
+    data: bytes  # float32, C order
 
     @model_validator(mode="after")
     def _check(self):
@@ -281,16 +290,22 @@ class Weights(Message):
     params: dict[str, Tensor]
 
     @classmethod
-    def of(cls, params: dict, version: int) -> "Weights":
-        return cls(version=version, params={
-            k: Tensor(shape=list(t.shape), data=array_bytes(t.detach().cpu().numpy(), np.float32))
-            for k, t in params.items()})
+    def of(cls, params: dict, version: int) -> Weights:
+        return cls(
+            version=version,
+            params={
+                k: Tensor(shape=list(t.shape), data=array_bytes(t.detach().cpu().numpy(), np.float32))
+                for k, t in params.items()
+            },
+        )
 
     def tensors(self) -> dict:
         import torch
 
-        return {k: torch.from_numpy(np.frombuffer(t.data, np.float32).reshape(t.shape).copy())
-                for k, t in self.params.items()}
+        return {
+            k: torch.from_numpy(np.frombuffer(t.data, np.float32).reshape(t.shape).copy())
+            for k, t in self.params.items()
+        }
 
 
 class Grad(Message):
@@ -306,9 +321,14 @@ class Grad(Message):
     params: dict[str, Tensor] = {}
 
     @classmethod
-    def of(cls, step: int, agent: int, version: int, grads: dict | None) -> "Grad":
-        return cls(step=step, id=agent, version=version, acted=grads is not None,
-                   params=Weights.of(grads or {}, version).params)
+    def of(cls, step: int, agent: int, version: int, grads: dict | None) -> Grad:
+        return cls(
+            step=step,
+            id=agent,
+            version=version,
+            acted=grads is not None,
+            params=Weights.of(grads or {}, version).params,
+        )
 
     def tensors(self) -> dict:
         return Weights(version=self.version, params=self.params).tensors()
@@ -382,8 +402,13 @@ class Counters:
             now = time.monotonic()
             if now - self._last_log.get(cls, -LOG_EVERY_S) >= LOG_EVERY_S:
                 self._last_log[cls] = now
-                log.warning("%s: dropped a bad %r message (%d so far): %s",
-                            self.process, cls, self.table[cls][DROPPED], why[:200])
+                log.warning(
+                    "%s: dropped a bad %r message (%d so far): %s",
+                    self.process,
+                    cls,
+                    self.table[cls][DROPPED],
+                    why[:200],
+                )
 
     def snapshot(self) -> Load:
         return Load(process=self.process, counters={k: list(v) for k, v in list(self.table.items())})

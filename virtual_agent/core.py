@@ -71,8 +71,16 @@ class WeightStore:
         if self.path is None:
             return
         self._to_brain()
-        checkpoint.save(self.path, method=self.method, cfg=self.cfg, brain=self.brain, va=self.va, round=round,
-                        seed=self.seed, command="python -m virtual_agent")
+        checkpoint.save(
+            self.path,
+            method=self.method,
+            cfg=self.cfg,
+            brain=self.brain,
+            va=self.va,
+            round=round,
+            seed=self.seed,
+            command="python -m virtual_agent",
+        )
 
 
 class GradientLedger:
@@ -80,7 +88,7 @@ class GradientLedger:
 
     def __init__(self, store: WeightStore):
         self.store = store
-        self.owed: dict[int, set[int]] = {}        # act step -> agents whose gradient is due
+        self.owed: dict[int, set[int]] = {}  # act step -> agents whose gradient is due
         self.grads: dict[int, dict[int, dict]] = {}  # act step -> agent -> gradient, of those that acted
         self.round_of: dict[int, int] = {}
         self.gone: set[int] = set()
@@ -114,7 +122,9 @@ class GradientLedger:
                 return f"gradient of agent {g.id}: parameter {name!r} {tuple(t.shape)} does not fit the nets"
         others = next(iter(self.grads[step].values()), None)
         if g.acted and (not tensors or (others is not None and set(others) != set(tensors))):
-            return f"gradient of agent {g.id}: parameters {sorted(tensors)} differ from the other agents' of step {step}"
+            return (
+                f"gradient of agent {g.id}: parameters {sorted(tensors)} differ from the other agents' of step {step}"
+            )
         self.owed[step].discard(g.id)
         if g.acted:
             self.grads[step][g.id] = tensors
@@ -136,7 +146,6 @@ class GradientLedger:
         return out
 
 
-
 class VirtualAgentCore:
     """The virtual agent's side of the protocol: info first, then the weights it serves and
     broadcasts, and the federal updates of a training run."""
@@ -150,7 +159,8 @@ class VirtualAgentCore:
         return [events.Ask(self.keys.info(), wire.Empty(), wire.Info)]
 
     def handle(self, event: events.Event) -> list[events.Effect]:
-        k, out = self.keys, []
+        k = self.keys
+        out: list[events.Effect] = []
         match event:
             case events.Answered(_, None):
                 return [events.ask_later(k.info())]
@@ -159,9 +169,14 @@ class VirtualAgentCore:
             case events.Answered(_, wire.Info() as info) if self.ledger is None:
                 store = WeightStore(info.sirl_config(), self.method, info.seed, self.path)
                 self.ledger, self.latest = GradientLedger(store), store.message()
-                return [events.Serve(k.weights_latest(), wire.Empty), events.Subscribe(k.tick(), wire.Tick),
-                        events.Subscribe(k.grad(), wire.Grad), events.Subscribe(k.event("left"), wire.Event),
-                        events.Token(k.alive_service("virtual_agent")), events.Put(k.weights(), self.latest)]
+                return [
+                    events.Serve(k.weights_latest(), wire.Empty),
+                    events.Subscribe(k.tick(), wire.Tick),
+                    events.Subscribe(k.grad(), wire.Grad),
+                    events.Subscribe(k.event("left"), wire.Event),
+                    events.Token(k.alive_service("virtual_agent")),
+                    events.Put(k.weights(), self.latest),
+                ]
             case events.Asked(key, _, query) if self.latest is not None:
                 out.append(events.Answer(query, key, self.latest))
             case events.Received(_, wire.Tick() as tick) if self.ledger is not None:
@@ -172,6 +187,7 @@ class VirtualAgentCore:
                 if (why := self.ledger.grad(grad)) is not None:
                     out.append(events.Drop("grad", why))
         if self.ledger is not None:
-            for self.latest in self.ledger.ready():
-                out.append(events.Put(k.weights(), self.latest))
+            for weights in self.ledger.ready():
+                self.latest = weights
+                out.append(events.Put(k.weights(), weights))
         return out

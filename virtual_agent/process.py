@@ -18,4 +18,6 @@ class VirtualAgentConfig(bus.BusConfig):
 def main(argv: list[str] | None = None) -> int:
     cfg = bus.parse_config(VirtualAgentConfig, argv, "python -m virtual_agent", __doc__.split("\n\n")[0])
     path = Path(cfg.checkpoint) if cfg.checkpoint else None
-    return bus.run_node("virtual_agent", cfg, lambda node: bus.drive(node, VirtualAgentCore(node.keys, cfg.method, path)))
+    return bus.run_node(
+        "virtual_agent", cfg, lambda node: bus.drive(node, VirtualAgentCore(node.keys, cfg.method, path))
+    )

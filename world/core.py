@@ -41,7 +41,7 @@ class Plan:
     """What a training world plays: the sessions of Algorithm 1 from one sample each round."""
 
     samples: Samples
-    sessions: Iterator[tuple[int, Kind]]   # (round, kind), learning.training.sessions
+    sessions: Iterator[tuple[int, Kind]]  # (round, kind), learning.training.sessions
     seed: int
     t_max: int
 
@@ -53,14 +53,14 @@ class World:
         self.labeled, self.seed, self.agents, self.steps, self.plan = labeled, seed, agents, steps, plan
         self.start = random_start(labeled, agents, seed)
         self.pos: dict[int, tuple[int, int]] = {}
-        self.waiting: set[int] = set()      # alive agents whose tokens appeared, not yet placed
+        self.waiting: set[int] = set()  # alive agents whose tokens appeared, not yet placed
         self.intents: dict[int, wire.Intent] = {}
-        self.expected: set[int] = set()     # agents of the current tick still to answer
-        self.t = -1                          # no tick published yet
+        self.expected: set[int] = set()  # agents of the current tick still to answer
+        self.t = -1  # no tick published yet
         self.si: list[float] = []
         self.moves: list[int] = []
         self.session: wire.Session | None = None
-        self.si0 = 0.0            # SI at the start of the current session
+        self.si0 = 0.0  # SI at the start of the current session
         self.sample_pheromone: bytes | None = None
         self.finished = False
 
@@ -114,7 +114,9 @@ class World:
         pheromone, si = None, self.si[-1] if self.si else None
         if self.plan is None:
             self.finished = self.t >= self.steps
-            start = {i: tuple(int(x) for x in self.start[i]) for i in range(self.agents)} if self.t == 0 else {}
+            start = (
+                {i: (int(self.start[i][0]), int(self.start[i][1])) for i in range(self.agents)} if self.t == 0 else {}
+            )
             events = [] if self.finished else self._place(start)
         elif self.session is None or self.session.phase == Phase.LEARN:
             events = self._start_session()
@@ -125,19 +127,28 @@ class World:
             events = self._place({})
         else:
             ended = self.si[-1] - self.si0 > 0 or self.session.t + 1 >= self.plan.t_max
-            self.session = self.session.model_copy(update={"t": self.session.t + 1,
-                                                           "phase": Phase.LEARN if ended else Phase.ACT})
+            self.session = self.session.model_copy(
+                update={"t": self.session.t + 1, "phase": Phase.LEARN if ended else Phase.ACT}
+            )
             events = self._place({})
         ids, pos = self._arrays()
         self.expected = set(self.pos) if self.acting else set()
         self.intents = {}
-        tick = wire.Tick(step=self.t, ids=wire.array_bytes(ids, wire.IDS), pos=wire.array_bytes(pos, wire.POS),
-                         si=si, moves=self.moves[-1] if self.moves else 0, done=not self.running,
-                         session=self.session, pheromone=pheromone)
+        tick = wire.Tick(
+            step=self.t,
+            ids=wire.array_bytes(ids, wire.IDS),
+            pos=wire.array_bytes(pos, wire.POS),
+            si=si,
+            moves=self.moves[-1] if self.moves else 0,
+            done=not self.running,
+            session=self.session,
+            pheromone=pheromone,
+        )
         return tick, events
 
     def _start_session(self) -> list[wire.Event]:
         """The next session of the plan: the round's sample (cells by id) and its pheromone."""
+        assert self.plan is not None, "a session without a training plan"
         nxt = next(self.plan.sessions, None)
         if nxt is None:
             self.finished, self.session = True, None
@@ -147,7 +158,7 @@ class World:
         sample = self.plan.samples.pos[idx[0]]
         cells = {i: (int(r), int(c)) for i, (r, c) in enumerate(sample)}
         placed, self.pos = self.pos, {i: cells[i] for i in self.pos if i in cells}
-        self.waiting |= set(placed) - set(self.pos)   # agents the sample has no cell for
+        self.waiting |= set(placed) - set(self.pos)  # agents the sample has no cell for
         events = self._place(cells)
         self.session = wire.Session(kind=kind, phase=Phase.PLACE, round=round, seed=int(seeds[0]))
         self.si0 = self._si()
@@ -193,12 +204,17 @@ class WorldCore:
 
     def start(self) -> list[events.Effect]:
         k = self.keys
-        return [events.Serve(k.info(), wire.Empty), events.Subscribe(k.intent(), wire.Intent),
-                events.Watch(k.alive_agents()), events.Token(k.alive_service("world")),
-                events.Arm("start", self.start_timeout)]
+        return [
+            events.Serve(k.info(), wire.Empty),
+            events.Subscribe(k.intent(), wire.Intent),
+            events.Watch(k.alive_agents()),
+            events.Token(k.alive_service("world")),
+            events.Arm("start", self.start_timeout),
+        ]
 
     def handle(self, event: events.Event) -> list[events.Effect]:
-        world, out, start = self.world, [], False
+        world, start = self.world, False
+        out: list[events.Effect] = []
         match event:
             case events.Asked(key, _, query) if key == self.keys.info():
                 out.append(events.Answer(query, key, self.info))

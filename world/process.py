@@ -40,8 +40,10 @@ def load_plan(cfg: WorldConfig, sirl: SirlConfig, labeled: np.ndarray, agents: i
         raise ValueError(f"--train {cfg.train}: needs a learned method ({', '.join(VARIANTS)}) and --samples")
     samples = sample_set.load(cfg.samples, sirl)
     if samples.pos.shape[1] != agents or samples.pheromone.shape[1:] != labeled.shape:
-        raise ValueError(f"sample set {cfg.samples}: {samples.pos.shape[1]} agents on a "
-                         f"{samples.pheromone.shape[1:]} grid; this swarm has {agents} on {labeled.shape}")
+        raise ValueError(
+            f"sample set {cfg.samples}: {samples.pos.shape[1]} agents on a "
+            f"{samples.pheromone.shape[1:]} grid; this swarm has {agents} on {labeled.shape}"
+        )
     return Plan(samples, sessions(VARIANTS[cfg.train], cfg.rounds), cfg.seed, sirl.train.t_max)
 
 
