@@ -26,6 +26,7 @@ import multiprocessing.forkserver
 import os
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -45,7 +46,7 @@ from sim import methods  # noqa: E402
 from sim import samples as sample_set  # noqa: E402
 from sim.methods import MethodError  # noqa: E402
 from step.config import ConfigError, NetConfig, SirlConfig  # noqa: E402
-from step.shapes import ShapeError, load_shape  # noqa: E402
+from step.shapes import Shape, ShapeError, load_shape  # noqa: E402
 from transport import bus, wire  # noqa: E402
 from world.process import SwarmSpec, WorldConfig, load_plan  # noqa: E402
 
@@ -263,164 +264,207 @@ def final_weights(node: bus.Node, version: int, timeout: float = 30.0) -> None:
         raise RuntimeError(f"the virtual agent did not reach version {version} within {timeout:.0f} s") from None
 
 
-def launch(cfg: RunConfig, console: Console) -> dict:
+@dataclass
+class Prepared:
+    """What the checks before any process starts established."""
+
+    shape: Shape
+    sirl: SirlConfig
+    agents: int
+    checkpoint: str | Path | None
+    samples: str | None = None
+
+
+def prepare(cfg: RunConfig, console: Console) -> Prepared:
+    """Refuse a bad shape, config, method, checkpoint or sample set before anything starts."""
     shape = load_shape(cfg.shape, cfg.mnist_dir)
     method = methods.get(cfg.method)
     method.agent_policy(NetConfig())  # refuses a method no single agent can run
     sirl = SirlConfig.load(cfg.config)
-    ckpt: str | Path | None
-    if cfg.train:
-        samples, ckpt = training_files(cfg, sirl, shape, console)
-    else:
-        ckpt = cfg.checkpoint or method.checkpoint
-        if method.learned:
-            if ckpt is None:
-                raise MethodError(f"--method {cfg.method}: no bundled checkpoint; pass --checkpoint FILE")
-            _, _, data = restore(ckpt, cfg.method.lower())  # a bad checkpoint fails here, before any process starts
-            check_fits(data, sirl, ckpt)
     agents = cfg.agents or shape.agents
-    ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload(PRELOAD)
-    multiprocessing.forkserver.ensure_running()  # before any zenoh session exists in this process
-    started = time.monotonic()
-    if cfg.connect:
-        endpoint, session = cfg.connect, zenoh.open(bus.client_config(cfg.connect))
-    else:
-        port = bus.free_port()
-        endpoint = f"tcp/127.0.0.1:{port}"
-        session = zenoh.open(bus.router_config([endpoint] + ([cfg.listen] if cfg.listen else [])))
-        bus.endpoint_file(cfg.swarm).parent.mkdir(parents=True, exist_ok=True)
-        bus.endpoint_file(cfg.swarm).write_text(endpoint)
-    node = bus.Node("tap-launcher", cfg.swarm, session=session)
-    children = Children(ctx, endpoint, cfg.swarm)
-    run = Run(None if cfg.train else cfg.steps)
-    keys = node.keys
-    report: dict = {}
-    book = load.Book()
-    memory: dict = {}
-    next_id = agents
+    if cfg.train:
+        samples, fresh = training_files(cfg, sirl, shape, console)
+        return Prepared(shape, sirl, agents, fresh, samples)
+    ckpt = cfg.checkpoint or method.checkpoint
+    if method.learned:
+        if ckpt is None:
+            raise MethodError(f"--method {cfg.method}: no bundled checkpoint; pass --checkpoint FILE")
+        _, _, data = restore(ckpt, cfg.method.lower())
+        check_fits(data, sirl, ckpt)
+    return Prepared(shape, sirl, agents, ckpt)
 
-    def make_report(interrupted: bool) -> dict:
-        loads = book.all()
+
+class Launcher:
+    """The embedded router (or a client of another), the forked services and agents, and what
+    the launcher sees of the run: the live display, `ctl/add`, load and memory figures, the report."""
+
+    def __init__(self, cfg: RunConfig, prep: Prepared, console: Console):
+        self.cfg, self.prep, self.console = cfg, prep, console
+        ctx = multiprocessing.get_context("forkserver")
+        ctx.set_forkserver_preload(PRELOAD)
+        multiprocessing.forkserver.ensure_running()  # before any zenoh session exists in this process
+        self.started = time.monotonic()
+        if cfg.connect:
+            self.endpoint, self.session = cfg.connect, zenoh.open(bus.client_config(cfg.connect))
+        else:
+            self.endpoint = f"tcp/127.0.0.1:{bus.free_port()}"
+            self.session = zenoh.open(bus.router_config([self.endpoint] + ([cfg.listen] if cfg.listen else [])))
+            bus.endpoint_file(cfg.swarm).parent.mkdir(parents=True, exist_ok=True)
+            bus.endpoint_file(cfg.swarm).write_text(self.endpoint)
+        self.node = bus.Node("tap-launcher", cfg.swarm, session=self.session)
+        self.keys = self.node.keys
+        self.children = Children(ctx, self.endpoint, cfg.swarm)
+        self.run = Run(None if cfg.train else cfg.steps)
+        self.book = load.Book()
+        self.memory: dict = {}
+        self.next_id = prep.agents
+        self.live: Live | None = None
+        self.shown = 0.0
+        self.before_load: tuple[dict, int] | None = None
+
+    def start(self) -> None:
+        """The services, then agents 0..N-1."""
+        cfg, prep = self.cfg, self.prep
+        self.node.listen(self.keys.tick(), "tick", wire.Tick)
+        self.node.serve(self.keys.add(), "add", wire.AddRequest)
+        world = ["--shape", cfg.shape, "--seed", str(cfg.seed), "--steps", str(cfg.steps), "--agents", str(prep.agents)]
+        world += ["--mnist-dir", cfg.mnist_dir] if cfg.mnist_dir else []
+        world += ["--config", cfg.config] if cfg.config else []
+        if cfg.train:
+            world += ["--train", cfg.method.lower(), "--rounds", str(cfg.rounds), "--samples", str(prep.samples)]
+        self.children.start("world", SERVICES["world"], world)
+        self.children.start("pheromone_server", SERVICES["pheromone_server"], [])
+        va = ["--method", cfg.method.lower()] + (["--checkpoint", str(prep.checkpoint)] if prep.checkpoint else [])
+        self.children.start("virtual_agent", SERVICES["virtual_agent"], va)
+        for i in range(prep.agents):
+            self.add_agent(i)
+
+    def add_agent(self, agent: int) -> None:
+        self.children.start(f"agent-{agent}", AGENT, ["--id", str(agent), "--method", self.cfg.method])
+
+    def follow(self) -> None:
+        """Until the world's last tick: ticks, add requests, the display."""
+        if not self.cfg.quiet:
+            self.live = Live(
+                render(self.prep.shape.labeled, None, self.run.line()),
+                console=self.console,
+                auto_refresh=False,
+                transient=False,
+            )
+        with self.live or contextlib.nullcontext():
+            while not self.run.done:
+                item = self.node.recv(timeout=0.5)
+                world = self.children.procs["world"]
+                if not world.is_alive():
+                    raise RuntimeError(f"the world process exited (code {world.exitcode})")
+                if item is not None and item[0] == "add":
+                    self.on_add(*item[1])
+                elif item is not None:
+                    self.on_tick(item[1])
+        if self.cfg.train:
+            final_weights(self.node, self.run.training["updates"])
+        self.book.update(load.collect(self.node), self.run.agent_steps)
+
+    def on_add(self, query, req: wire.AddRequest) -> None:
+        ids = list(range(self.next_id, self.next_id + req.count))
+        self.next_id += req.count
+        for i in ids:
+            self.add_agent(i)
+        self.node.reply(query, self.keys.add(), wire.Added(ids=ids))
+
+    def on_tick(self, tick: wire.Tick) -> None:
+        run, children = self.run, self.children
+        run.tick(tick, self.cfg.record)
+        if self.book.due():
+            self.book.update(load.collect(self.node, timeout=1.0), run.agent_steps)
+        if tick.step == (20 if self.cfg.train else self.cfg.steps // 2) and not self.memory:
+            agents = [m for p in children.agents().values() if (m := pss_mb(p.pid)) is not None]
+            self.memory |= {
+                "agent_pss_mb": stats(agents),
+                "service_pss_mb": {n: pss_mb(children.procs[n].pid) for n in SERVICES},
+            }
+        if self.cfg.quiet:
+            if tick.step % self.cfg.every == 0 or tick.done:
+                self.console.print(run.line(), highlight=False)
+        elif time.monotonic() - self.shown > 0.1 or tick.done:
+            self.show(tick)
+
+    def show(self, tick: wire.Tick) -> None:
+        """The live grid, with the message load since the last frame if asked."""
+        line = self.run.line()
+        if self.cfg.measure_load:
+            now = load.totals(load.collect(self.node, timeout=0.5))
+            if self.before_load is not None:
+                diff = load.difference(now, self.before_load[0])
+                lp = load.per_agent_step(diff, self.run.agent_steps - self.before_load[1], 0)
+                line += (
+                    f"\nload: {lp['messages_per_agent_step']:.2f} msgs, "
+                    f"{lp['bytes_per_agent_step']:.0f} B per agent-step"
+                )
+            self.before_load = (now, self.run.agent_steps)
+        assert self.live is not None  # not quiet
+        self.live.update(render(self.prep.shape.labeled, tick, line), refresh=True)
+        self.shown = time.monotonic()
+
+    def report(self, interrupted: bool) -> dict:
+        cfg, run, children = self.cfg, self.run, self.children
+        loads = self.book.all()
         cpu = [c for p in children.agents().values() if (c := cpu_s(p.pid)) is not None]
+        last = run.last
         out = {
-            "shape": shape.name,
+            "shape": self.prep.shape.name,
             "method": cfg.method,
             "seed": cfg.seed,
             "steps": cfg.steps,
-            "agents": agents,
-            "final_agents": run.last.agents if run.last else 0,
+            "agents": self.prep.agents,
+            "final_agents": last.agents if last else 0,
             "final_si": run.si[-1] if run.si else None,
             "si": run.si,
             "total_moves": run.moves,
             "steps_per_s": run.rate(),
-            "wall_s": time.monotonic() - started,
-            "endpoint": endpoint,
-            "message_load": load.per_agent_step(load.totals(loads), book.agent_steps, len(loads)),
-            "memory": memory,
+            "wall_s": time.monotonic() - self.started,
+            "endpoint": self.endpoint,
+            "message_load": load.per_agent_step(load.totals(loads), self.book.agent_steps, len(loads)),
+            "memory": self.memory,
             "cpu_ms_per_agent_step": 1000 * sum(cpu) / max(run.agent_steps, 1),
             "cpu_s": {
                 "agents": sum(cpu),
                 "launcher": cpu_s(os.getpid()),
                 **{n: cpu_s(children.procs[n].pid) for n in SERVICES},
             },
-            "final_positions": [[int(i), int(r), int(c)] for i, (r, c) in zip(*run.last.arrays())] if run.last else [],
+            "final_positions": [[int(i), int(r), int(c)] for i, (r, c) in zip(*last.arrays())] if last else [],
             "interrupted": interrupted,
         }
         if cfg.record:
             out["positions"] = run.positions
         if cfg.train:
-            out["training"] = {"rounds": cfg.rounds, "checkpoint": str(ckpt), **run.training}
+            out["training"] = {"rounds": cfg.rounds, "checkpoint": str(self.prep.checkpoint), **run.training}
         return out
 
-    try:
-        node.listen(keys.tick(), "tick", wire.Tick)
-        node.serve(keys.add(), "add", wire.AddRequest)
-        world_argv = ["--shape", cfg.shape, "--seed", str(cfg.seed), "--steps", str(cfg.steps), "--agents", str(agents)]
-        world_argv += ["--mnist-dir", cfg.mnist_dir] if cfg.mnist_dir else []
-        world_argv += ["--config", cfg.config] if cfg.config else []
-        world_argv += (
-            ["--train", cfg.method.lower(), "--rounds", str(cfg.rounds), "--samples", samples] if cfg.train else []
-        )
-        children.start("world", SERVICES["world"], world_argv)
-        children.start("pheromone_server", SERVICES["pheromone_server"], [])
-        children.start(
-            "virtual_agent",
-            SERVICES["virtual_agent"],
-            ["--method", cfg.method.lower()] + (["--checkpoint", str(ckpt)] if ckpt else []),
-        )
-        for i in range(agents):
-            children.start(f"agent-{i}", AGENT, ["--id", str(i), "--method", cfg.method])
-        before_load = None
-        live = (
-            None
-            if cfg.quiet
-            else Live(render(shape.labeled, None, run.line()), console=console, auto_refresh=False, transient=False)
-        )
-        shown = 0.0
-        with live or contextlib.nullcontext():
-            while not run.done:
-                item = node.recv(timeout=0.5)
-                if not children.procs["world"].is_alive():
-                    raise RuntimeError(f"the world process exited (code {children.procs['world'].exitcode})")
-                if item is None:
-                    continue
-                tag, msg = item
-                if tag == "add":
-                    query, req = msg
-                    ids = list(range(next_id, next_id + req.count))
-                    next_id += req.count
-                    for i in ids:
-                        children.start(f"agent-{i}", AGENT, ["--id", str(i), "--method", cfg.method])
-                    node.reply(query, keys.add(), wire.Added(ids=ids))
-                    continue
-                run.tick(msg, cfg.record)
-                if book.due():
-                    book.update(load.collect(node, timeout=1.0), run.agent_steps)
-                if msg.step == (20 if cfg.train else cfg.steps // 2) and not memory:
-                    memory |= {
-                        "agent_pss_mb": stats(
-                            [m for p in children.agents().values() if (m := pss_mb(p.pid)) is not None]
-                        ),
-                        "service_pss_mb": {n: pss_mb(children.procs[n].pid) for n in SERVICES},
-                    }
-                if cfg.quiet:
-                    if msg.step % cfg.every == 0 or msg.done:
-                        console.print(run.line(), highlight=False)
-                elif time.monotonic() - shown > 0.1 or msg.done:
-                    line = run.line()
-                    if cfg.measure_load:
-                        now = load.totals(load.collect(node, timeout=0.5))
-                        if before_load is not None:
-                            lp = load.per_agent_step(
-                                load.difference(now, before_load[0]), run.agent_steps - before_load[1], 0
-                            )
-                            line += (
-                                f"\nload: {lp['messages_per_agent_step']:.2f} msgs, "
-                                f"{lp['bytes_per_agent_step']:.0f} B per agent-step"
-                            )
-                        before_load = (now, run.agent_steps)
-                    assert live is not None  # not quiet
-                    live.update(render(shape.labeled, msg, line), refresh=True)
-                    shown = time.monotonic()
-        if cfg.train:
-            final_weights(node, run.training["updates"])
-        book.update(load.collect(node), run.agent_steps)
-        report = make_report(interrupted=False)
-    except KeyboardInterrupt:  # the report of what was seen, with the last load figures taken
-        console.print("interrupted: stopping every process", style="bold yellow")
-        report = make_report(interrupted=True)
-    finally:
+    def close(self) -> None:
+        """Stop every process (ctl/stop, then signals), close the session, remove the endpoint file."""
         try:
-            node.put(keys.stop(), wire.Empty())
+            self.node.put(self.keys.stop(), wire.Empty())
         except zenoh.ZError:
             pass
-        children.stop()
-        node.close()
-        session.close()
-        if not cfg.connect:
-            bus.endpoint_file(cfg.swarm).unlink(missing_ok=True)
-    return report
+        self.children.stop()
+        self.node.close()
+        self.session.close()
+        if not self.cfg.connect:
+            bus.endpoint_file(self.cfg.swarm).unlink(missing_ok=True)
+
+
+def launch(cfg: RunConfig, console: Console) -> dict:
+    launcher = Launcher(cfg, prepare(cfg, console), console)
+    try:
+        launcher.start()
+        launcher.follow()
+        return launcher.report(interrupted=False)
+    except KeyboardInterrupt:  # the report of what was seen, with the last load figures taken
+        console.print("interrupted: stopping every process", style="bold yellow")
+        return launcher.report(interrupted=True)
+    finally:
+        launcher.close()
 
 
 def main(argv: list[str] | None = None) -> int:
