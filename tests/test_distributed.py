@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from small import SMALL_TEXT as SMALL
 
 from sim.methods import make_policy
 from sim.simulator import Simulator
@@ -29,20 +30,6 @@ from step.shapes import load_shape
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
-SMALL = "\n".join(
-    [
-        "..........",
-        "..####....",
-        "..#..#....",
-        "..#..#....",
-        "..####....",
-        ".....#....",
-        ".....#....",
-        "..####....",
-        "..........",
-        "..........",
-    ]
-)
 
 
 class Swarm:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from small import SMALL
 
 from harness.simbus import Faults, SimBus, intersects
 from harness.swarm import build, formation, training
@@ -18,27 +19,6 @@ from sim.training import Trainer
 from step.config import SirlConfig
 from step.shapes import Shape, load_shape
 from transport import events, wire
-
-SMALL = Shape(
-    "small",
-    np.array(
-        [
-            [c == "#" for c in row]
-            for row in [
-                "..........",
-                "..####....",
-                "..#..#....",
-                "..#..#....",
-                "..####....",
-                ".....#....",
-                ".....#....",
-                "..####....",
-                "..........",
-                "..........",
-            ]
-        ]
-    ),
-)
 
 
 def simulated(shape: Shape, method: str, seed: int, steps: int):
@@ -158,3 +138,17 @@ def test_garbage_is_counted_and_queries_without_a_server_answer_empty():
     answers = [e for e in asker.heard if isinstance(e, events.Answered)]
     assert answers[0] == events.Answered(bus.keys.weights_latest(), None)
     assert answers[1] == events.Answered(bus.keys.info(), wire.Killed(id=1, pid=2))
+
+
+def test_delay_reorders_deliveries():
+    """The delivery-order test above can fail: with `delay`, later puts overtake earlier ones."""
+    bus = SimBus(seed=3, faults=Faults(delay=0.05))
+    echo = Echo(bus.keys)
+    bus.add("echo", echo)
+    sender = Echo(bus.keys)
+    bus.add("sender", sender)
+    ticks = [wire.Tick(step=t, ids=b"", pos=b"") for t in range(50)]
+    bus._execute(bus.procs["sender"], [events.Put(bus.keys.tick(), t) for t in ticks])
+    bus.run(lambda: False)
+    steps = [e.msg.step for e in echo.heard if isinstance(e, events.Received)]
+    assert sorted(steps) == list(range(50)) and steps != list(range(50))

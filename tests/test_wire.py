@@ -7,6 +7,7 @@ import msgpack
 import numpy as np
 import pytest
 import torch
+from small import SMALL_MAP as SMALL
 
 from agent.core import AgentLogic
 from deploy.load import difference, per_agent_step, totals
@@ -18,24 +19,6 @@ from step.shapes import Shape
 from transport import wire
 from virtual_agent.core import GradientLedger, WeightStore
 from world.core import World
-
-SMALL = np.array(
-    [
-        [c == "#" for c in row]
-        for row in [
-            "..........",
-            "..####....",
-            "..#..#....",
-            "..#..#....",
-            "..####....",
-            ".....#....",
-            ".....#....",
-            "..####....",
-            "..........",
-            "..........",
-        ]
-    ]
-)
 
 GARBAGE = [
     b"",
