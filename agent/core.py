@@ -37,6 +37,8 @@ from step.view import Policy, View, random_start
 from transport import events, wire
 
 log = logging.getLogger("sirl.agent")
+COORD_TIMEOUT_S = 0.5  # for a silent neighbour's priority (below the world's step deadline)
+SENSE_TIMEOUT_S = 0.5  # for the pheromone server's window
 
 
 class AgentLogic:
@@ -153,7 +155,13 @@ class AgentCore:
     in training, the weights of the last update."""
 
     def __init__(
-        self, agent: int, method: str, pid: int, keys: wire.Keys, coord_timeout: float = 2.0, sense_timeout: float = 5.0
+        self,
+        agent: int,
+        method: str,
+        pid: int,
+        keys: wire.Keys,
+        coord_timeout: float = COORD_TIMEOUT_S,
+        sense_timeout: float = SENSE_TIMEOUT_S,
     ):
         self.id, self.method, self.pid, self.keys = agent, method, pid, keys
         self.coord_timeout, self.sense_timeout = coord_timeout, sense_timeout
@@ -207,8 +215,8 @@ class AgentCore:
                 return self._member()
             case events.Asked(key, _, query) if key == k.kill(self.id):
                 return [events.Answer(query, key, wire.Killed(id=self.id, pid=self.pid)), events.Exit()]
-            case events.Received(_, wire.Tick() as tick):
-                self.ticks.append(tick)
+            case events.Received(_, wire.Tick() as tick) if tick.step > self._last_step():
+                self.ticks.append(tick)  # a repeated or stale tick is never acted on twice
             case events.Received(_, wire.Window() as w) if w.id == self.id and w.step >= self._logic().t:
                 self.windows[w.step] = w.array()
                 if len(self.windows) > 2:
@@ -224,6 +232,10 @@ class AgentCore:
             case events.Fired("coord") if self.listening_for:
                 self.coord_late = True
         return self._advance() if logic is not None and self._is_member() else []
+
+    def _last_step(self) -> int:
+        """The newest step taken or queued."""
+        return self.ticks[-1].step if self.ticks else self._logic().t
 
     def _joined(self, info: wire.Info) -> list[events.Effect]:
         """The swarm's description is in: the policy, then its weights if it has nets."""

@@ -6,15 +6,15 @@ import os
 
 from pydantic import Field
 
-from agent.core import AgentCore
+from agent.core import COORD_TIMEOUT_S, SENSE_TIMEOUT_S, AgentCore
 from transport import bus
 
 
 class AgentConfig(bus.BusConfig):
     id: int = Field(ge=0, description="agent id: never reused within a swarm (drives draws and tie-breaks)")
     method: str = Field("dc", description="policy, by sim.methods.make_agent_policy")
-    coord_timeout: float = Field(2.0, gt=0, description="seconds to wait for a silent neighbour's priority")
-    sense_timeout: float = Field(5.0, gt=0, description="seconds to wait for the pheromone server")
+    coord_timeout: float = Field(COORD_TIMEOUT_S, gt=0, description="seconds to wait for a silent neighbour's priority")
+    sense_timeout: float = Field(SENSE_TIMEOUT_S, gt=0, description="seconds to wait for the pheromone server")
 
 
 def main(argv: list[str] | None = None) -> int:

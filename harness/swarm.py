@@ -24,7 +24,7 @@ from step.config import SirlConfig
 from step.shapes import Shape
 from transport import events, wire
 from virtual_agent.core import VirtualAgentCore
-from world.core import Plan, World, WorldCore
+from world.core import DEADLINE_S, Plan, World, WorldCore
 
 START_TIMEOUT_S = 120.0
 
@@ -92,6 +92,8 @@ def build(
     plan: Plan | None = None,
     faults: Faults = Faults(),
     bus_seed: int = 0,
+    step_deadline: float = DEADLINE_S,
+    evict_after: int = 3,
 ) -> Swarm:
     """A swarm as run_swarm.py starts it: the services, then agents 0..agents-1. A learned
     method's virtual agent serves `checkpoint` (default: the bundled one; a training run
@@ -100,11 +102,11 @@ def build(
     entry = methods.get(method)
     agents = agents or shape.agents
     bus = SimBus(seed=bus_seed, faults=faults)
-    world = World(shape.labeled, seed, agents, steps, plan)
+    world = World(shape.labeled, seed, agents, steps, plan, evict_after)
     info = wire.Info.of(shape, seed, agents, steps, cfg)
     if plan is None and entry.learned:
         checkpoint = checkpoint or entry.checkpoint
-    bus.add("world", WorldCore(world, info, bus.keys, START_TIMEOUT_S))
+    bus.add("world", WorldCore(world, info, bus.keys, START_TIMEOUT_S, step_deadline))
     bus.add("pheromone_server", PheromoneCore(bus.keys))
     bus.add("virtual_agent", VirtualAgentCore(bus.keys, entry.name, Path(checkpoint) if checkpoint else None))
     tap = Recorder(bus.keys)

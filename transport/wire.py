@@ -262,10 +262,12 @@ class Intent(Message):
 
 
 class Event(Message):
-    """A change of membership: `joined` (placed at a cell from `step`) or `left` (cell freed)."""
+    """A change of membership: `joined` (placed at a cell from `step`), `left` (cell freed: its
+    token went, or it was evicted), or `missed` (no intent by the step's deadline: it stayed put).
+    v2: `missed`."""
 
-    v: Literal[1] = 1
-    kind: Literal["joined", "left"]
+    v: Literal[2] = 2
+    kind: Literal["joined", "left", "missed"]
     id: int = Field(ge=0)
     step: int = Field(ge=0)
     row: int = Field(ge=0)

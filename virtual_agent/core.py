@@ -32,6 +32,8 @@ from step.config import SirlConfig
 from step.sessions import Phase
 from transport import events, wire
 
+GRAD_TIMEOUT_S = 0.5  # a step's gradients: then the update goes on without the missing ones
+
 
 class WeightStore:
     """A FederalAverager with its checkpoint file (learning.checkpoint): the one piece of I/O of the
@@ -130,6 +132,12 @@ class GradientLedger:
             self.grads[step][g.id] = tensors
         return None
 
+    def expire(self) -> tuple[int, list[int]]:
+        """The oldest open step waited too long: its update goes on without the gradients still owed."""
+        step = min(self.owed)
+        late, self.owed[step] = sorted(self.owed[step]), set()
+        return step, late
+
     def ready(self) -> list[wire.Weights]:
         """The updates of every step whose gradients are all in, oldest first."""
         out = []
@@ -150,10 +158,13 @@ class VirtualAgentCore:
     """The virtual agent's side of the protocol: info first, then the weights it serves and
     broadcasts, and the federal updates of a training run."""
 
-    def __init__(self, keys: wire.Keys, method: str, checkpoint_path: Path | None):
-        self.keys, self.method, self.path = keys, method, checkpoint_path
+    def __init__(
+        self, keys: wire.Keys, method: str, checkpoint_path: Path | None, grad_timeout: float = GRAD_TIMEOUT_S
+    ):
+        self.keys, self.method, self.path, self.grad_timeout = keys, method, checkpoint_path, grad_timeout
         self.ledger: GradientLedger | None = None
         self.latest: wire.Weights | None = None
+        self.timed: int | None = None  # the open step whose gradient deadline is armed
 
     def start(self) -> list[events.Effect]:
         return [events.Ask(self.keys.info(), wire.Empty(), wire.Info)]
@@ -186,8 +197,22 @@ class VirtualAgentCore:
             case events.Received(_, wire.Grad() as grad) if self.ledger is not None:
                 if (why := self.ledger.grad(grad)) is not None:
                     out.append(events.Drop("grad", why))
+            case events.Fired("grads") if self.ledger is not None and self.ledger.owed:
+                step, late = self.ledger.expire()
+                self.timed = None
+                out.append(events.Drop("grad", f"step {step}: no gradient from agents {late} in time"))
         if self.ledger is not None:
             for weights in self.ledger.ready():
                 self.latest = weights
                 out.append(events.Put(k.weights(), weights))
+            out += self._deadline()
         return out
+
+    def _deadline(self) -> list[events.Effect]:
+        """The oldest open step has grad_timeout seconds for its gradients (a frozen agent
+        must not hold up every other agent's next decision)."""
+        oldest = min(self.ledger.owed) if self.ledger is not None and self.ledger.owed else None
+        if oldest == self.timed:
+            return []
+        self.timed = oldest
+        return [events.Disarm("grads")] if oldest is None else [events.Arm("grads", self.grad_timeout)]

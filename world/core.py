@@ -35,6 +35,8 @@ from step.sessions import Kind, Phase
 from step.view import random_start
 from transport import events, wire
 
+DEADLINE_S = 1.5  # an agent's time for its intent: above its own sense + coordination timeouts
+
 
 @dataclass
 class Plan:
@@ -49,8 +51,13 @@ class Plan:
 class World:
     """The world's state machine, free of any transport (tested in-process)."""
 
-    def __init__(self, labeled: np.ndarray, seed: int, agents: int, steps: int, plan: Plan | None = None):
+    def __init__(
+        self, labeled: np.ndarray, seed: int, agents: int, steps: int, plan: Plan | None = None, evict_after: int = 3
+    ):
         self.labeled, self.seed, self.agents, self.steps, self.plan = labeled, seed, agents, steps, plan
+        self.evict_after = evict_after
+        self.misses: dict[int, int] = {}  # agent -> steps running it missed the deadline
+        self.evicted: set[int] = set()  # removed for missing deadlines: never placed again
         self.start = random_start(labeled, agents, seed)
         self.pos: dict[int, tuple[int, int]] = {}
         self.waiting: set[int] = set()  # alive agents whose tokens appeared, not yet placed
@@ -74,7 +81,7 @@ class World:
         return self.running and not (self.session is not None and self.session.phase == Phase.LEARN)
 
     def join(self, agent: int) -> None:
-        if agent not in self.pos:
+        if agent not in self.pos and agent not in self.evicted:
             self.waiting.add(agent)
 
     def leave(self, agent: int) -> wire.Event | None:
@@ -166,8 +173,24 @@ class World:
         return events
 
     def intent(self, msg: wire.Intent) -> None:
-        if msg.step == self.t and msg.id in self.expected:
+        if msg.step == self.t and msg.id in self.expected and msg.id not in self.intents:
             self.intents[msg.id] = msg
+            self.misses.pop(msg.id, None)
+
+    def late(self) -> list[wire.Event]:
+        """The step's deadline passed: every agent still owing its intent stays put this step;
+        one that missed `evict_after` deadlines running is removed (its cell freed)."""
+        out = []
+        for agent in sorted(self.expected - set(self.intents)) if self.acting else []:
+            self.misses[agent] = self.misses.get(agent, 0) + 1
+            r, c = self.pos[agent]
+            out.append(wire.Event(kind="missed", id=agent, step=self.t, row=r, col=c))
+            if self.misses[agent] < self.evict_after:
+                self.intents[agent] = wire.Intent(step=self.t, id=agent, action=rules.STOP, priority=0.0)
+            elif (ev := self.leave(agent)) is not None:
+                self.evicted.add(agent)
+                out.append(ev)
+        return out
 
     def step_complete(self) -> bool:
         return self.acting and self.expected <= set(self.intents)
@@ -199,8 +222,9 @@ class WorldCore:
     """The world's side of the protocol: answers `info`, tracks members by their liveliness
     tokens, collects intents and publishes ticks and membership events."""
 
-    def __init__(self, world: World, info: wire.Info, keys: wire.Keys, start_timeout: float):
-        self.world, self.info, self.keys, self.start_timeout = world, info, keys, start_timeout
+    def __init__(self, world: World, info: wire.Info, keys: wire.Keys, start_timeout: float, step_deadline: float):
+        self.world, self.info, self.keys = world, info, keys
+        self.start_timeout, self.step_deadline = start_timeout, step_deadline
 
     def start(self) -> list[events.Effect]:
         k = self.keys
@@ -228,6 +252,8 @@ class WorldCore:
                 world.intent(intent)
             case events.Fired("start"):
                 start = True  # whoever has joined by now starts
+            case events.Fired("deadline"):
+                out += [events.Put(self.keys.event(ev.kind), ev) for ev in world.late()]
         if world.t < 0 and (start or world.ready_to_start()):
             out += [events.Disarm("start"), *self._publish()]
         if world.step_complete():
@@ -242,5 +268,7 @@ class WorldCore:
             tick, evs = self.world.next_tick()
             out += [events.Put(self.keys.event(ev.kind), ev) for ev in evs]
             out.append(events.Put(self.keys.tick(), tick))
-            if self.world.acting or not self.world.running:
-                return out
+            if self.world.acting:
+                return [*out, events.Arm("deadline", self.step_deadline)]
+            if not self.world.running:
+                return [*out, events.Disarm("deadline")]

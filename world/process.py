@@ -13,7 +13,7 @@ from sim import samples as sample_set
 from step.config import SirlConfig
 from step.shapes import load_shape
 from transport import bus, wire
-from world.core import Plan, World, WorldCore
+from world.core import DEADLINE_S, Plan, World, WorldCore
 
 
 class SwarmSpec(bus.BusConfig):
@@ -29,6 +29,10 @@ class SwarmSpec(bus.BusConfig):
 
 class WorldConfig(SwarmSpec):
     start_timeout: float = Field(120.0, gt=0, description="seconds to wait for the initial agents")
+    step_deadline: float = Field(
+        DEADLINE_S, gt=0, description="seconds an agent has for its intent; later it stays put that step"
+    )
+    evict_after: int = Field(3, ge=1, description="deadlines missed running after which an agent is removed")
     train: str | None = Field(None, description="train this learned method (Algorithm 1) instead of a formation run")
     rounds: int = Field(1, ge=1, description="with --train: rounds of Algorithm 1")
     samples: str | None = Field(None, description="with --train: the sample set (deploy.samples) of this shape")
@@ -52,8 +56,9 @@ def make_core(cfg: WorldConfig, keys: wire.Keys) -> WorldCore:
     sirl = SirlConfig.load(cfg.config)
     agents = cfg.agents or shape.agents
     plan = load_plan(cfg, sirl, shape.labeled, agents) if cfg.train else None
-    world = World(shape.labeled, cfg.seed, agents, cfg.steps, plan)
-    return WorldCore(world, wire.Info.of(shape, cfg.seed, agents, cfg.steps, sirl), keys, cfg.start_timeout)
+    world = World(shape.labeled, cfg.seed, agents, cfg.steps, plan, cfg.evict_after)
+    info = wire.Info.of(shape, cfg.seed, agents, cfg.steps, sirl)
+    return WorldCore(world, info, keys, cfg.start_timeout, cfg.step_deadline)
 
 
 def main(argv: list[str] | None = None) -> int:
