@@ -39,6 +39,8 @@ from transport import events, wire
 log = logging.getLogger("sirl.agent")
 COORD_TIMEOUT_S = 0.5  # for a silent neighbour's priority (below the world's step deadline)
 SENSE_TIMEOUT_S = 0.5  # for the pheromone server's window
+ANNOUNCE_S = 0.2  # a restarted world: how often the agent tells it its cell until its first tick
+WEIGHTS_TIMEOUT_S = 0.8  # training: for the update after its gradient (the virtual agent may be restarting)
 
 
 class AgentLogic:
@@ -178,6 +180,7 @@ class AgentCore:
         self.owed: int | None = None  # training, an agent without nets: the step it answers for
         self.need, self.synced_round = 0, 0  # training: weights version to decide with; targets' round
         self.coordinated = False
+        self.announcing: int | None = None  # the step of the cell announced to a restarted world
 
     @property
     def policy(self) -> Policy:
@@ -213,6 +216,11 @@ class AgentCore:
                 self.nets.brain.sync_targets()  # the target nets start as the weights served, as in process
                 self.learner = Learner(self.nets.brain, self.nets.variant, self._logic().cfg)
                 return self._member()
+            case events.Presence(_, True) if logic is not None and logic.pos is not None and logic.t >= 0:
+                self.announcing = logic.t  # the world came back (a restart): where this agent stands
+                return self._announce()
+            case events.Fired("announce") if self.announcing is not None and self._last_step() <= self.announcing:
+                return self._announce()  # until the restarted world's first tick comes
             case events.Asked(key, _, query) if key == k.kill(self.id):
                 return [events.Answer(query, key, wire.Killed(id=self.id, pid=self.pid)), events.Exit()]
             case events.Received(_, wire.Tick() as tick) if tick.step > self._last_step():
@@ -231,7 +239,21 @@ class AgentCore:
                 self.sense_late = True
             case events.Fired("coord") if self.listening_for:
                 self.coord_late = True
+            case events.Fired("weights") if self.learner is not None and self.nets.version < self.need:
+                log.warning(
+                    "agent %d: no weights update after step %d; deciding with version %d",
+                    self.id,
+                    logic.t if logic else -1,
+                    self.nets.version,
+                )
+                self.need = self.nets.version
         return self._advance() if logic is not None and self._is_member() else []
+
+    def _announce(self) -> list[events.Effect]:
+        """The cell of the last tick seen, to a restarted world, again every ANNOUNCE_S."""
+        r, c = self._logic().pos or (0, 0)
+        msg = wire.Announce(id=self.id, step=self._logic().t, row=r, col=c)
+        return [events.Put(self.keys.announce(), msg), events.Arm("announce", ANNOUNCE_S)]
 
     def _last_step(self) -> int:
         """The newest step taken or queued."""
@@ -257,6 +279,7 @@ class AgentCore:
             events.Subscribe(k.tick(), wire.Tick),
             events.Subscribe(k.sense(self.id), wire.Window),
             events.Subscribe(k.event("left"), wire.Event),
+            events.Watch(k.alive_service("world")),
             events.Serve(k.kill(self.id), wire.Empty),
         ]
         if logic.start is not None:
@@ -326,6 +349,7 @@ class AgentCore:
             grads = self.learner.gradient(self.took, view, logic.tick.si)
             out.append(events.Put(k.grad(), wire.Grad.of(self.took.step, self.id, self.nets.version, grads)))
             self.need, self.took = self.nets.version + 1, None
+            out.append(events.Arm("weights", WEIGHTS_TIMEOUT_S))
         self.view = None if logic.session is not None and logic.session.phase == Phase.LEARN else view
 
     def _decide(self, out: list[events.Effect]) -> None:
@@ -341,6 +365,8 @@ class AgentCore:
         if logic.exchanges:
             out.append(events.Put(self.keys.coord(*logic.pos), coord))
         self.decided, self.view = self.view, None
+        if self.learner is not None:
+            out.append(events.Disarm("weights"))
         self.listening_for = True
         out.append(events.Arm("coord", self.coord_timeout))
 

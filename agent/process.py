@@ -7,7 +7,10 @@ import os
 from pydantic import Field
 
 from agent.core import COORD_TIMEOUT_S, SENSE_TIMEOUT_S, AgentCore
-from transport import bus
+from sim import methods
+from sim.methods import MethodError
+from step.config import NetConfig
+from transport import bus, cli
 
 
 class AgentConfig(bus.BusConfig):
@@ -19,6 +22,12 @@ class AgentConfig(bus.BusConfig):
 
 def main(argv: list[str] | None = None) -> int:
     cfg = bus.parse_config(AgentConfig, argv, "python -m agent", "One agent of a swarm.")
+    try:  # an unknown method, or one no single agent can run, is refused before the agent joins
+        method = methods.get(cfg.method)
+        if not method.one_agent:
+            method.agent_policy(NetConfig())  # raises, naming why
+    except MethodError as exc:
+        cli.fail(str(exc))
     return run(cfg)
 
 

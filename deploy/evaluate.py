@@ -6,7 +6,6 @@ a table on the terminal and a JSON report with the lower bounds of every start.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -23,6 +22,7 @@ from sim.methods import MethodError, make_policy
 from sim.simulator import Simulator
 from step.config import ConfigError, SirlConfig
 from step.shapes import Shape, ShapeError, load_shape
+from transport import cli
 
 
 def evaluate(
@@ -92,8 +92,8 @@ def summary_table(report: dict, wall_s: float) -> Table:
     return table
 
 
-def parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m deploy.evaluate", description=__doc__.split("\n\n")[0])
+def parser() -> cli.Parser:
+    ap = cli.Parser(prog="python -m deploy.evaluate", description=__doc__.split("\n\n")[0])
     bundled = ", ".join(m.name for m in methods.METHODS if m.bundled)
     ap.add_argument(
         "--method",
@@ -103,9 +103,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--checkpoint", help=f"weights of a learned method (default for {bundled}: the bundled one)")
     ap.add_argument("--shape", default="4", help="4 | mnist:<index> | png:PATH | txt:PATH")
     ap.add_argument("--mnist-dir", help="directory with the t10k IDX files, for mnist:<index> not shipped")
-    ap.add_argument("--runs", type=int, default=5)
-    ap.add_argument("--steps", type=int, default=None, help="default: the config's steps (400)")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--runs", type=cli.positive, default=5)
+    ap.add_argument("--steps", type=cli.positive, default=None, help="default: the config's steps (400)")
+    ap.add_argument("--seed", type=cli.natural, default=0)
     ap.add_argument("--config", help="JSON file overriding defaults of step.config.SirlConfig")
     ap.add_argument("--json", help="write the report here")
     ap.add_argument("--plot", help="also draw the report's PNGs into this directory")
@@ -116,11 +116,16 @@ def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     console = Console(stderr=True)
     try:
-        if args.runs < 1 or args.seed < 0 or (args.steps is not None and args.steps < 1):
-            raise ValueError("--runs and --steps must be >= 1 and --seed >= 0")
         cfg = SirlConfig.load(args.config)
         shape = load_shape(args.shape, args.mnist_dir)
         make_policy(args.method, args.checkpoint, cfg)
+        outputs = {"--json": Path(args.json).parent if args.json else None, "--plot": args.plot}
+        for option, folder in outputs.items():  # refused before the runs, not after them
+            try:
+                if folder:
+                    Path(folder).mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise ValueError(f"{option}: {exc}") from None
         t0 = time.perf_counter()
         report = evaluate(args.method, shape, args.runs, args.steps or cfg.steps, args.seed, cfg, args.checkpoint)
         wall = time.perf_counter() - t0
@@ -129,8 +134,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     Console().print(summary_table(report, wall))
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(report, indent=1))
+        try:
+            Path(args.json).write_text(json.dumps(report, indent=1))
+        except OSError as exc:
+            console.print(
+                f"error: --json {args.json}: {exc}", style="bold red", highlight=False, markup=False, soft_wrap=True
+            )
+            return 2
     if args.plot:
         from deploy.plots import plot_reports
 

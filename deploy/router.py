@@ -7,19 +7,22 @@ the code do not change: zenoh routes between the routers.
   python -m deploy.router --listen tcp/0.0.0.0:7447                               (first host)
   python -m deploy.router --listen tcp/127.0.0.1:7447 --connect tcp/10.0.0.1:7447  (others)
 
-It runs until Ctrl-C or SIGTERM.
+It runs until Ctrl-C or SIGTERM, as the process `sirl-router`, and answers `swarmctl ps` of
+every swarm it routes (a queryable on `sirl/*/proc/router`).
 """
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import threading
+import time
 
 import zenoh
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from transport import bus
+from transport import bus, cli, wire
 
 
 class RouterConfig(BaseModel):
@@ -27,16 +30,48 @@ class RouterConfig(BaseModel):
     listen: str = Field(description="endpoint to listen on, e.g. tcp/0.0.0.0:7447")
     connect: str | None = Field(None, description="another host's router to connect to")
 
+    @field_validator("listen", "connect")
+    @classmethod
+    def _endpoint(cls, endpoint: str | None) -> str | None:
+        return None if endpoint is None else bus.check_endpoint(endpoint)
+
+
+def answer_proc(started: float):
+    """Queries on `sirl/<swarm>/proc/...` of any swarm: this router, as a wire.Proc."""
+
+    def on_query(query: zenoh.Query) -> None:
+        with query:
+            try:
+                keys = wire.Keys(str(query.key_expr).split("/")[1])  # a wildcard swarm: no answer
+            except (IndexError, ValueError):
+                return
+            me = wire.Proc(
+                process="router", role="router", pid=os.getpid(), host=bus.HOST, started=started, seen=time.time()
+            )
+            query.reply(keys.proc("router"), wire.encode(me))
+
+    return on_query
+
 
 def main(argv: list[str] | None = None) -> int:
     cfg = bus.parse_config(RouterConfig, argv, "python -m deploy.router", __doc__.split("\n\n")[0])
-    stop = threading.Event()
+    bus.set_title("router")
+    started, stop = time.time(), threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     zenoh.init_log_from_env_or("off")
-    with zenoh.open(bus.router_config([cfg.listen], [cfg.connect] if cfg.connect else [])):
+    try:  # listening fails at once (address in use, not this host's); connecting retries, in the background
+        session = zenoh.open(bus.router_config([cfg.listen], [cfg.connect] if cfg.connect else []))
+    except zenoh.ZError as exc:
+        cli.fail(f"router on {cfg.listen}: {bus.zenoh_reason(exc)}")
+    with session:
+        session.declare_queryable(
+            f"{wire.ROOT}/*/proc/router", zenoh.handlers.Callback(answer_proc(started), indirect=False)
+        )
         print(
-            f"router listening on {cfg.listen}" + (f", connected to {cfg.connect}" if cfg.connect else ""), flush=True
+            f"router listening on {cfg.listen}"
+            + (f", joining {cfg.connect} (retrying until it is up)" if cfg.connect else ""),
+            flush=True,
         )
         stop.wait()
     return 0

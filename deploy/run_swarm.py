@@ -24,7 +24,10 @@ import json
 import multiprocessing
 import multiprocessing.forkserver
 import os
+import shutil
+import signal
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,8 +50,8 @@ from sim import samples as sample_set  # noqa: E402
 from sim.methods import MethodError  # noqa: E402
 from step.config import ConfigError, NetConfig, SirlConfig  # noqa: E402
 from step.shapes import Shape, ShapeError, load_shape  # noqa: E402
-from transport import bus, wire  # noqa: E402
-from world.process import SwarmSpec, WorldConfig, load_plan  # noqa: E402
+from transport import bus, cli, wire  # noqa: E402
+from world.process import SwarmSpec, WorldConfig, load_plan, swarm_size  # noqa: E402
 
 PRELOAD = [
     "numpy",
@@ -67,6 +70,22 @@ SERVICES = {
 }
 AGENT = "agent.process:main"
 GRACE_S = 3.0
+CHILD_CONNECT_TIMEOUT_S = 60.0  # a forked child's router is known to be up: only a swamped machine makes it wait
+RESTARTS = 3  # a service that dies more often than this ends the run
+SUPERVISE_S = 0.5  # how often the launcher looks for children that ended
+
+
+class RunError(RuntimeError):
+    """The run could not go on; `report` is what was seen until then."""
+
+    def __init__(self, why: str, report: dict):
+        super().__init__(why)
+        self.report = report
+
+
+def _terminated(signum, frame):
+    """SIGTERM or SIGHUP ends the launcher as Ctrl-C does: every process stops, the report is written."""
+    raise KeyboardInterrupt(signal.Signals(signum).name)
 
 
 class RunConfig(SwarmSpec):
@@ -96,13 +115,29 @@ class Children:
     """The processes this launcher forked (through the forkserver), by name."""
 
     def __init__(self, ctx, endpoint: str, swarm: str):
-        self.ctx, self.common = ctx, ["--connect", endpoint, "--swarm", swarm]
+        self.ctx = ctx
+        self.common = ["--connect", endpoint, "--swarm", swarm, "--connect-timeout", str(CHILD_CONNECT_TIMEOUT_S)]
         self.procs: dict[str, multiprocessing.Process] = {}
+        self.args: dict[str, tuple[str, list[str]]] = {}
+        self.ended: set[str] = set()  # exits already seen
 
-    def start(self, name: str, entry: str, argv: list[str]) -> None:
-        p = self.ctx.Process(target=bus.child, args=(entry, self.common + argv), name=name, daemon=False)
+    def start(self, name: str, entry: str, argv: list[str]) -> int:
+        p = self.ctx.Process(target=bus.child, args=(entry, self.common + argv, os.getpid()), name=name, daemon=False)
         p.start()
-        self.procs[name] = p
+        self.procs[name], self.args[name] = p, (entry, argv)
+        self.ended.discard(name)
+        return p.pid or 0
+
+    def restart(self, name: str, extra: list[str]) -> int:
+        self.procs[name].join(0)
+        entry, argv = self.args[name]
+        return self.start(name, entry, argv + [a for a in extra if a not in argv])
+
+    def exited(self) -> list[tuple[str, multiprocessing.Process]]:
+        """Children that ended since the last call."""
+        out = [(n, p) for n, p in self.procs.items() if n not in self.ended and not p.is_alive()]
+        self.ended |= {n for n, _ in out}
+        return out
 
     def agents(self) -> dict[str, multiprocessing.Process]:
         return {k: p for k, p in self.procs.items() if k.startswith("agent-")}
@@ -275,13 +310,27 @@ class Prepared:
     samples: str | None = None
 
 
+def reach(cfg: RunConfig) -> None:
+    """With --connect: a router answers there within --connect-timeout, or one error line
+    and exit code 2 (Ctrl-C while waiting: 130), before the forkserver or any child starts."""
+    assert cfg.connect is not None
+    try:
+        bus.connect(cfg.connect, cfg.connect_timeout).close()
+    except bus.ConnectError as exc:
+        cli.fail(str(exc))
+    except KeyboardInterrupt:
+        raise SystemExit(130) from None
+
+
 def prepare(cfg: RunConfig, console: Console) -> Prepared:
     """Refuse a bad shape, config, method, checkpoint or sample set before anything starts."""
     shape = load_shape(cfg.shape, cfg.mnist_dir)
     method = methods.get(cfg.method)
     method.agent_policy(NetConfig())  # refuses a method no single agent can run
     sirl = SirlConfig.load(cfg.config)
-    agents = cfg.agents or shape.agents
+    agents = swarm_size(cfg, shape)
+    if cfg.connect:
+        reach(cfg)
     if cfg.train:
         samples, fresh = training_files(cfg, sirl, shape, console)
         return Prepared(shape, sirl, agents, fresh, samples)
@@ -309,8 +358,8 @@ class Launcher:
         else:
             self.endpoint = f"tcp/127.0.0.1:{bus.free_port()}"
             self.session = zenoh.open(bus.router_config([self.endpoint] + ([cfg.listen] if cfg.listen else [])))
-            bus.endpoint_file(cfg.swarm).parent.mkdir(parents=True, exist_ok=True)
-            bus.endpoint_file(cfg.swarm).write_text(self.endpoint)
+            bus.write_endpoint(cfg.swarm, self.endpoint)
+        self.state = Path(tempfile.mkdtemp(prefix=f"sirl-{cfg.swarm}-"))  # what restarted services go on from
         self.node = bus.Node("tap-launcher", cfg.swarm, session=self.session)
         self.keys = self.node.keys
         self.children = Children(ctx, self.endpoint, cfg.swarm)
@@ -321,19 +370,31 @@ class Launcher:
         self.live: Live | None = None
         self.shown = 0.0
         self.before_load: tuple[dict, int] | None = None
+        self.timeline: list[dict] = []  # joins, departures, missed deadlines, exits and restarts
+        self.restarts: dict[str, int] = dict.fromkeys(SERVICES, 0)
+        self.supervised = 0.0
+
+    def note(self, kind: str, **what: Any) -> None:
+        """One line of the report's timeline, with the step and the time since launch."""
+        step = self.run.last.step if self.run.last is not None else -1
+        self.timeline.append({"t": round(time.monotonic() - self.started, 3), "step": step, "kind": kind, **what})
 
     def start(self) -> None:
         """The services, then agents 0..N-1."""
         cfg, prep = self.cfg, self.prep
         self.node.listen(self.keys.tick(), "tick", wire.Tick)
+        self.node.listen(self.keys.event("*"), "event", wire.Event)
         self.node.serve(self.keys.add(), "add", wire.AddRequest)
         world = ["--shape", cfg.shape, "--seed", str(cfg.seed), "--steps", str(cfg.steps), "--agents", str(prep.agents)]
         world += ["--mnist-dir", cfg.mnist_dir] if cfg.mnist_dir else []
         world += ["--config", cfg.config] if cfg.config else []
+        world += ["--state-dir", str(self.state / "world")]
         if cfg.train:
             world += ["--train", cfg.method.lower(), "--rounds", str(cfg.rounds), "--samples", str(prep.samples)]
         self.children.start("world", SERVICES["world"], world)
-        self.children.start("pheromone_server", SERVICES["pheromone_server"], [])
+        self.children.start(
+            "pheromone_server", SERVICES["pheromone_server"], ["--state-dir", str(self.state / "pheromone_server")]
+        )
         va = ["--method", cfg.method.lower()] + (["--checkpoint", str(prep.checkpoint)] if prep.checkpoint else [])
         self.children.start("virtual_agent", SERVICES["virtual_agent"], va)
         for i in range(prep.agents):
@@ -353,17 +414,36 @@ class Launcher:
             )
         with self.live or contextlib.nullcontext():
             while not self.run.done:
-                item = self.node.recv(timeout=0.5)
-                world = self.children.procs["world"]
-                if not world.is_alive():
-                    raise RuntimeError(f"the world process exited (code {world.exitcode})")
+                item = self.node.recv(timeout=SUPERVISE_S)
+                if time.monotonic() - self.supervised >= SUPERVISE_S:
+                    self.supervise()
                 if item is not None and item[0] == "add":
                     self.on_add(*item[1])
+                elif item is not None and item[0] == "event":
+                    ev = item[1]
+                    self.note(ev.kind, id=ev.id, at=ev.step, cell=[ev.row, ev.col])
                 elif item is not None:
                     self.on_tick(item[1])
         if self.cfg.train:
             final_weights(self.node, self.run.training["updates"])
         self.book.update(load.collect(self.node), self.run.agent_steps)
+
+    def supervise(self) -> None:
+        """Note every child that ended; restart a service that died, within its budget."""
+        self.supervised = time.monotonic()
+        for name, proc in self.children.exited():
+            self.note("exited", process=name, pid=proc.pid, code=proc.exitcode)
+            if name not in SERVICES:
+                continue
+            if self.restarts[name] >= RESTARTS or (name == "world" and self.cfg.train):
+                why = f"the {name} process exited (code {proc.exitcode})"
+                why += (
+                    " during training (a training world is not restarted)" if self.cfg.train else f" {RESTARTS} times"
+                )
+                raise RunError(why, self.report(interrupted=False, ended=why))
+            self.restarts[name] += 1
+            pid = self.children.restart(name, ["--resume"] if name == "world" else [])
+            self.note("restarted", process=name, pid=pid, restarts=self.restarts[name])
 
     def on_add(self, query, req: wire.AddRequest) -> None:
         ids = list(range(self.next_id, self.next_id + req.count))
@@ -406,7 +486,7 @@ class Launcher:
         self.live.update(render(self.prep.shape.labeled, tick, line), refresh=True)
         self.shown = time.monotonic()
 
-    def report(self, interrupted: bool) -> dict:
+    def report(self, interrupted: bool, ended: str = "finished") -> dict:
         cfg, run, children = self.cfg, self.run, self.children
         loads = self.book.all()
         cpu = [c for p in children.agents().values() if (c := cpu_s(p.pid)) is not None]
@@ -434,6 +514,9 @@ class Launcher:
             },
             "final_positions": [[int(i), int(r), int(c)] for i, (r, c) in zip(*last.arrays())] if last else [],
             "interrupted": interrupted,
+            "ended": ended,
+            "timeline": self.timeline,
+            "restarts": self.restarts,
         }
         if cfg.record:
             out["positions"] = run.positions
@@ -452,6 +535,7 @@ class Launcher:
         self.session.close()
         if not self.cfg.connect:
             bus.endpoint_file(self.cfg.swarm).unlink(missing_ok=True)
+        shutil.rmtree(self.state, ignore_errors=True)
 
 
 def launch(cfg: RunConfig, console: Console) -> dict:
@@ -460,24 +544,41 @@ def launch(cfg: RunConfig, console: Console) -> dict:
         launcher.start()
         launcher.follow()
         return launcher.report(interrupted=False)
-    except KeyboardInterrupt:  # the report of what was seen, with the last load figures taken
+    except KeyboardInterrupt as stop:  # the report of what was seen, with the last load figures taken
         console.print("interrupted: stopping every process", style="bold yellow")
-        return launcher.report(interrupted=True)
+        return launcher.report(interrupted=True, ended=str(stop) or "SIGINT")
+    except (RuntimeError, zenoh.ZError) as exc:
+        if isinstance(exc, RunError):
+            raise
+        raise RunError(str(exc), launcher.report(interrupted=False, ended=f"error: {exc}")) from exc
     finally:
         launcher.close()
 
 
-def main(argv: list[str] | None = None) -> int:
-    cfg = bus.parse_config(RunConfig, argv, "deploy/run_swarm.py", __doc__.split("\n\n")[0])
-    console = Console(stderr=cfg.quiet)
-    try:
-        report = launch(cfg, console)
-    except (ShapeError, MethodError, CheckpointError, ConfigError, RuntimeError) as exc:
-        console.print(f"error: {exc}", style="bold red", highlight=False)
-        return 2
+def write_report(cfg: RunConfig, report: dict) -> Path:
     path = Path(cfg.report)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(report, indent=1))
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    bus.set_title("launcher")
+    cfg = bus.parse_config(RunConfig, argv, "deploy/run_swarm.py", __doc__.split("\n\n")[0])
+    console = Console(stderr=cfg.quiet)
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, _terminated)
+    try:
+        report = launch(cfg, console)
+    except RunError as exc:  # it ended on an error: the report still tells what was seen
+        write_report(cfg, exc.report)
+        err = Console(stderr=True)
+        err.print(f"error: {exc}; wrote {cfg.report}", style="bold red", highlight=False, markup=False, soft_wrap=True)
+        return 2
+    except (ShapeError, MethodError, CheckpointError, ConfigError) as exc:
+        Console(stderr=True).print(f"error: {exc}", style="bold red", highlight=False, markup=False, soft_wrap=True)
+        return 2
+    path = write_report(cfg, report)
     shape = load_shape(cfg.shape, cfg.mnist_dir)
     pos = np.array([p[1:] for p in report["final_positions"]], dtype=np.int64).reshape(-1, 2)
     write_png(path.with_suffix(".png"), shape.labeled, pos)

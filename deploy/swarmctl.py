@@ -1,19 +1,30 @@
 """Live operations on a running swarm.
 
   python -m deploy.swarmctl --swarm NAME ls          ids and pids of the agents alive
+  python -m deploy.swarmctl --swarm NAME ps [--json] every process: role, id, pid, host, state, last seen
   python -m deploy.swarmctl --swarm NAME add 5       the launcher forks 5 agents with fresh ids
   python -m deploy.swarmctl --swarm NAME kill 17 18  those agents exit (their cells are freed)
 
 `add` asks the launcher that runs the swarm (run_swarm.py); `kill` asks the agent itself, so
-it works for agents on any machine. `--connect` defaults to the local run's endpoint file.
+it works for agents on any machine; `ps` asks every process (each answers `proc/<name>`
+itself, transport.wire.Proc) and lists, as `silent`, agents whose liveliness token is up but
+that did not answer (frozen, or swamped). `--connect` defaults to the local run's endpoint file.
 """
 
 from __future__ import annotations
 
-import argparse
+import json
+import os
 import sys
+import time
 
-from transport import bus, wire
+import zenoh
+from pydantic import ValidationError
+
+from transport import bus, cli, wire
+
+PS_TIMEOUT_S = 2.0
+SILENT = {"host": None, "state": "silent", "started": None, "seen": None}  # an agent that did not answer
 
 
 def alive(node: bus.Node) -> list[tuple[int, int]]:
@@ -25,28 +36,78 @@ def alive(node: bus.Node) -> list[tuple[int, int]]:
     return sorted(out)
 
 
-def parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m deploy.swarmctl", description=__doc__.split("\n\n")[0])
+def processes(node: bus.Node, timeout: float = PS_TIMEOUT_S) -> list[dict]:
+    """Every process of the swarm that answers on `proc/*` (this one left out), and every agent
+    whose token is up but that did not answer (state `silent`), sorted by role, then id."""
+    out = []
+    for reply in node.session.get(
+        node.keys.proc_all(), timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE
+    ):  # no consolidation: two processes of one name (taps, routers) both answer
+        if reply.ok is None:
+            continue
+        m = wire.decode(wire.Proc, reply.ok.payload.to_bytes(), "proc", node.counters)
+        if m is not None and not (m.pid == os.getpid() and m.host == bus.HOST):
+            out.append(m.model_dump(exclude={"v"}))
+    answered = {(p["id"], p["pid"]) for p in out if p["role"] == "agent"}
+    for agent, pid in alive(node):
+        if (agent, pid) not in answered:
+            out.append({"process": f"agent-{agent}", "role": "agent", "id": agent, "pid": pid} | SILENT)
+    rank = {role: i for i, role in enumerate(wire.ROLES)}
+    return sorted(out, key=lambda p: (rank.get(p["role"], len(rank)), p["id"] if p["id"] is not None else -1, p["pid"]))
+
+
+def ps_table(procs: list[dict], now: float) -> str:
+    """The processes as a table: role, id, pid, host, state, uptime, last seen."""
+    rows = [("ROLE", "ID", "PID", "HOST", "STATE", "UP", "LAST SEEN")]
+    for p in procs:
+        up = f"{now - p['started']:.0f} s" if p["started"] is not None else "-"
+        seen = time.strftime("%H:%M:%S", time.localtime(p["seen"])) if p["seen"] is not None else "-"
+        rows.append(
+            (p["role"], "" if p["id"] is None else str(p["id"]), str(p["pid"]), p["host"] or "?", p["state"], up, seen)
+        )
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows)
+
+
+def parser() -> cli.Parser:
+    ap = cli.Parser(prog="python -m deploy.swarmctl", description=__doc__.split("\n\n")[0])
     ap.add_argument("--swarm", default="swarm")
     ap.add_argument("--connect", help="zenoh endpoint (default: the local run's endpoint file)")
+    ap.add_argument(
+        "--connect-timeout",
+        default=bus.CONNECT_TIMEOUT_S,
+        help=f"seconds to wait for the router (0: forever; default {bus.CONNECT_TIMEOUT_S:g})",
+    )
     sub = ap.add_subparsers(dest="op", required=True)
     sub.add_parser("ls", help="list the agents alive")
+    ps = sub.add_parser("ps", help="list every process of the swarm")
+    ps.add_argument("--json", action="store_true", help="a JSON list of objects instead of a table")
     add = sub.add_parser("add", help="add agents")
-    add.add_argument("count", type=int)
+    add.add_argument("count", type=cli.positive)
     kill = sub.add_parser("kill", help="stop agents by id")
-    kill.add_argument("ids", type=int, nargs="+")
+    kill.add_argument("ids", type=cli.natural, nargs="+")
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
-    cfg = bus.BusConfig(connect=args.connect, swarm=args.swarm)
+    try:
+        cfg = bus.BusConfig(connect=args.connect, swarm=args.swarm, connect_timeout=args.connect_timeout)
+    except ValidationError as exc:
+        cli.fail(cli.validation_line(exc))
+    if args.op == "add" and args.count > 1000:  # wire.AddRequest's bound
+        cli.fail(f"add: at most 1000 agents at once (got {args.count})")
     status = []
 
     def body(node: bus.Node) -> None:
         if args.op == "ls":
             for agent, pid in alive(node):
                 print(f"agent {agent} pid {pid}")
+        elif args.op == "ps":
+            procs = processes(node)
+            print(json.dumps(procs, indent=1) if args.json else ps_table(procs, time.time()))
+            if not procs:
+                status.append(f"no process of swarm {args.swarm!r} answered")
         elif args.op == "add":
             replies = node.get(node.keys.add(), wire.AddRequest(count=args.count), wire.Added, timeout=10.0)
             if not replies:
@@ -61,10 +122,10 @@ def main(argv: list[str] | None = None) -> int:
                 else:
                     status.append(f"agent {agent}: no answer (not alive?)")
 
-    bus.run_node("tap-ctl", cfg, body)
+    code = bus.run_node("tap-ctl", cfg, body)
     for line in status:
         print(line, file=sys.stderr)
-    return 1 if status else 0
+    return code or (1 if status else 0)
 
 
 if __name__ == "__main__":

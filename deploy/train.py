@@ -14,7 +14,6 @@ result as an uninterrupted run with the same seed. The sample set is made on fir
 
 from __future__ import annotations
 
-import argparse
 import json
 import shlex
 import sys
@@ -22,6 +21,7 @@ import time
 from pathlib import Path
 
 import torch
+from pydantic import ValidationError
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -31,19 +31,20 @@ from sim import samples as sample_set
 from sim.training import Trainer
 from step.config import ConfigError, SirlConfig
 from step.shapes import load_shape
+from transport import cli
 
 
-def parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m deploy.train", description=__doc__.split("\n\n")[0])
+def parser() -> cli.Parser:
+    ap = cli.Parser(prog="python -m deploy.train", description=__doc__.split("\n\n")[0])
     ap.add_argument("--method", default="sirl", choices=sorted(methods.learned()))
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=cli.natural, default=0)
     ap.add_argument("--out", required=True, help="directory for log.jsonl and checkpoint.pt")
-    ap.add_argument("--rounds", type=int, help="default: the config's train.rounds")
+    ap.add_argument("--rounds", type=cli.positive, help="default: the config's train.rounds")
     ap.add_argument("--gamma2", type=float, help="override train.gamma2 (the Fig. 7 sweep)")
     ap.add_argument("--config", help="JSON file overriding defaults of step.config.SirlConfig")
     ap.add_argument("--samples", default="runs/samples-4.npz", help="sample set; made with seed 0 if missing")
-    ap.add_argument("--test-every", type=int, default=10)
-    ap.add_argument("--test-runs", type=int, default=16, help="held-out starts of each test")
+    ap.add_argument("--test-every", type=cli.positive, default=10)
+    ap.add_argument("--test-runs", type=cli.positive, default=16, help="held-out starts of each test")
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     return ap
@@ -56,7 +57,10 @@ def configure(args) -> SirlConfig:
         train["rounds"] = args.rounds
     if args.gamma2 is not None:
         train["gamma2"] = args.gamma2
-    return SirlConfig.model_validate({**cfg.model_dump(), "train": train})
+    try:
+        return SirlConfig.model_validate({**cfg.model_dump(), "train": train})
+    except ValidationError as exc:  # --rounds or --gamma2: name the option, on one line
+        raise ConfigError(cli.validation_line(exc, lambda loc: cli.flag(loc[-1:]))) from None
 
 
 def train(args, console: Console) -> Path:
@@ -64,12 +68,13 @@ def train(args, console: Console) -> Path:
     cfg = configure(args)
     out = Path(args.out)
     ckpt, log_path = out / "checkpoint.pt", out / "log.jsonl"
+    resumed = checkpoint.resume(ckpt, args.method, cfg, args.seed) if args.resume else None  # before any work
     samples = sample_set.ensure(args.samples, cfg, "4", console.print)
     variant = methods.get(args.method).variant
     assert variant is not None  # --method offers the learned methods only
     trainer = Trainer(variant, cfg, samples, load_shape("4"), args.seed)
-    if args.resume:
-        trainer.brain, trainer.va, trainer.round, trainer.average = checkpoint.resume(ckpt, args.method, cfg, args.seed)
+    if resumed is not None:
+        trainer.brain, trainer.va, trainer.round, trainer.average = resumed
         kept = [ln for ln in log_path.read_text().splitlines() if json.loads(ln)["round"] < trainer.round]
         log_path.write_text("".join(ln + "\n" for ln in kept))
     else:
@@ -127,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         train(args, console)
     except (ConfigError, checkpoint.CheckpointError, ValueError, OSError) as exc:
-        console.print(f"error: {exc}", style="bold red", highlight=False)
+        console.print(f"error: {exc}", style="bold red", highlight=False, markup=False, soft_wrap=True)
         return 2
     return 0
 

@@ -10,7 +10,8 @@ exits, and payloads travel as bytes through transport.wire, counted per process 
 nodes count them. Time is virtual: each delivery takes `Faults.latency` plus a seeded extra
 delay, timers fire at their virtual deadline, and events at the same instant are handled in
 the order they were sent. Loss, duplication, delay (and so reordering) are drawn from the
-bus's seed; `at` schedules anything, a process's death included, at a virtual time.
+bus's seed; `at` schedules anything, a process's death included, at a virtual time. What a
+core `Save`s outlives it (`saved`), as a file in its state directory does.
 """
 
 from __future__ import annotations
@@ -82,6 +83,8 @@ class SimBus:
         self._exact: dict[str, dict[str, Process]] = {}  # key -> subscribers by name, in declaration order
         self._wild: dict[tuple[str, str], Process] = {}  # (name, key expression) -> subscriber
         self.handled = 0
+        self.saved: dict[tuple[str, str], bytes] = {}  # (process, name) -> what its Save kept, across restarts
+        self.observers: list[Callable[[str, str, wire.Message], None]] = []  # see every put as sent
 
     # ------------------------------------------------------------ driving
 
@@ -129,6 +132,8 @@ class SimBus:
                 return
             match e:
                 case events.Put(key, msg):
+                    for observe in self.observers:
+                        observe(proc.name, key, msg)
                     payload = wire.encode(msg)
                     proc.counters.sent(wire.key_class(key), len(payload))
                     self._put(proc, key, payload)
@@ -158,6 +163,8 @@ class SimBus:
                     proc.timers.pop(timer, None)
                 case events.Drop(cls, why):
                     proc.counters.dropped(cls, why)
+                case events.Save(name, data):
+                    self.saved[proc.name, name] = data
                 case events.Exit():
                     self._exit(proc)
 

@@ -9,6 +9,7 @@ deploy/run_swarm.py starts as processes, with the faults a test chooses.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -23,6 +24,7 @@ from sim.samples import Samples
 from step.config import SirlConfig
 from step.shapes import Shape
 from transport import events, wire
+from transport.bus import Core
 from virtual_agent.core import VirtualAgentCore
 from world.core import DEADLINE_S, Plan, World, WorldCore
 
@@ -68,9 +70,21 @@ class Swarm:
     """The bus, the world's state and the recorder of one harness run."""
 
     bus: SimBus
-    world: World
     tap: Recorder
     method: str
+    services: dict[str, Callable[[bool], Core]]  # how each service starts (True: a restart)
+
+    @property
+    def world(self) -> World:
+        """The state of the world process now running (a restarted one starts anew)."""
+        core = self.bus.procs["world"].core
+        assert isinstance(core, WorldCore)
+        return core.world
+
+    def restart(self, name: str) -> None:
+        """Start service `name` anew (after its death), from what it saved."""
+        self.bus.kill(name)
+        self.bus.add(name, self.services[name](True))
 
     def add_agent(self, agent: int) -> None:
         self.bus.add(f"agent-{agent}", AgentCore(agent, self.method, 10_000 + agent, self.bus.keys))
@@ -102,16 +116,26 @@ def build(
     entry = methods.get(method)
     agents = agents or shape.agents
     bus = SimBus(seed=bus_seed, faults=faults)
-    world = World(shape.labeled, seed, agents, steps, plan, evict_after)
     info = wire.Info.of(shape, seed, agents, steps, cfg)
     if plan is None and entry.learned:
         checkpoint = checkpoint or entry.checkpoint
-    bus.add("world", WorldCore(world, info, bus.keys, START_TIMEOUT_S, step_deadline))
-    bus.add("pheromone_server", PheromoneCore(bus.keys))
-    bus.add("virtual_agent", VirtualAgentCore(bus.keys, entry.name, Path(checkpoint) if checkpoint else None))
+    path = Path(checkpoint) if checkpoint else None
+
+    def world(resume: bool) -> WorldCore:
+        state = World(shape.labeled, seed, agents, steps, plan, evict_after)
+        clock = bus.saved.get(("world", "clock"))
+        return WorldCore(state, info, bus.keys, START_TIMEOUT_S, step_deadline, resume, clock)
+
+    services: dict[str, Callable[[bool], Core]] = {
+        "world": world,
+        "pheromone_server": lambda _: PheromoneCore(bus.keys, bus.saved.get(("pheromone_server", "medium"))),
+        "virtual_agent": lambda _: VirtualAgentCore(bus.keys, entry.name, path),
+    }
+    for name, make in services.items():
+        bus.add(name, make(False))
     tap = Recorder(bus.keys)
     bus.add("tap", tap)
-    swarm = Swarm(bus, world, tap, entry.name)
+    swarm = Swarm(bus, tap, entry.name, services)
     for i in range(agents):
         swarm.add_agent(i)
     return swarm

@@ -62,6 +62,20 @@ def save(
     tmp.replace(path)  # never leave a half-written checkpoint behind
 
 
+def _why(exc: Exception) -> str:
+    """One line of a torch.load error, whose text runs to a dozen lines: the weights-only
+    unpickler's own reason if it gave one (its first line only advises weights_only=False),
+    else the first line, to its first sentence."""
+    text = str(exc)
+    _, marker, rest = text.partition("WeightsUnpickler error:")
+    lines = [line.strip() for line in (rest if marker else text).splitlines() if line.strip()]
+    return lines[0].split(". ")[0].rstrip(".") if lines else "no reason given"
+
+
+def _one_line(exc: Exception) -> str:
+    return " ".join(str(exc).split())
+
+
 def read(path: str | Path) -> dict:
     """The validated contents; the config comes back as a SirlConfig."""
     try:
@@ -70,8 +84,8 @@ def read(path: str | Path) -> dict:
         raise CheckpointError(f"checkpoint {path}: no such file") from exc
     except Exception as exc:  # torch raises many types for a file that is not a checkpoint
         raise CheckpointError(
-            f"checkpoint {path}: not a readable torch checkpoint ({type(exc).__name__}: {exc})"
-        ) from exc
+            f"checkpoint {path}: not a readable torch checkpoint ({type(exc).__name__}: {_why(exc)})"
+        ) from None
     if not isinstance(data, dict) or not KEYS <= set(data):
         missing = sorted(KEYS - set(data)) if isinstance(data, dict) else sorted(KEYS)
         raise CheckpointError(f"checkpoint {path}: not a SIRL checkpoint (missing {', '.join(missing)})")
@@ -82,7 +96,7 @@ def read(path: str | Path) -> dict:
     try:
         data["config"] = SirlConfig.model_validate(json.loads(data["config"]))
     except (ValidationError, json.JSONDecodeError, TypeError) as exc:
-        raise CheckpointError(f"checkpoint {path}: invalid config ({exc})") from exc
+        raise CheckpointError(f"checkpoint {path}: invalid config ({_one_line(exc)})") from exc
     average = data["average"]
     if not (
         isinstance(average, dict) and isinstance(average.get("params"), dict) and isinstance(average.get("count"), int)
@@ -114,7 +128,7 @@ def restore(path: str | Path, method: str | None = None, deployed: bool = True) 
             brain.load_trainable(average["params"])
     except (RuntimeError, KeyError) as exc:
         raise CheckpointError(
-            f"checkpoint {path}: nets do not fit {variant.name} with {data['config'].net} ({exc})"
+            f"checkpoint {path}: nets do not fit {variant.name} with {data['config'].net} ({_one_line(exc)})"
         ) from exc
     return brain, variant, data
 
@@ -137,7 +151,7 @@ def resume(
     try:
         va.load_state({"params": brain.trainable(), "velocity": data["velocity"], "version": data["version"]})
     except ValueError as exc:
-        raise CheckpointError(f"checkpoint {path}: {exc}") from exc
+        raise CheckpointError(f"checkpoint {path}: {_one_line(exc)}") from exc
     return brain, va, int(data["round"]), WeightAverage(data["average"]["params"], int(data["average"]["count"]))
 
 

@@ -57,10 +57,12 @@ class PheromoneMap:
 
 
 class PheromoneCore:
-    """The pheromone server's side of the protocol: info first, then a window per agent and tick."""
+    """The pheromone server's side of the protocol: info first, then a window per agent and
+    tick. After every tick it saves the map (`snapshot`), so that a restarted server goes on
+    from the map of its last tick rather than from the initial one."""
 
-    def __init__(self, keys: wire.Keys):
-        self.keys = keys
+    def __init__(self, keys: wire.Keys, snapshot: bytes | None = None):
+        self.keys, self.snapshot = keys, snapshot
         self.map: PheromoneMap | None = None
 
     def start(self) -> list[events.Effect]:
@@ -75,16 +77,37 @@ class PheromoneCore:
                 return self.start()
             case events.Answered(_, wire.Info() as info) if self.map is None:
                 self.map = PheromoneMap(info.labeled_map(), info.sirl_config())
-                return [events.Subscribe(k.tick(), wire.Tick), events.Token(k.alive_service("pheromone_server"))]
+                return [
+                    *self._restore(),
+                    events.Subscribe(k.tick(), wire.Tick),
+                    events.Token(k.alive_service("pheromone_server")),
+                ]
             case events.Received(_, wire.Tick() as tick) if self.map is not None:
                 try:
                     fresh = self.map.apply(tick)
                 except ValueError as exc:
                     return [events.Drop("tick", str(exc))]
-                if fresh and not tick.done and not (tick.session and tick.session.phase == Phase.PLACE):
-                    return [
-                        events.Put(k.sense(agent), w)
-                        for agent in self.map.windows
-                        if (w := self.map.window(agent)) is not None
-                    ]
+                if not fresh:
+                    return []
+                out: list[events.Effect] = [events.Save("medium", self._snapshot())]
+                if not tick.done and not (tick.session and tick.session.phase == Phase.PLACE):
+                    windows = (self.map.window(agent) for agent in self.map.windows)
+                    out += [events.Put(k.sense(w.id), w) for w in windows if w is not None]
+                return out
+        return []
+
+    def _snapshot(self) -> bytes:
+        assert self.map is not None
+        h, w = self.map.labeled.shape
+        return wire.encode(wire.MediumSnapshot(step=self.map.step, rows=h, cols=w, data=self.map.map.tobytes()))
+
+    def _restore(self) -> list[events.Effect]:
+        """Start from the saved map when there is one that fits this swarm's grid."""
+        assert self.map is not None
+        if self.snapshot is None:
+            return []
+        saved = wire.decode(wire.MediumSnapshot, self.snapshot, "medium", wire.Counters("restore"))
+        if saved is None or (saved.rows, saved.cols) != self.map.labeled.shape:
+            return [events.Drop("medium", "a saved map that does not fit this swarm: starting from the initial one")]
+        self.map.map, self.map.step = saved.array(), saved.step
         return []

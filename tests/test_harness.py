@@ -152,3 +152,57 @@ def test_delay_reorders_deliveries():
     bus.run(lambda: False)
     steps = [e.msg.step for e in echo.heard if isinstance(e, events.Received)]
     assert sorted(steps) == list(range(50)) and steps != list(range(50))
+
+
+def test_a_restarted_pheromone_server_goes_on_from_its_saved_map():
+    swarm = build(SMALL, "dc", 1, 40)
+    bus = swarm.bus
+    bus.run(lambda: len(swarm.tap.ticks) > 15)
+    bus.kill("pheromone_server")
+    saved = bus.saved["pheromone_server", "medium"]
+    step = wire.decode(wire.MediumSnapshot, saved, "medium", wire.Counters("t")).step
+    assert step >= 14
+    bus.at(bus.now + 0.3, lambda: swarm.restart("pheromone_server"))
+    rec = swarm.run()
+    assert rec.done and len(rec.ticks) == 41
+    assert_one_agent_per_cell(rec)
+    bus.run(lambda: False)  # the last tick reaches every subscriber
+    restarted = bus.procs["pheromone_server"].core
+    assert restarted.map is not None and restarted.map.step == 40  # it took every tick since
+
+
+class WeightsSeen:
+    """An observer of the weights broadcasts."""
+
+    def __init__(self, keys: wire.Keys):
+        self.keys, self.versions = keys, []
+
+    def start(self):
+        return [events.Subscribe(self.keys.weights(), wire.Weights)]
+
+    def handle(self, event):
+        if isinstance(event, events.Received):
+            self.versions.append(event.msg.version)
+        return []
+
+
+def test_training_goes_on_through_a_virtual_agent_restart(tmp_path):
+    """Killed mid-training, the virtual agent restarts from its checkpoint: the weights version
+    never goes backwards and the run ends."""
+    cfg = SirlConfig.model_validate({"train": {"runs": 1, "t_max": 6}})
+    samples = sample_set.generate(0, cfg, "4", runs=2, steps=40, every=4)
+    from learning.training import sessions
+    from world.core import Plan
+
+    plan = Plan(samples, sessions(VARIANTS["sirl"], 4), 4, cfg.train.t_max)
+    swarm = build(load_shape("4"), "sirl", 4, 1, cfg=cfg, checkpoint=tmp_path / "va.pt", plan=plan)
+    seen = WeightsSeen(swarm.bus.keys)
+    swarm.bus.add("weights-tap", seen)
+    swarm.bus.run(lambda: len(seen.versions) > 8)
+    swarm.bus.kill("virtual_agent")
+    swarm.bus.at(swarm.bus.now + 0.3, lambda: swarm.restart("virtual_agent"))
+    swarm.run(timeout=600)
+    swarm.bus.run(lambda: False, timeout=30)
+    assert swarm.world.finished
+    assert seen.versions == sorted(seen.versions) and seen.versions[-1] > 8
+    assert swarm.bus.procs["virtual_agent"].core.ledger.store.va.version == seen.versions[-1]

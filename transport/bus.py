@@ -12,18 +12,19 @@ answers load queries and obeys `ctl/stop`.
 
 from __future__ import annotations
 
-import argparse
-import ctypes
 import gc
 import importlib
 import json
 import logging
 import os
 import queue
+import re
+import select
 import signal
 import socket
 import sys
 import tempfile
+import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
@@ -31,12 +32,15 @@ from pathlib import Path
 from typing import Any, Protocol, TypeVar
 
 import zenoh
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from setproctitle import setproctitle
 
-from transport import events, wire
+from transport import cli, events, wire
 
 log = logging.getLogger("sirl.bus")
 BLOCK = zenoh.CongestionControl.BLOCK
+CONNECT_TIMEOUT_S = 10.0  # how long a command line waits for its router by default
+HOST = socket.gethostname()
 Tag = str | tuple[str, str]  # what an inbox item is for: a name, or drive's (kind, key)
 
 
@@ -50,9 +54,80 @@ class BusConfig(BaseModel):
         "(default: the endpoint file a local run_swarm wrote)",
     )
     swarm: str = Field("swarm", description="swarm name: the key namespace sirl/<swarm>/...")
+    connect_timeout: float = Field(
+        CONNECT_TIMEOUT_S, ge=0, description="seconds to wait for the router before giving up (0: wait forever)"
+    )
+
+    @field_validator("swarm")
+    @classmethod
+    def _swarm(cls, swarm: str) -> str:
+        return wire.check_swarm(swarm)  # refused here, before anything starts, not by wire.Keys later
+
+    @field_validator("connect")
+    @classmethod
+    def _connect(cls, endpoint: str | None) -> str | None:
+        return None if endpoint is None else check_endpoint(endpoint)
 
     def endpoint(self) -> str:
         return self.connect or read_endpoint(self.swarm)
+
+
+def check_endpoint(endpoint: str) -> str:
+    """`endpoint` if it has zenoh's form <protocol>/<address>, else ValueError."""
+    if not re.fullmatch(r"[a-z][a-z0-9-]*/\S+", endpoint):
+        raise ValueError("a zenoh endpoint is <protocol>/<address>, e.g. tcp/10.0.0.1:7447")
+    return endpoint
+
+
+class ConnectError(RuntimeError):
+    """No router to talk to: no endpoint known, none answered in time, or zenoh refused."""
+
+
+def zenoh_reason(exc: BaseException) -> str:
+    """A zenoh error's message without the Rust source locations it carries."""
+    return re.sub(r" at /\S+?\.rs:\d+\.?", "", " ".join(str(exc).split())).strip()
+
+
+def connect(endpoint: str, timeout: float | None = None) -> zenoh.Session:
+    """A client session of the router at `endpoint`, after at most `timeout` seconds (None or
+    0: however long it takes), else ConnectError. zenoh.open blocks in Rust, where Python never
+    handles a signal, so it runs in a worker thread while this one waits: Ctrl-C (and SIGTERM)
+    still end the wait at once, and a session that opens after that is closed."""
+    config = client_config(endpoint, timeout)
+    done, lock = threading.Event(), threading.Lock()
+    result: list[Any] = []  # the session or the exception, once known
+    gave_up = False
+
+    def work() -> None:
+        try:
+            out: Any = zenoh.open(config)
+        except Exception as exc:  # noqa: BLE001 - handed to the waiting thread
+            out = exc
+        with lock:
+            if gave_up and isinstance(out, zenoh.Session):
+                out.close()
+            result.append(out)
+        done.set()
+
+    threading.Thread(target=work, name="zenoh-open", daemon=True).start()
+    deadline = None if not timeout else time.monotonic() + timeout + 5.0  # zenoh's own timeout comes first
+    try:
+        while not done.wait(0.1):
+            if deadline is not None and time.monotonic() > deadline:
+                raise ConnectError(f"no zenoh router at {endpoint} within {timeout:g} s")
+    except BaseException:
+        with lock:
+            gave_up = True
+            late = result[0] if result else None
+        if isinstance(late, zenoh.Session):
+            late.close()
+        raise
+    out = result[0]
+    if isinstance(out, zenoh.Session):
+        return out
+    if "Timeout" in str(out):
+        raise ConnectError(f"no zenoh router at {endpoint} within {timeout:g} s")
+    raise ConnectError(f"cannot connect to {endpoint}: {zenoh_reason(out)}")
 
 
 def router_config(listen: list[str], connect: Sequence[str] = ()) -> zenoh.Config:
@@ -71,15 +146,20 @@ def router_config(listen: list[str], connect: Sequence[str] = ()) -> zenoh.Confi
     )
 
 
-def client_config(endpoint: str) -> zenoh.Config:
-    """A client that waits for its router however late it starts (timeout_ms -1). Shared
-    memory is off: zenoh would move every payload over 3 kB (the weights) through a 16 MB
-    pool with a watchdog thread in each receiver, about 3 MB more per agent process."""
+def client_config(endpoint: str, timeout: float | None = None) -> zenoh.Config:
+    """A client that waits `timeout` seconds for its router (None or 0: however late it
+    starts, timeout_ms -1; zenoh.open then raises ZError). Shared memory is off: zenoh would
+    move every payload over 3 kB (the weights) through a 16 MB pool with a watchdog thread in
+    each receiver, about 3 MB more per agent process."""
+    try:
+        check_endpoint(endpoint)
+    except ValueError as exc:
+        raise ConnectError(f"--connect {endpoint}: {exc}") from None
     return zenoh.Config.from_json5(
         json.dumps(
             {
                 "mode": "client",
-                "connect": {"endpoints": [endpoint], "timeout_ms": -1},
+                "connect": {"endpoints": [endpoint], "timeout_ms": round(timeout * 1000) if timeout else -1},
                 "scouting": {"multicast": {"enabled": False}},
                 "transport": {"shared_memory": {"enabled": False}},
             }
@@ -97,27 +177,55 @@ def endpoint_file(swarm: str) -> Path:
     return Path(tempfile.gettempdir()) / "sirl" / f"{swarm}.endpoint"
 
 
+def write_endpoint(swarm: str, endpoint: str) -> None:
+    """The endpoint of a local swarm, with the launcher's pid (a file left by a killed launcher
+    is known stale by its dead pid)."""
+    path = endpoint_file(swarm)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(f"{endpoint}\n{os.getpid()}\n")
+
+
 def read_endpoint(swarm: str) -> str:
     path = endpoint_file(swarm)
     try:
-        return path.read_text().strip()
+        endpoint, _, pid = path.read_text().partition("\n")
     except OSError:
-        raise SystemExit(f"swarm {swarm!r}: no --connect given and no {path} (is run_swarm.py running?)") from None
+        raise ConnectError(f"swarm {swarm!r}: no --connect given and no {path} (is run_swarm.py running?)") from None
+    if pid.strip() and not alive(int(pid)):
+        path.unlink(missing_ok=True)
+        raise ConnectError(f"swarm {swarm!r}: its launcher (pid {pid.strip()}) is gone; removed the stale {path}")
+    return endpoint.strip()
 
 
-def die_with_parent() -> None:
-    """SIGTERM this process when its parent dies (Linux), so a killed launcher leaves no orphans."""
+def alive(pid: int) -> bool:
+    """Whether process `pid` runs (a zombie, dead but not yet reaped, does not)."""
     try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
     except OSError:
-        return
-    if os.getppid() == 1:
-        raise SystemExit(0)
+        return False
 
 
-def child(entry: str, argv: list[str]) -> None:
+def watch_launcher(pid: int, grace_s: float = 3.0) -> None:
+    """End this process when the launcher `pid` dies, however it dies (a thread waits on a
+    pidfd: the forkserver, not the launcher, is this process's parent, so PR_SET_PDEATHSIG
+    would never fire): SIGTERM first, then a hard exit if that has not ended it."""
+    try:
+        fd = os.pidfd_open(pid)
+    except ProcessLookupError:
+        raise SystemExit(0) from None
+
+    def wait() -> None:
+        select.select([fd], [], [])
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(grace_s)
+        os._exit(1)
+
+    threading.Thread(target=wait, name="watch-launcher", daemon=True).start()
+
+
+def child(entry: str, argv: list[str], launcher: int) -> None:
     """Body of a process the launcher forks: `entry` is "module:function" taking argv."""
-    die_with_parent()
+    watch_launcher(launcher)
     gc.freeze()  # the forkserver's preloaded objects: never scanned, so never copied on write
     module, func = entry.split(":")
     sys.exit(getattr(importlib.import_module(module), func)(argv))
@@ -134,24 +242,45 @@ def _terminate(signum, frame):
 class Node:
     """One process's zenoh session, inbox and counters."""
 
-    def __init__(self, name: str, swarm: str, endpoint: str | None = None, session: zenoh.Session | None = None):
+    def __init__(
+        self,
+        name: str,
+        swarm: str,
+        endpoint: str | None = None,
+        session: zenoh.Session | None = None,
+        connect_timeout: float | None = None,
+    ):
         self.name, self.keys = name, wire.Keys(swarm)
         self.counters = wire.Counters(name)
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.started = time.time()
         self._own = session is None
         if session is None:
             if endpoint is None:
                 raise ValueError(f"node {name}: an endpoint or a session")
-            session = zenoh.open(client_config(endpoint))
+            session = connect(endpoint, connect_timeout)
         self.session = session
         self._load = self.session.declare_queryable(
             self.keys.load(name), zenoh.handlers.Callback(self._answer_load, indirect=False)
+        )
+        self._proc = self.session.declare_queryable(
+            self.keys.proc(name), zenoh.handlers.Callback(self._answer_proc, indirect=False)
         )
         self.listen(self.keys.stop(), "stop", wire.Empty)
 
     def _answer_load(self, query: zenoh.Query) -> None:
         with query:
             query.reply(self.keys.load(self.name), wire.encode(self.counters.snapshot()))
+
+    def _answer_proc(self, query: zenoh.Query) -> None:
+        """Who this process is (swarmctl ps), from the callback thread: it answers while the
+        main thread is busy, and stops answering when the process is frozen or gone."""
+        role, agent = wire.role_of(self.name)
+        me = wire.Proc(
+            process=self.name, role=role, id=agent, pid=os.getpid(), host=HOST, started=self.started, seen=time.time()
+        )
+        with query:
+            query.reply(self.keys.proc(self.name), wire.encode(me))
 
     def listen(self, key: str, tag: Tag, model: type[wire.Message]) -> zenoh.Subscriber:
         cls, put = wire.key_class(key), self.inbox.put
@@ -276,10 +405,11 @@ def _event(item: tuple[Any, Any]) -> events.Event:
     return events.Presence(token, alive)
 
 
-def drive(node: Node, core: Core) -> None:
+def drive(node: Node, core: Core, state: Path | None = None) -> None:
     """Run `core` on `node` until it exits or a stop message comes: zenoh callbacks become
     events, effects become declarations and puts, timers run on the monotonic clock.
-    An `Ask` blocks for at most ASK_TIMEOUT_S (a get with no queryable returns at once)."""
+    An `Ask` blocks for at most ASK_TIMEOUT_S (a get with no queryable returns at once);
+    `Save` writes into the directory `state`, if given."""
     timers: dict[str, float] = {}
     subs: dict[str, zenoh.Subscriber] = {}
     tokens: list[zenoh.LivelinessToken] = []
@@ -312,6 +442,10 @@ def drive(node: Node, core: Core) -> None:
                     timers.pop(timer, None)
                 case events.Drop(cls, why):
                     node.counters.dropped(cls, why)
+                case events.Save(name, data) if state is not None:
+                    state.mkdir(parents=True, exist_ok=True)
+                    (state / f"{name}.tmp").write_bytes(data)
+                    (state / f"{name}.tmp").replace(state / name)  # never a half-written file
                 case events.Exit():
                     return False
         return True
@@ -338,8 +472,9 @@ def drive(node: Node, core: Core) -> None:
 
 def parse_config(model: type[C], argv: list[str] | None, prog: str, doc: str) -> C:
     """Command line -> pydantic config: one option per field (`--field-name`), help from the
-    field's description; a bad value exits with the validation message."""
-    ap = argparse.ArgumentParser(prog=prog, description=doc)
+    field's description; a bad option or value exits with one line naming it (transport.cli),
+    exit code 2, before anything starts."""
+    ap = cli.Parser(prog=prog, description=doc)
     for name, field in model.model_fields.items():
         flag = "--" + name.replace("_", "-")
         if field.annotation is bool:
@@ -356,21 +491,35 @@ def parse_config(model: type[C], argv: list[str] | None, prog: str, doc: str) ->
     try:
         return model.model_validate(args)
     except ValidationError as exc:
-        ap.error(str(exc))
+        cli.fail(cli.validation_line(exc))
+
+
+def set_title(name: str) -> None:
+    """The process title `sirl-<name>` (ps, top, /proc/PID/cmdline)."""
+    setproctitle(f"sirl-{name}")
 
 
 def run_node(name: str, bus: BusConfig, body: Callable[[Node], None]) -> int:
     """Open a node, run `body` until it returns, a stop message, SIGINT or SIGTERM, then
-    close the session (a zenoh callback thread otherwise keeps the interpreter alive)."""
+    close the session (a zenoh callback thread otherwise keeps the interpreter alive).
+    No router within `bus.connect_timeout`: one error line, exit code 2; Ctrl-C while
+    waiting for it: 130."""
+    set_title(name)
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {name} %(levelname)s %(message)s", stream=sys.stderr)
     zenoh.init_log_from_env_or("off")  # RUST_LOG=zenoh=warn shows zenoh's own log
     signal.signal(signal.SIGTERM, _terminate)
     node = None
     try:
-        node = Node(name, bus.swarm, bus.endpoint())
+        node = Node(name, bus.swarm, bus.endpoint(), connect_timeout=bus.connect_timeout)
         body(node)
+    except ConnectError as exc:
+        if node is not None:
+            raise
+        print(f"error: {exc}", file=sys.stderr, flush=True)
+        return cli.USAGE
     except (Stopped, KeyboardInterrupt):
-        pass
+        if node is None:
+            return 130
     finally:
         if node is not None:
             node.close()

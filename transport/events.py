@@ -141,11 +141,20 @@ class Drop:
 
 
 @dataclass(frozen=True)
+class Save:
+    """Keep `data` under `name` where this process, restarted, finds it again (the driver's
+    state directory; the core is handed it back at construction)."""
+
+    name: str
+    data: bytes
+
+
+@dataclass(frozen=True)
 class Exit:
     """The process ends (after the effects before this one)."""
 
 
-Effect = Subscribe | Unsubscribe | Serve | Watch | Token | Put | Answer | Ask | Arm | Disarm | Drop | Exit
+Effect = Subscribe | Unsubscribe | Serve | Watch | Token | Put | Answer | Ask | Arm | Disarm | Drop | Save | Exit
 
 RETRY_S = 0.2  # a query that found nobody to answer returns at once: ask again after this pause
 

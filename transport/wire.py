@@ -27,15 +27,21 @@ from step.shapes import Shape
 log = logging.getLogger("sirl.wire")
 ROOT = "sirl"
 LOG_EVERY_S = 5.0
+SWARM_RULE = "must be non-empty, without / * $ ? #"
+
+
+def check_swarm(swarm: str) -> str:
+    """`swarm` if it can name a swarm (one chunk of a key expression), else ValueError."""
+    if not swarm or any(c in swarm for c in "/*$?#"):
+        raise ValueError(f"swarm name {swarm!r}: {SWARM_RULE}")
+    return swarm
 
 
 class Keys:
     """Every key expression of one swarm."""
 
     def __init__(self, swarm: str):
-        if not swarm or any(c in swarm for c in "/*$?#"):
-            raise ValueError(f"swarm name {swarm!r}: must be non-empty without / * $ ? #")
-        self.base = f"{ROOT}/{swarm}"
+        self.base = f"{ROOT}/{check_swarm(swarm)}"
 
     # data plane, one step
     def tick(self) -> str:
@@ -47,6 +53,10 @@ class Keys:
 
     def coord(self, row: int, col: int) -> str:
         return f"{self.base}/coord/{row}/{col}"
+
+    def announce(self) -> str:
+        """Agents to a restarted world: the cell each stood on at its last tick."""
+        return f"{self.base}/announce"
 
     def intent(self) -> str:
         return f"{self.base}/intent"
@@ -94,6 +104,13 @@ class Keys:
 
     def load_all(self) -> str:
         return f"{self.base}/load/*"
+
+    def proc(self, process: str) -> str:
+        """Who a process is (Proc), answered by the process itself: `swarmctl ps`."""
+        return f"{self.base}/proc/{process}"
+
+    def proc_all(self) -> str:
+        return f"{self.base}/proc/*"
 
     def agent_of_token(self, key: str) -> tuple[int, int] | None:
         """(id, pid) of an agent liveliness key, None if it is not one."""
@@ -251,6 +268,17 @@ class Coord(Message):
     priority: float
 
 
+class Announce(Message):
+    """An agent's cell at the last tick it saw (`step`), sent when the world's token comes back:
+    a restarted world rebuilds occupancy and its clock from these."""
+
+    v: Literal[1] = 1
+    id: int = Field(ge=0)
+    step: int = Field(ge=0)
+    row: int = Field(ge=0)
+    col: int = Field(ge=0)
+
+
 class Intent(Message):
     """What an agent does this step: STOP unless it won conflict avoidance."""
 
@@ -272,6 +300,25 @@ class Event(Message):
     step: int = Field(ge=0)
     row: int = Field(ge=0)
     col: int = Field(ge=0)
+
+
+class MediumSnapshot(Message):
+    """The pheromone map after the tick of `step`, float64 row-major: what a restarted
+    pheromone server starts from (kept in its state directory, never sent on the bus)."""
+
+    v: Literal[1] = 1
+    step: int = Field(ge=0)
+    rows: int = Field(gt=0, le=4096)
+    cols: int = Field(gt=0, le=4096)
+    data: bytes
+
+    @model_validator(mode="after")
+    def _check(self):
+        _sized(self.data, np.float64, self.rows * self.cols, "medium")
+        return self
+
+    def array(self) -> np.ndarray:
+        return np.frombuffer(self.data, np.float64).reshape(1, self.rows, self.cols).copy()
 
 
 class Tensor(Message):
@@ -354,6 +401,35 @@ class Killed(Message):
     v: Literal[1] = 1
     id: int
     pid: int
+
+
+ROLES = ("world", "pheromone_server", "virtual_agent", "agent", "launcher", "router", "tap")
+
+
+def role_of(process: str) -> tuple[str, int | None]:
+    """(role, agent id) of a process by its node name: `agent-17` is ("agent", 17),
+    `tap-launcher` the launcher, other `tap-*` observers (swarmctl, the load tap) are taps."""
+    kind, _, rest = process.partition("-")
+    if kind == "agent" and rest.isdigit():
+        return "agent", int(rest)
+    if process == "tap-launcher":
+        return "launcher", None
+    return ("tap" if kind == "tap" else process), None
+
+
+class Proc(Message):
+    """Who a process is, from itself: its role (ROLES), agent id, pid, host, state, when it
+    started and when it answered (unix seconds)."""
+
+    v: Literal[1] = 1
+    process: str
+    role: str
+    id: int | None = None
+    pid: int = Field(ge=0)
+    host: str
+    state: Literal["running"] = "running"
+    started: float
+    seen: float
 
 
 class Load(Message):

@@ -6,7 +6,11 @@ from pathlib import Path
 
 from pydantic import Field
 
-from transport import bus
+from learning import checkpoint
+from learning.learned import VARIANTS
+from sim import methods
+from sim.methods import MethodError
+from transport import bus, cli
 from virtual_agent.core import GRAD_TIMEOUT_S, VirtualAgentCore
 
 
@@ -21,6 +25,12 @@ class VirtualAgentConfig(bus.BusConfig):
 def main(argv: list[str] | None = None) -> int:
     cfg = bus.parse_config(VirtualAgentConfig, argv, "python -m virtual_agent", __doc__.split("\n\n")[0])
     path = Path(cfg.checkpoint) if cfg.checkpoint else None
+    try:  # refused before it joins the swarm (whether its nets fit the swarm's config, the world's info tells)
+        methods.get(cfg.method)
+        if path is not None and path.exists():
+            checkpoint.restore(path, cfg.method if cfg.method in VARIANTS else None)
+    except (MethodError, checkpoint.CheckpointError) as exc:
+        cli.fail(str(exc))
     return bus.run_node(
         "virtual_agent",
         cfg,

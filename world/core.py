@@ -35,6 +35,7 @@ from step.sessions import Kind, Phase
 from step.view import random_start
 from transport import events, wire
 
+RESUME_S = 2.0  # a restarted world: after the first announcement, time for the other members' ones
 DEADLINE_S = 1.5  # an agent's time for its intent: above its own sense + coordination timeouts
 
 
@@ -96,6 +97,21 @@ class World:
 
     def ready_to_start(self) -> bool:
         return set(range(self.agents)) <= self.waiting
+
+    def resume(self, cells: dict[int, tuple[int, tuple[int, int]]], clock: int = -1) -> None:
+        """A restarted world takes over from the members' own cells (agent -> (step of its last
+        tick, cell)) and its clock goes on after the newest step (or the step it saved, `clock`,
+        if that is newer: with no member left to tell). Of two agents that claim one
+        cell, the one that saw the newer tick keeps it (then the lower id); the other, like any
+        member that announced nothing, is placed on a free cell at the next tick."""
+        h, w = self.labeled.shape
+        taken: set[tuple[int, int]] = set()
+        for agent, (_, cell) in sorted(cells.items(), key=lambda kv: (-kv[1][0], kv[0])):
+            if cell not in taken and 0 <= cell[0] < h and 0 <= cell[1] < w and agent not in self.evicted:
+                taken.add(cell)
+                self.pos[agent] = cell
+                self.waiting.discard(agent)
+        self.t = max([clock, *(step for step, _ in cells.values())])
 
     def _place(self, cells: dict[int, tuple[int, int]]) -> list[wire.Event]:
         """Give every waiting agent a cell: its cell in `cells` if it has one, else the first
@@ -222,15 +238,32 @@ class WorldCore:
     """The world's side of the protocol: answers `info`, tracks members by their liveliness
     tokens, collects intents and publishes ticks and membership events."""
 
-    def __init__(self, world: World, info: wire.Info, keys: wire.Keys, start_timeout: float, step_deadline: float):
+    def __init__(
+        self,
+        world: World,
+        info: wire.Info,
+        keys: wire.Keys,
+        start_timeout: float,
+        step_deadline: float,
+        resume: bool = False,
+        clock: bytes | None = None,
+    ):
+        """With `resume` it takes over a running swarm (a restart): it starts from the cells the
+        members announce, and `clock` (what it saved: the last step it published), never from
+        the start cells."""
         self.world, self.info, self.keys = world, info, keys
-        self.start_timeout, self.step_deadline = start_timeout, step_deadline
+        self.start_timeout, self.step_deadline, self.resume = start_timeout, step_deadline, resume
+        self.clock = int(clock) if clock is not None and clock.strip().isdigit() else -1
+        self.announced: dict[int, tuple[int, tuple[int, int]]] = {}  # agent -> (step, cell)
+        self.gathering = False
 
     def start(self) -> list[events.Effect]:
         k = self.keys
         return [
+            *([events.Arm("gather", RESUME_S)] if self.resume else []),
             events.Serve(k.info(), wire.Empty),
             events.Subscribe(k.intent(), wire.Intent),
+            events.Subscribe(k.announce(), wire.Announce),
             events.Watch(k.alive_agents()),
             events.Token(k.alive_service("world")),
             events.Arm("start", self.start_timeout),
@@ -250,16 +283,30 @@ class WorldCore:
                     out.append(events.Put(self.keys.event(ev.kind), ev))
             case events.Received(_, wire.Intent() as intent):
                 world.intent(intent)
-            case events.Fired("start"):
+            case events.Received(_, wire.Announce() as a) if self.resume and world.t < 0:
+                if not self.announced:  # the others have RESUME_S to be heard
+                    out += [events.Disarm("start"), events.Arm("gather", RESUME_S)]
+                self.announced[a.id] = (a.step, (a.row, a.col))
+                if world.waiting <= set(self.announced):
+                    out += self._resume()
+            case events.Fired("start") if not self.resume:
                 start = True  # whoever has joined by now starts
+            case events.Fired("gather") if self.resume and world.t < 0 and (self.announced or self.clock >= 0):
+                out += self._resume()
+            case events.Fired("gather") if self.resume:
+                self.resume = False  # no tick was ever published: a fresh start after all
             case events.Fired("deadline"):
                 out += [events.Put(self.keys.event(ev.kind), ev) for ev in world.late()]
-        if world.t < 0 and (start or world.ready_to_start()):
+        if world.t < 0 and not self.resume and (start or world.ready_to_start()):
             out += [events.Disarm("start"), *self._publish()]
         if world.step_complete():
             world.resolve()
             out += self._publish()
         return out
+
+    def _resume(self) -> list[events.Effect]:
+        self.world.resume(self.announced, self.clock)
+        return [events.Disarm("gather"), *self._publish()]
 
     def _publish(self) -> list[events.Effect]:
         """The next tick and its events; after a learn-only tick (nobody acts), the one after it at once."""
@@ -267,7 +314,7 @@ class WorldCore:
         while True:
             tick, evs = self.world.next_tick()
             out += [events.Put(self.keys.event(ev.kind), ev) for ev in evs]
-            out.append(events.Put(self.keys.tick(), tick))
+            out += [events.Put(self.keys.tick(), tick), events.Save("clock", str(tick.step).encode())]
             if self.world.acting:
                 return [*out, events.Arm("deadline", self.step_deadline)]
             if not self.world.running:

@@ -4,15 +4,17 @@ the sample set, and serves the swarm's description (`info`) to every process tha
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 from pydantic import Field
 
 from learning.learned import VARIANTS
 from learning.training import sessions
 from sim import samples as sample_set
-from step.config import SirlConfig
-from step.shapes import load_shape
-from transport import bus, wire
+from step.config import ConfigError, SirlConfig
+from step.shapes import Shape, ShapeError, load_shape
+from transport import bus, cli, wire
 from world.core import DEADLINE_S, Plan, World, WorldCore
 
 
@@ -33,9 +35,24 @@ class WorldConfig(SwarmSpec):
         DEADLINE_S, gt=0, description="seconds an agent has for its intent; later it stays put that step"
     )
     evict_after: int = Field(3, ge=1, description="deadlines missed running after which an agent is removed")
+    state_dir: str | None = Field(None, description="directory for the saved clock (a --resume goes on from it)")
+    resume: bool = Field(
+        False, description="take over a running swarm (a restart): start from the cells its members announce"
+    )
     train: str | None = Field(None, description="train this learned method (Algorithm 1) instead of a formation run")
     rounds: int = Field(1, ge=1, description="with --train: rounds of Algorithm 1")
     samples: str | None = Field(None, description="with --train: the sample set (deploy.samples) of this shape")
+
+
+def swarm_size(cfg: SwarmSpec, shape: Shape) -> int:
+    """--agents, or the shape's cells; refused if the grid cannot hold them."""
+    agents = cfg.agents or shape.agents
+    if agents > shape.labeled.size:
+        rows, cols = shape.labeled.shape
+        raise ShapeError(
+            f"--agents {agents}: the {rows}x{cols} grid of shape {shape.name} has {shape.labeled.size} cells"
+        )
+    return agents
 
 
 def load_plan(cfg: WorldConfig, sirl: SirlConfig, labeled: np.ndarray, agents: int) -> Plan:
@@ -54,13 +71,19 @@ def load_plan(cfg: WorldConfig, sirl: SirlConfig, labeled: np.ndarray, agents: i
 def make_core(cfg: WorldConfig, keys: wire.Keys) -> WorldCore:
     shape = load_shape(cfg.shape, cfg.mnist_dir)
     sirl = SirlConfig.load(cfg.config)
-    agents = cfg.agents or shape.agents
+    agents = swarm_size(cfg, shape)
     plan = load_plan(cfg, sirl, shape.labeled, agents) if cfg.train else None
     world = World(shape.labeled, cfg.seed, agents, cfg.steps, plan, cfg.evict_after)
     info = wire.Info.of(shape, cfg.seed, agents, cfg.steps, sirl)
-    return WorldCore(world, info, keys, cfg.start_timeout, cfg.step_deadline)
+    clock = Path(cfg.state_dir) / "clock" if cfg.state_dir else None
+    saved = clock.read_bytes() if clock is not None and clock.is_file() else None
+    return WorldCore(world, info, keys, cfg.start_timeout, cfg.step_deadline, cfg.resume, saved)
 
 
 def main(argv: list[str] | None = None) -> int:
     cfg = bus.parse_config(WorldConfig, argv, "python -m world", __doc__.split("\n\n")[0])
-    return bus.run_node("world", cfg, lambda node: bus.drive(node, make_core(cfg, node.keys)))
+    try:  # a bad shape, config or sample set is refused before the process joins the swarm
+        core = make_core(cfg, wire.Keys(cfg.swarm))
+    except (ShapeError, ConfigError, ValueError) as exc:
+        cli.fail(str(exc))
+    return bus.run_node("world", cfg, lambda node: bus.drive(node, core))

@@ -1,0 +1,217 @@
+"""Every command line, run as a user would (real processes, a real router on 127.0.0.1):
+
+- a bad command line is refused with exactly one line on stderr, `error: ...`, exit code 2,
+  before anything starts (no usage block, no traceback, no wrapping at 80 columns, no stray
+  endpoint file);
+- `--connect` to an endpoint where no router listens ends with one such line within the
+  connect timeout, and Ctrl-C while it waits ends the process within 3 s;
+- every process of a swarm has its title (`sirl-<role>`) and `swarmctl ps` lists them all.
+
+The pytest process never opens a zenoh session (test_distributed's rule).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+from test_distributed import PY, ROOT, Swarm
+
+from transport.bus import endpoint_file, free_port
+
+ENV = {**os.environ, "COLUMNS": "40"}  # a line rich wrapped would show as several
+SWARM = f"t{uuid.uuid4().hex[:8]}"  # a swarm nobody runs
+RUN = ["deploy/run_swarm.py", "--quiet"]
+
+# name -> (argv after `python`, the start of the one line on stderr); {tmp}: a scratch folder
+# holding bad.pt, 300 random bytes
+REFUSED = {
+    "run_swarm steps": (RUN + ["--steps", "-5"], "error: --steps: Input should be greater than or equal to 1 (got -5)"),
+    "run_swarm swarm": (RUN + ["--swarm", f"{SWARM}/x"], f"error: --swarm: swarm name '{SWARM}/x': must be"),
+    "run_swarm checkpoint": (  # not --quiet: the error still goes to stderr
+        ["deploy/run_swarm.py", "--checkpoint", "{tmp}/bad.pt"],
+        "error: checkpoint {tmp}/bad.pt: not a readable torch checkpoint (UnpicklingError: ",
+    ),
+    "run_swarm connect": (RUN + ["--connect", "garbage"], "error: --connect: a zenoh endpoint is <protocol>/"),
+    "run_swarm option": (RUN + ["--bogus", "1"], "error: unrecognized arguments: --bogus 1"),
+    "run_swarm agents": (RUN + ["--agents", "5000"], "error: --agents 5000: the 28x28 grid of shape"),
+    "run_swarm method": (RUN + ["--method", "cs"], "error: --method cs: needs more than one agent"),
+    "evaluate runs": (["-m", "deploy.evaluate", "--method", "dc", "--runs", "0"], "error: argument --runs: must be"),
+    "evaluate method": (["-m", "deploy.evaluate", "--method", "nope"], "error: --method 'nope': unknown"),
+    "train gamma2": (
+        ["-m", "deploy.train", "--out", "{tmp}/t", "--gamma2", "5"],
+        "error: --gamma2: Input should be less than or equal to 1 (got 5.0)",
+    ),
+    "samples runs": (["-m", "deploy.samples", "--runs", "0"], "error: argument --runs: must be >= 1 (got 0)"),
+    "swarmctl swarm": (["-m", "deploy.swarmctl", "--swarm", "a/b", "ls"], "error: --swarm: swarm name 'a/b'"),
+    "swarmctl add": (["-m", "deploy.swarmctl", "add", "0"], "error: argument count: must be >= 1 (got 0)"),
+    "swarmctl no swarm": (["-m", "deploy.swarmctl", "--swarm", SWARM, "ps"], f"error: swarm '{SWARM}': no --connect"),
+    "load interval": (["-m", "deploy.load", "--interval", "0"], "error: --interval: Input should be greater than 0"),
+    "router listen": (["-m", "deploy.router", "--listen", "garbage"], "error: --listen: a zenoh endpoint is"),
+    "world shape": (["-m", "world", "--shape", "99"], "error: --shape '99': expected a paper digit"),
+    "agent id": (["-m", "agent", "--id", "-1"], "error: --id: Input should be greater than or equal to 0 (got -1)"),
+    "agent method": (["-m", "agent", "--id", "1", "--method", "cs"], "error: --method cs: needs more than one agent"),
+    "pheromone_server swarm": (["-m", "pheromone_server", "--swarm", ""], "error: --swarm: swarm name ''"),
+    "virtual_agent checkpoint": (
+        ["-m", "virtual_agent", "--checkpoint", "{tmp}/bad.pt"],
+        "error: checkpoint {tmp}/bad.pt: not a readable torch checkpoint",
+    ),
+}
+
+
+def start(argv: list[str]) -> subprocess.Popen:
+    return subprocess.Popen(
+        [PY, *argv],
+        cwd=ROOT,
+        env=ENV,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+@pytest.fixture(scope="module")
+def refused(tmp_path_factory) -> dict[str, tuple[str, subprocess.CompletedProcess]]:
+    """Every case at once (most import torch: one after another they take a minute)."""
+    tmp = tmp_path_factory.mktemp("cli")
+    (tmp / "bad.pt").write_bytes(os.urandom(300))
+    procs = {name: start([a.format(tmp=tmp) for a in argv]) for name, (argv, _) in REFUSED.items()}
+    out = {}
+    for name, p in procs.items():
+        stdout, stderr = p.communicate(timeout=120)
+        out[name] = (
+            REFUSED[name][1].format(tmp=tmp),
+            subprocess.CompletedProcess(p.args, p.returncode, stdout, stderr),
+        )
+    return out
+
+
+@pytest.mark.parametrize("name", list(REFUSED))
+def test_a_bad_command_line_is_one_error_line(refused, name):
+    expected, done = refused[name]
+    assert done.returncode == 2, (done.returncode, done.stderr)
+    lines = done.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith(expected), done.stderr
+    assert done.stdout == ""
+
+
+def test_a_bad_swarm_name_leaves_no_endpoint_file(refused):
+    assert refused["run_swarm swarm"][1].returncode == 2
+    assert not endpoint_file(SWARM).parent.joinpath(SWARM).exists()
+    assert not endpoint_file(SWARM).exists()
+
+
+# ------------------------------------------------------------ --connect where nobody listens
+
+
+def nobody() -> str:
+    """An endpoint on 127.0.0.1 where no router listens (a port free a moment ago)."""
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+@pytest.mark.parametrize(
+    "argv, title, timeout",
+    [
+        (["-m", "deploy.swarmctl", "--connect", "{ep}", "ls"], "sirl-tap-ctl", 10),  # the default
+        (["-m", "deploy.load", "--connect", "{ep}", "--connect-timeout", "2"], "sirl-tap-load", 2),
+        (["-m", "agent", "--connect", "{ep}", "--id", "3", "--connect-timeout", "2"], "sirl-agent-3", 2),
+        (RUN + ["--connect", "{ep}", "--method", "dc", "--connect-timeout", "2"], "sirl-launcher", 2),
+    ],
+    ids=["swarmctl", "load", "agent", "run_swarm"],
+)
+def test_connect_to_nobody_fails_within_the_timeout(argv, title, timeout):
+    ep = nobody()
+    p = start([a.format(ep=ep) for a in argv])
+    titled(p.pid, title)  # imports done (torch takes seconds on a busy machine): it is about to connect
+    t0 = time.monotonic()
+    _, stderr = p.communicate(timeout=timeout + 30)
+    waited = time.monotonic() - t0
+    assert p.returncode == 2, stderr
+    assert stderr.splitlines() == [f"error: no zenoh router at {ep} within {timeout} s"]
+    assert timeout - 0.5 <= waited < timeout + 4  # (run_swarm: its checks of shape and method too)
+
+
+def titled(pid: int, title: str, timeout: float = 30.0) -> None:
+    """Wait until process `pid` carries `title` (bus.set_title: it is about to connect)."""
+    deadline = time.monotonic() + timeout
+    while Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[0].decode() != title:
+        assert time.monotonic() < deadline, Path(f"/proc/{pid}/cmdline").read_bytes()
+        time.sleep(0.05)
+
+
+@pytest.mark.parametrize(
+    "argv, title, settle",
+    [
+        (["-m", "deploy.swarmctl", "--connect", "{ep}", "ps"], "sirl-tap-ctl", 0.5),
+        (["-m", "world", "--connect", "{ep}", "--connect-timeout", "0"], "sirl-world", 0.5),  # 0: forever
+        (RUN + ["--connect", "{ep}", "--method", "dc"], "sirl-launcher", 2.0),  # its checks come first
+    ],
+    ids=["swarmctl", "world", "run_swarm"],
+)
+def test_ctrl_c_while_waiting_for_the_router(argv, title, settle):
+    p = start([a.format(ep=nobody()) for a in argv])
+    try:
+        titled(p.pid, title)
+        time.sleep(settle)
+        assert p.poll() is None  # still waiting
+        t0 = time.monotonic()
+        p.send_signal(signal.SIGINT)
+        _, stderr = p.communicate(timeout=3)
+        assert time.monotonic() - t0 < 3
+        assert p.returncode == 130 and "Traceback" not in stderr, stderr
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
+
+
+# ------------------------------------------------------------ every process visible
+
+
+@pytest.fixture
+def running(tmp_path):
+    s = Swarm(tmp_path, 100000, every=10)
+    yield s
+    s.kill_all()
+
+
+def cmdline(pid: int) -> str:
+    return Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[0].decode()
+
+
+def test_ps_lists_every_process_by_role(running):
+    s = running
+    s.wait_step(5)
+    procs = json.loads(s.ctl("ps", "--json"))
+    roles = [p["role"] for p in procs]
+    assert roles == ["world", "pheromone_server", "virtual_agent"] + ["agent"] * 18 + ["launcher"]
+    agents = [p for p in procs if p["role"] == "agent"]
+    assert [p["id"] for p in agents] == list(range(18))  # sorted by role, then id
+    assert len({p["pid"] for p in procs}) == len(procs) == 22
+    assert next(p for p in procs if p["role"] == "launcher")["pid"] == s.proc.pid
+    now = time.time()
+    for p in procs:
+        assert p["state"] == "running" and p["host"] == socket.gethostname()
+        assert p["started"] <= p["seen"] <= now + 1
+        title = f"sirl-agent-{p['id']}" if p["role"] == "agent" else f"sirl-{p['role']}"
+        assert cmdline(p["pid"]) == title  # the pid exists, and ps and top show the title
+    table = s.ctl("ps").splitlines()
+    assert table[0].split() == ["ROLE", "ID", "PID", "HOST", "STATE", "UP", "LAST", "SEEN"]
+    assert [row.split()[0] for row in table[1:]] == roles
+    # a frozen agent keeps its liveliness token but cannot answer: listed as silent
+    frozen = agents[4]["pid"]
+    os.kill(frozen, signal.SIGSTOP)
+    try:
+        again = {p["pid"]: p for p in json.loads(s.ctl("ps", "--json"))}
+        assert again[frozen]["state"] == "silent" and again[frozen]["id"] == 4
+        assert sum(p["state"] == "running" for p in again.values()) == 21
+    finally:
+        os.kill(frozen, signal.SIGCONT)

@@ -1,0 +1,72 @@
+"""Command lines that refuse bad input the same way everywhere: one line `error: WHAT` on
+stderr, exit code 2, before anything starts (no usage block, no traceback, no wrapping).
+
+`Parser` is an argparse parser whose errors are such a line; `validation_line` turns a
+pydantic ValidationError of a command line's config into one, naming the option.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable
+from typing import Any, NoReturn
+
+from pydantic import ValidationError
+
+USAGE = 2  # exit code of a command line refused
+
+
+def fail(message: str, code: int = USAGE) -> NoReturn:
+    """Print `error: message` (on one line, whatever it holds) to stderr and exit."""
+    print(f"error: {' '.join(str(message).split())}", file=sys.stderr, flush=True)
+    raise SystemExit(code)
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse, with its errors (unknown option, missing or malformed value) as one line."""
+
+    def error(self, message: str) -> NoReturn:
+        fail(message)
+
+
+def flag(loc: tuple[int | str, ...]) -> str:
+    """The option of a config field: ("steps",) is --steps, ("train", "rounds") --train.rounds."""
+    return "--" + ".".join(str(part).replace("_", "-") for part in loc)
+
+
+def _shown(value: Any) -> str:
+    return value if isinstance(value, str) and value and value.strip() == value else repr(value)
+
+
+def validation_line(exc: ValidationError, name: Callable[[tuple[int | str, ...]], str] = flag) -> str:
+    """One clause per wrong field: `--steps: Input should be greater than or equal to 1 (got -5)`."""
+    clauses = []
+    for e in exc.errors():
+        msg = e["msg"].removeprefix("Value error, ")
+        where = f"{name(e['loc'])}: " if e["loc"] else ""
+        got = e.get("input")
+        if e["type"] != "missing" and e["loc"] and repr(got) not in msg:
+            msg += f" (got {_shown(got)})"
+        clauses.append(where + msg)
+    return "; ".join(clauses)
+
+
+def natural(text: str) -> int:
+    """An argparse type: an integer >= 0."""
+    return _at_least(text, 0)
+
+
+def positive(text: str) -> int:
+    """An argparse type: an integer >= 1."""
+    return _at_least(text, 1)
+
+
+def _at_least(text: str, low: int) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < low:
+        raise argparse.ArgumentTypeError(f"must be >= {low} (got {value})")
+    return value
