@@ -26,7 +26,24 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
-FAULTS = ["agent", "world", "pheromone_server", "virtual_agent", "virtual_agent_train", "launcher", "sigstop"]
+FAULTS = [
+    "agent",
+    "world",
+    "pheromone_server",
+    "virtual_agent",
+    "virtual_agent_train",
+    "launcher",
+    "sigstop",
+    "blocked_observer",
+]
+BLOCKED_TAP = """
+import sys, threading, time, zenoh
+from transport import bus
+session = bus.connect(bus.read_endpoint(sys.argv[1]), 10)
+session.declare_subscriber("sirl/" + sys.argv[1] + "/**", lambda sample: time.sleep(3600))  # blocks for good
+print("subscribed", flush=True)
+threading.Event().wait()
+"""
 
 
 class Run:
@@ -113,6 +130,25 @@ def slow_steps(steps: list[tuple[float, int]], after: float, limit: float = 1.0)
     return lost, recovered
 
 
+def blocked_observer(run: Run, started: float) -> dict:
+    """A foreign subscriber to every key whose callback blocks for good, until the run ends."""
+    tap = subprocess.Popen([PY, "-c", BLOCKED_TAP, run.name], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    code = run.proc.wait(600)
+    tap.kill()
+    report = json.loads(run.report.read_text())
+    lost, recovered = slow_steps(run.steps, started)
+    after = [b - a for (a, _), (b, _) in zip(run.steps, run.steps[1:]) if b >= started]
+    return {
+        "fault": "blocked_observer",
+        "exit": code,
+        "ended": report.get("ended"),
+        "steps_seen": len(report["si"]),
+        "steps_lost": lost,
+        "recover_s": None if recovered is None else round(recovered - started, 2),
+        "slowest_step_s": round(max(after), 2),
+    }
+
+
 def one(fault: str, shape: str, steps: int, at: int) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         extra = ["--method", "dc"] if fault not in ("virtual_agent", "virtual_agent_train") else ["--method", "sirl"]
@@ -148,20 +184,22 @@ def one(fault: str, shape: str, steps: int, at: int) -> dict:
                     "all_exited_s": round(gone, 2),
                     "swarmctl_after": (ctl.stderr or ctl.stdout).strip().splitlines()[-1:],
                 }
+            if fault == "blocked_observer":
+                return blocked_observer(run, time.monotonic())
             role, agent = {"agent": ("agent", 5), "sigstop": ("agent", 5)}.get(
                 fault, (fault.replace("_train", ""), None)
             )
             pid = run.pid(role, agent)
+            started, killed_at = time.monotonic(), time.time()
             os.kill(pid, signal.SIGSTOP if fault == "sigstop" else signal.SIGKILL)
             if fault == "sigstop":
                 time.sleep(20)
                 os.kill(pid, signal.SIGCONT)
             code = run.proc.wait(600)
-            ended = time.monotonic()
             report = json.loads(run.report.read_text())
         finally:
             run.kill_all()
-    fault_t = started - (ended - report["wall_s"])  # the fault, on the report's clock (seconds since launch)
+    fault_t = killed_at - report["started_at"]  # the fault, on the report's clock (seconds since launch)
     after = [e for e in report.get("timeline", []) if e["t"] >= fault_t and e["kind"] != "joined"]
     lost, recovered = slow_steps(run.steps, started)
     cells_ok = all(len({(r, c) for _, r, c in s}) == len(s) for s in report.get("positions", []))

@@ -73,6 +73,7 @@ GRACE_S = 3.0
 CHILD_CONNECT_TIMEOUT_S = 60.0  # a forked child's router is known to be up: only a swamped machine makes it wait
 RESTARTS = 3  # a service that dies more often than this ends the run
 SUPERVISE_S = 0.5  # how often the launcher looks for children that ended
+SETTLE_S = 5.0  # training with a restarted virtual agent: how long its last version may take
 
 
 class RunError(RuntimeError):
@@ -291,11 +292,18 @@ def training_files(cfg: RunConfig, sirl: SirlConfig, shape, console: Console) ->
     return path, ckpt
 
 
-def final_weights(node: bus.Node, version: int, timeout: float = 30.0) -> None:
-    """Wait until the virtual agent has applied the update of the last step (one per step)."""
+def final_weights(node: bus.Node, version: int, restarted: bool, timeout: float = 30.0) -> int:
+    """Wait until the virtual agent has applied the update of the last step (one per step) and
+    return its version. A restarted virtual agent never makes the updates of the steps it was
+    down for: then its version after SETTLE_S is the final one (the report shows both)."""
+    key = node.keys.weights_latest()
     try:
-        node.get_until(node.keys.weights_latest(), wire.Weights, lambda w: w.version >= version, timeout)
+        return node.get_until(
+            key, wire.Weights, lambda w: w.version >= version, SETTLE_S if restarted else timeout
+        ).version
     except TimeoutError:
+        if restarted:
+            return node.get_until(key, wire.Weights, timeout=timeout).version
         raise RuntimeError(f"the virtual agent did not reach version {version} within {timeout:.0f} s") from None
 
 
@@ -352,7 +360,7 @@ class Launcher:
         ctx = multiprocessing.get_context("forkserver")
         ctx.set_forkserver_preload(PRELOAD)
         multiprocessing.forkserver.ensure_running()  # before any zenoh session exists in this process
-        self.started = time.monotonic()
+        self.started, self.started_at = time.monotonic(), time.time()
         if cfg.connect:
             self.endpoint, self.session = cfg.connect, zenoh.open(bus.client_config(cfg.connect))
         else:
@@ -425,7 +433,8 @@ class Launcher:
                 elif item is not None:
                     self.on_tick(item[1])
         if self.cfg.train:
-            final_weights(self.node, self.run.training["updates"])
+            restarted = self.restarts["virtual_agent"] > 0
+            self.run.training["weights_version"] = final_weights(self.node, self.run.training["updates"], restarted)
         self.book.update(load.collect(self.node), self.run.agent_steps)
 
     def supervise(self) -> None:
@@ -515,6 +524,7 @@ class Launcher:
             "final_positions": [[int(i), int(r), int(c)] for i, (r, c) in zip(*last.arrays())] if last else [],
             "interrupted": interrupted,
             "ended": ended,
+            "started_at": self.started_at,
             "timeline": self.timeline,
             "restarts": self.restarts,
         }

@@ -130,9 +130,15 @@ def connect(endpoint: str, timeout: float | None = None) -> zenoh.Session:
     raise ConnectError(f"cannot connect to {endpoint}: {zenoh_reason(out)}")
 
 
+STALLED_LINK_S = 1.0  # a client that reads nothing for this long (a blocked observer) is cut off
+
+
 def router_config(listen: list[str], connect: Sequence[str] = ()) -> zenoh.Config:
     """A router on `listen`, joined to the routers of other hosts on `connect` (retrying
-    until they come up)."""
+    until they come up). Puts are BLOCKing, so a client whose queue stays full (its callback
+    blocks) would hold up everybody's messages: the router closes such a link after
+    STALLED_LINK_S instead of zenoh's 5 s (docs/faults.md)."""
+    block = {"wait_before_close": int(STALLED_LINK_S * 1e6)}  # microseconds
     return zenoh.Config.from_json5(
         json.dumps(
             {
@@ -140,7 +146,10 @@ def router_config(listen: list[str], connect: Sequence[str] = ()) -> zenoh.Confi
                 "listen": {"endpoints": list(listen)},
                 "connect": {"endpoints": list(connect), "timeout_ms": -1},
                 "scouting": {"multicast": {"enabled": False}},
-                "transport": {"shared_memory": {"enabled": False}},  # as for clients
+                "transport": {
+                    "shared_memory": {"enabled": False},  # as for clients
+                    "link": {"tx": {"queue": {"congestion_control": {"block": block}}}},
+                },
             }
         )
     )
