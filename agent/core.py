@@ -39,6 +39,7 @@ from transport import events, wire
 log = logging.getLogger("sirl.agent")
 COORD_TIMEOUT_S = 0.5  # for a silent neighbour's priority (below the world's step deadline)
 SENSE_TIMEOUT_S = 0.5  # for the pheromone server's window
+FORGOTTEN_AFTER = 3  # ticks without its cell after which a placed agent knows it was removed
 ANNOUNCE_S = 0.2  # a restarted world: how often the agent tells it its cell until its first tick
 WEIGHTS_TIMEOUT_S = 0.8  # training: for the update after its gradient (the virtual agent may be restarting)
 
@@ -181,6 +182,7 @@ class AgentCore:
         self.need, self.synced_round = 0, 0  # training: weights version to decide with; targets' round
         self.coordinated = False
         self.announcing: int | None = None  # the step of the cell announced to a restarted world
+        self.was_placed, self.absent = False, 0  # a member once; ticks running without its cell
 
     @property
     def policy(self) -> Policy:
@@ -308,7 +310,15 @@ class AgentCore:
         """One move of the step protocol, appended to `out`; False when it must wait."""
         k, logic = self.keys, self._logic()
         if not (self.sensing or self.view is not None or self.listening_for) and self.ticks:
-            if logic.on_tick(self.ticks.popleft()):
+            tick = self.ticks.popleft()
+            placed = logic.on_tick(tick)
+            self.absent = 0 if placed or tick.done else self.absent + 1
+            if self.absent >= FORGOTTEN_AFTER and self.was_placed:
+                log.warning("agent %d: not placed for %d ticks (evicted unheard): leaving", self.id, self.absent)
+                out.append(events.Exit())
+                return False
+            self.was_placed |= placed
+            if placed:
                 assert logic.pos is not None  # placed on this tick
                 ring = logic.ring(logic.pos)
                 self.coordinated = ring <= self.listening

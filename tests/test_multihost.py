@@ -23,28 +23,32 @@ from test_distributed import SMALL
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
-A_IP, PORT = "10.78.0.1", 7447
+A_IP, PORT = "10.78.0.1", 7447  # host A's end of its link to host B
 
 
 def ip(*args: str) -> None:
     subprocess.run(["ip", *args], check=True, capture_output=True, timeout=10)
 
 
-@pytest.fixture
-def hosts():
+def make_hosts(count: int):
+    """`count` network namespaces: host A (index 0) and a veth pair from A to each other host,
+    A at 10.78.<k>.1 and host k at 10.78.<k>.2; yields (names, start, link) where `link(k)` is
+    host k's end of its link (to cut it)."""
     tag = uuid.uuid4().hex[:6]
-    a, b = f"sirlA{tag}", f"sirlB{tag}"
+    names = [f"sirl{chr(65 + k)}{tag}" for k in range(count)]
     made = []
     try:
-        for ns in (a, b):
+        for ns in names:
             ip("netns", "add", ns)
             made.append(ns)
-        ip("link", "add", f"va{tag}", "type", "veth", "peer", "name", f"vb{tag}")
-        for ns, dev, addr in ((a, f"va{tag}", A_IP), (b, f"vb{tag}", "10.78.0.2")):
-            ip("link", "set", dev, "netns", ns)
-            ip("netns", "exec", ns, "ip", "addr", "add", f"{addr}/24", "dev", dev)
-            ip("netns", "exec", ns, "ip", "link", "set", dev, "up")
             ip("netns", "exec", ns, "ip", "link", "set", "lo", "up")
+        for k in range(1, count):
+            hub, end = f"va{k}{tag}", f"vb{k}{tag}"
+            ip("link", "add", hub, "type", "veth", "peer", "name", end)
+            for ns, dev, addr in ((names[0], hub, f"10.78.{k - 1}.1"), (names[k], end, f"10.78.{k - 1}.2")):
+                ip("link", "set", dev, "netns", ns)
+                ip("netns", "exec", ns, "ip", "addr", "add", f"{addr}/24", "dev", dev)
+                ip("netns", "exec", ns, "ip", "link", "set", dev, "up")
     except (OSError, subprocess.SubprocessError) as exc:
         for ns in made:
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)
@@ -65,15 +69,40 @@ def hosts():
         )
         return procs[-1]
 
-    yield a, b, start
-    for p in procs:
-        try:
-            os.killpg(p.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-        p.wait(10)
-    for ns in made:
-        subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+    try:
+        yield names, start, lambda k: f"vb{k}{tag}"
+    finally:
+        for p in procs:
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            p.wait(10)
+        for ns in made:
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+
+
+@pytest.fixture
+def hosts():
+    for names, start, _ in make_hosts(2):
+        yield names[0], names[1], start
+
+
+@pytest.fixture
+def three_hosts():
+    yield from make_hosts(3)
+
+
+def listed(ns: str, name: str) -> set[int]:
+    """Agent ids swarmctl sees, run from host `ns`."""
+    out = subprocess.run(
+        ["ip", "netns", "exec", ns, PY, "-m", "deploy.swarmctl", "--swarm", name, "ls"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    return {int(x) for x in re.findall(r"agent (\d+) pid", out.stdout)}
 
 
 def test_swarm_spans_two_hosts(hosts, tmp_path):
@@ -108,19 +137,9 @@ def test_swarm_spans_two_hosts(hosts, tmp_path):
         for i in (100, 101, 102)
     }
 
-    def listed() -> set[int]:
-        out = subprocess.run(
-            ["ip", "netns", "exec", a, PY, "-m", "deploy.swarmctl", "--swarm", name, "ls"],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            timeout=30,
-        )
-        return {int(x) for x in re.findall(r"agent (\d+) pid", out.stdout)}
-
     deadline = time.monotonic() + 90
-    while not {100, 101, 102} <= listed():
-        assert swarm.poll() is None and time.monotonic() < deadline, swarm.stderr.read() if swarm.poll() else listed()
+    while not {100, 101, 102} <= listed(a, name):
+        assert swarm.poll() is None and time.monotonic() < deadline, swarm.stderr.read() if swarm.poll() else "late"
         time.sleep(0.5)
     time.sleep(2.0)
     os.kill(remote[101].pid, signal.SIGKILL)  # a remote agent dies: host A's world frees its cell
@@ -135,3 +154,47 @@ def test_swarm_spans_two_hosts(hosts, tmp_path):
     # formed across hosts: the late joiners' arrival times vary, so the final SI does too
     # (0.5 to 0.6 seen); from a random start (about 0.2) it must rise well above it
     assert report["final_si"] > report["si"][0] + 0.2, report["si"][:: len(report["si"]) // 10]
+
+
+def test_a_cut_host_link_leaves_the_other_hosts_going(three_hosts, tmp_path):
+    """Three hosts, a router on each, agents on all three; host C's link is cut for 10 s and
+    restored. The swarm on A and B goes on stepping through the cut; C's agents miss their
+    deadlines, are evicted (their cells freed) and leave cleanly: no agent twice, one per cell."""
+    (a, b, c), start, link = three_hosts
+    (tmp_path / "small.txt").write_text(SMALL)
+    name, report_path = f"m{uuid.uuid4().hex[:6]}", tmp_path / "report.json"
+    swarm = start(
+        a, "deploy/run_swarm.py", "--swarm", name, "--shape", f"txt:{tmp_path / 'small.txt'}", "--method", "dc",
+        "--steps", "100000", "--record", "--quiet", "--every", "1000", "--report", str(report_path),
+        "--listen", f"tcp/0.0.0.0:{PORT}",
+    )  # fmt: skip
+    remote = {}
+    for host, hub, ids in ((b, "10.78.0.1", (100, 101)), (c, "10.78.1.1", (200, 201))):
+        start(host, "-m", "deploy.router", "--listen", f"tcp/127.0.0.1:{PORT}", "--connect", f"tcp/{hub}:{PORT}")
+        for i in ids:
+            remote[i] = start(host, "-m", "agent", "--connect", f"tcp/127.0.0.1:{PORT}", "--swarm", name,
+                              "--id", str(i), "--method", "dc")  # fmt: skip
+    deadline = time.monotonic() + 120
+    while not {100, 101, 200, 201} <= listed(a, name):
+        assert swarm.poll() is None and time.monotonic() < deadline, swarm.stderr.read() if swarm.poll() else "late"
+        time.sleep(0.5)
+    time.sleep(3.0)
+    ip("netns", "exec", c, "ip", "link", "set", link(2), "down")
+    cut = time.monotonic()
+    time.sleep(10.0)
+    ip("netns", "exec", c, "ip", "link", "set", link(2), "up")
+    time.sleep(8.0)
+    os.killpg(swarm.pid, signal.SIGINT)
+    assert swarm.wait(60) == 130, swarm.stderr.read()
+    report = json.loads(report_path.read_text())
+    steps = [{i: (r, c) for i, r, c in step} for step in report["positions"]]
+    assert all(len(set(s.values())) == len(s) for s in steps)  # one agent per cell throughout
+    left = {e["id"] for e in report["timeline"] if e["kind"] == "left"}
+    assert {200, 201} <= left, report["timeline"][-10:]
+    assert {100, 101} <= set(steps[-1]) and not {200, 201} & set(steps[-1])
+    missed = [e["at"] for e in report["timeline"] if e["kind"] == "missed" and e["id"] in (200, 201)]
+    evicted = max(e["at"] for e in report["timeline"] if e["kind"] == "left" and e["id"] in (200, 201))
+    assert missed and len(steps) > evicted + 20  # they missed deadlines; the others went on stepping
+    for i in (200, 201):  # back on the network, evicted agents leave by themselves
+        assert remote[i].wait(30) == 0, remote[i].stderr.read()
+    assert time.monotonic() - cut < 60
