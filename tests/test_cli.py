@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -31,7 +32,7 @@ SWARM = f"t{uuid.uuid4().hex[:8]}"  # a swarm nobody runs
 RUN = ["deploy/run_swarm.py", "--quiet"]
 
 # name -> (argv after `python`, the start of the one line on stderr); {tmp}: a scratch folder
-# holding bad.pt, 300 random bytes
+# holding bad.pt, 300 seeded random bytes
 REFUSED = {
     "run_swarm steps": (RUN + ["--steps", "-5"], "error: --steps: Input should be greater than or equal to 1 (got -5)"),
     "run_swarm swarm": (RUN + ["--swarm", f"{SWARM}/x"], f"error: --swarm: swarm name '{SWARM}/x': must be"),
@@ -82,7 +83,7 @@ def start(argv: list[str]) -> subprocess.Popen:
 def refused(tmp_path_factory) -> dict[str, tuple[str, subprocess.CompletedProcess]]:
     """Every case at once (most import torch: one after another they take a minute)."""
     tmp = tmp_path_factory.mktemp("cli")
-    (tmp / "bad.pt").write_bytes(os.urandom(300))
+    (tmp / "bad.pt").write_bytes(random.Random(0).randbytes(300))  # the same bytes, the same error, every run
     procs = {name: start([a.format(tmp=tmp) for a in argv]) for name, (argv, _) in REFUSED.items()}
     out = {}
     for name, p in procs.items():

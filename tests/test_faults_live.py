@@ -1,0 +1,105 @@
+"""One test per fault with real processes on 127.0.0.1 (the fault table of docs/faults.md):
+a service killed and restarted, the launcher killed, an agent frozen, an observer that
+blocks. Each checks that the swarm goes on and that the report says what happened."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+
+import pytest
+from test_distributed import PY, ROOT, swarm  # noqa: F401 - the fixture
+
+BLOCKED_TAP = """
+import sys, threading, time
+from transport import bus
+session = bus.connect(bus.read_endpoint(sys.argv[1]), 10)
+session.declare_subscriber("sirl/" + sys.argv[1] + "/**", lambda sample: time.sleep(3600))
+print("subscribed", flush=True)
+threading.Event().wait()
+"""
+
+
+def pids(s) -> dict:
+    """(role, id) -> pid of every process of the swarm, from swarmctl ps."""
+    return {(p["role"], p.get("id")): p["pid"] for p in json.loads(s.ctl("ps", "--json"))}
+
+
+def one_agent_per_cell(report: dict) -> bool:
+    return all(len({(r, c) for _, r, c in step}) == len(step) for step in report["positions"])
+
+
+def alive(pid: int) -> bool:
+    try:
+        return open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.parametrize("service", ["world", "pheromone_server", "virtual_agent"])
+def test_a_killed_service_is_restarted_and_the_swarm_goes_on(swarm, service):  # noqa: F811
+    s = swarm(100000, "--record", every=5)
+    s.wait_step(15)
+    os.kill(pids(s)[service, None], signal.SIGKILL)
+    after = s.step
+    s.wait_step(after + 30, timeout=60)
+    report = s.interrupt(snapshot=False)
+    kinds = [(e["kind"], e.get("process")) for e in report["timeline"]]
+    assert ("exited", service) in kinds and ("restarted", service) in kinds
+    assert report["restarts"][service] == 1 and one_agent_per_cell(report)
+    ids = [sorted(i for i, _, _ in step) for step in report["positions"]]
+    assert ids[-1] == list(range(18))  # nobody forgotten, nobody twice
+
+
+def test_nothing_outlives_a_killed_launcher(swarm):  # noqa: F811
+    s = swarm(100000, every=5)
+    s.wait_step(10)
+    children = [p for p in s.session_processes() if p != s.proc.pid]
+    assert len(children) >= 18 + 3
+    os.kill(s.proc.pid, signal.SIGKILL)
+    deadline = time.monotonic() + 10
+    while any(alive(p) for p in children):
+        assert time.monotonic() < deadline, [p for p in children if alive(p)]
+        time.sleep(0.1)
+    out = subprocess.run([PY, "-m", "deploy.swarmctl", "--swarm", s.name, "ls"], cwd=ROOT, capture_output=True,
+                         text=True, timeout=30)  # fmt: skip
+    assert out.returncode == 2 and "is gone" in out.stderr, out.stderr
+
+
+def test_a_frozen_agent_is_evicted_and_nobody_waits_for_it(swarm):  # noqa: F811
+    s = swarm(100000, "--record", every=5)
+    s.wait_step(15)
+    frozen = pids(s)["agent", 3]
+    os.kill(frozen, signal.SIGSTOP)
+    try:
+        s.wait_step(s.step + 30, timeout=30)  # 3 slow steps (the deadline), then the usual pace
+    finally:
+        os.kill(frozen, signal.SIGCONT)
+    report = s.interrupt(snapshot=False)
+    mine = [e["kind"] for e in report["timeline"] if e.get("id") == 3 and e["kind"] in ("missed", "left")]
+    assert mine == ["missed", "missed", "missed", "left"], mine
+    assert 3 not in {i for i, _, _ in report["positions"][-1]} and one_agent_per_cell(report)
+
+
+def test_a_blocked_observer_does_not_stop_the_swarm(swarm):  # noqa: F811
+    """A foreign subscriber to every key whose callback never returns: the router cuts its link
+    after 1 s (with zenoh's default 5 s, steps of 10 s were seen at 65 agents)."""
+    s = swarm(100000, "--shape", "1", every=1)  # 65 agents: traffic enough to fill the tap's queue
+    s.wait_step(10, timeout=120)
+    tap = subprocess.Popen([PY, "-c", BLOCKED_TAP, s.name], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    try:
+        assert tap.stdout is not None and tap.stdout.readline().strip() == "subscribed"
+        first, last, seen, gap = s.step, time.monotonic(), s.step, 0.0
+        end = last + 25
+        while time.monotonic() < end:
+            if s.step != seen:
+                gap, last, seen = max(gap, time.monotonic() - last), time.monotonic(), s.step
+            time.sleep(0.02)
+    finally:
+        tap.kill()
+        tap.wait(10)
+    s.interrupt(snapshot=False)
+    assert seen - first > 50 and gap < 4.0, (seen - first, gap)
