@@ -29,6 +29,7 @@ import signal
 import sys
 import tempfile
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -71,7 +72,7 @@ SERVICES = {
 AGENT = "agent.process:main"
 GRACE_S = 3.0
 CHILD_CONNECT_TIMEOUT_S = 60.0  # a forked child's router is known to be up: only a swamped machine makes it wait
-RESTARTS = 3  # a service that dies more often than this ends the run
+RESTARTS, RESTART_WINDOW_S = 3, 60.0  # a service restarted 3 times within a minute that dies again ends the run
 SUPERVISE_S = 0.5  # how often the launcher looks for children that ended
 SETTLE_S = 5.0  # training with a restarted virtual agent: how long its last version may take
 
@@ -380,6 +381,7 @@ class Launcher:
         self.before_load: tuple[dict, int] | None = None
         self.timeline: list[dict] = []  # joins, departures, missed deadlines, exits and restarts
         self.restarts: dict[str, int] = dict.fromkeys(SERVICES, 0)
+        self.recent: dict[str, deque[float]] = {name: deque() for name in SERVICES}  # restart times, last minute
         self.supervised = 0.0
 
     def note(self, kind: str, **what: Any) -> None:
@@ -438,18 +440,23 @@ class Launcher:
         self.book.update(load.collect(self.node), self.run.agent_steps)
 
     def supervise(self) -> None:
-        """Note every child that ended; restart a service that died, within its budget."""
+        """Note every child that ended; restart a service that died, unless it died RESTARTS
+        times already in the last RESTART_WINDOW_S (a service that cannot stay up ends the run)."""
         self.supervised = time.monotonic()
         for name, proc in self.children.exited():
             self.note("exited", process=name, pid=proc.pid, code=proc.exitcode)
             if name not in SERVICES:
                 continue
-            if self.restarts[name] >= RESTARTS or (name == "world" and self.cfg.train):
-                why = f"the {name} process exited (code {proc.exitcode})"
-                why += (
-                    " during training (a training world is not restarted)" if self.cfg.train else f" {RESTARTS} times"
-                )
+            recent, now = self.recent[name], time.monotonic()
+            while recent and now - recent[0] > RESTART_WINDOW_S:
+                recent.popleft()
+            why = f"the {name} process exited (code {proc.exitcode})"
+            if name == "world" and self.cfg.train:
+                raise RunError(f"{why} during training (a training world is not restarted)", self.report(False, why))
+            if len(recent) >= RESTARTS:
+                why += f", its {RESTARTS + 1}th death within {RESTART_WINDOW_S:.0f} s"
                 raise RunError(why, self.report(interrupted=False, ended=why))
+            recent.append(now)
             self.restarts[name] += 1
             pid = self.children.restart(name, ["--resume"] if name == "world" else [])
             self.note("restarted", process=name, pid=pid, restarts=self.restarts[name])

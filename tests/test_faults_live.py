@@ -103,3 +103,19 @@ def test_a_blocked_observer_does_not_stop_the_swarm(swarm):  # noqa: F811
         tap.wait(10)
     s.interrupt(snapshot=False)
     assert seen - first > 50 and gap < 4.0, (seen - first, gap)
+
+
+def test_a_service_that_cannot_stay_up_ends_the_run_with_its_report(swarm):  # noqa: F811
+    s = swarm(100000, every=5)
+    s.wait_step(10)
+    for restarts in range(4):  # the 4th death within a minute of the 3rd restart is one too many
+        pid = pids(s)["pheromone_server", None]
+        os.kill(pid, signal.SIGKILL)
+        deadline = time.monotonic() + 20
+        while restarts < 3 and pids(s).get(("pheromone_server", None)) in (None, pid):
+            assert time.monotonic() < deadline and s.proc.poll() is None
+            time.sleep(0.2)
+    assert s.proc.wait(30) == 2
+    report = json.loads(s.report.read_text())
+    assert report["restarts"]["pheromone_server"] == 3 and "4th death within 60 s" in report["ended"], report["ended"]
+    assert "error:" in "".join(s.lines[-3:])
