@@ -233,6 +233,9 @@ class AgentCore:
                     del self.windows[min(self.windows)]
             case events.Received(_, wire.Coord() as c):
                 self._logic().hear(c)
+            case events.Received(_, wire.Event() as ev) if ev.id == self.id:
+                log.warning("agent %d: evicted at step %d (deadlines missed): leaving", self.id, ev.step)
+                return [events.Exit()]
             case events.Received(_, wire.Event() as ev):
                 self._logic().forget(ev.id)
             case events.Received(_, wire.Weights() as w) if w.version > self.nets.version:
@@ -264,12 +267,16 @@ class AgentCore:
     def _joined(self, info: wire.Info) -> list[events.Effect]:
         """The swarm's description is in: the policy, then its weights if it has nets."""
         self.logic = AgentLogic(self.id, info, make_agent_policy(self.method, info.sirl_config().net))
-        if hasattr(self.policy, "load_parameters"):  # a policy with nets takes the virtual agent's weights
+        if self._has_nets():  # a policy with nets takes the virtual agent's weights
             return [events.Ask(self.keys.weights_latest(), wire.Empty(), wire.Weights)]
         return self._member()
 
+    def _has_nets(self) -> bool:
+        return isinstance(self.policy, LearnedPolicy)
+
     def _is_member(self) -> bool:
-        return self.learner is not None or not hasattr(self.policy, "load_parameters")
+        """Joined: it has the swarm's info and, if its policy has nets, their weights."""
+        return self.learner is not None or not self._has_nets()
 
     def _member(self) -> list[events.Effect]:
         """Subscribe to what a member needs, then show itself to the world (its token)."""

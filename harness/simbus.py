@@ -82,7 +82,6 @@ class SimBus:
         self._pending: dict[int, tuple[str, str, type[wire.Message]]] = {}  # query -> asker, key, model
         self._exact: dict[str, dict[str, Process]] = {}  # key -> subscribers by name, in declaration order
         self._wild: dict[tuple[str, str], Process] = {}  # (name, key expression) -> subscriber
-        self.handled = 0
         self.saved: dict[tuple[str, str], bytes] = {}  # (process, name) -> what its Save kept, across restarts
         self.observers: list[Callable[[str, str, wire.Message], None]] = []  # see every put as sent
 
@@ -170,7 +169,6 @@ class SimBus:
 
     def _handle(self, proc: Process, event: events.Event) -> None:
         if proc.alive:
-            self.handled += 1
             self._execute(proc, proc.core.handle(event))
 
     def _deliver(self, proc: Process, event: events.Event, delay: float | None = None) -> None:
