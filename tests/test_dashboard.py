@@ -1,0 +1,169 @@
+"""The live dashboard in a real browser: a swarm started with `run_swarm.py --dashboard`,
+its page opened in headless Chromium (Debian's package, driven by Playwright for Python with
+the system browser). The page must show the swarm's agents and a rising SI, lose a killed
+agent from the grid and the process table within a second, show two added agents, stay up
+through garbage on the bus (counted as dropped), and show the launcher's report at the end.
+
+Without /usr/bin/chromium (scripts/setup.sh installs it where apt-get works) or the playwright
+package, the test is skipped with the reason (pytest -rs lists it).
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+from test_distributed import PY, ROOT, Swarm
+
+CHROMIUM = Path("/usr/bin/chromium")
+ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+AGENT_ROWS = "#procs tr[data-process^='agent-']"
+GONE_JS = """async (id) => {  // ms from the click to the agent's circle and process row gone
+  const t0 = window.clickedAt, out = {grid: null, table: null};
+  while ((out.grid === null || out.table === null) && performance.now() - t0 < 10000) {
+    const t = performance.now() - t0;
+    if (out.grid === null && !document.querySelector(`#grid circle[data-id="${id}"]`)) out.grid = t;
+    if (out.table === null && !document.querySelector(`#procs tr[data-process="agent-${id}"]`)) out.table = t;
+    await new Promise((r) => setTimeout(r, 5));
+  }
+  return out;
+}"""
+COUNT_JS = """async ([n, rows]) => {  // ms from the click to n circles and n agent rows
+  const t0 = window.clickedAt, out = {grid: null, table: null};
+  while ((out.grid === null || out.table === null) && performance.now() - t0 < 30000) {
+    const t = performance.now() - t0;
+    if (out.grid === null && document.querySelectorAll("#grid circle.agent").length === n) out.grid = t;
+    if (out.table === null && document.querySelectorAll(rows).length === n) out.table = t;
+    await new Promise((r) => setTimeout(r, 5));
+  }
+  return out;
+}"""
+CLICK_CLOCK = "document.addEventListener('click', () => { window.clickedAt = performance.now(); }, true)"
+BAD_TICK = """
+import sys, time, zenoh
+sys.path.insert(0, {tests!r})
+from test_distributed import spray
+from transport import bus, wire
+spray({name!r}, 10, 10)  # garbage on every key, the dashboard's tick and event keys among them
+session = zenoh.open(bus.client_config(bus.read_endpoint({name!r})))
+nan = wire.encode(wire.Tick(step=0, ids=b"", pos=b"", si=float("nan")))  # stale for the swarm, no JSON
+for _ in range(3):
+    session.put(wire.Keys({name!r}).tick(), nan)
+    time.sleep(0.2)
+session.close()
+"""
+
+
+def chromium():
+    """Playwright's sync API, or a skip that says what is missing."""
+    if not CHROMIUM.exists():
+        pytest.skip(f"no browser: {CHROMIUM} is missing (apt-get install chromium; scripts/setup.sh tries)")
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        pytest.skip("playwright is not installed (pip install -e '.[test]')")
+    return sync_playwright
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def open_page(browser, url: str, timeout: float = 60.0):
+    """The dashboard's page, once its server answers (it starts with the swarm)."""
+    page = browser.new_page(viewport={"width": 1400, "height": 1300})
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            page.goto(url, timeout=5000)
+            return page
+        except Exception:  # noqa: BLE001 - not listening yet: Playwright raises its own Error
+            assert time.monotonic() < deadline, f"no dashboard at {url}"
+            time.sleep(0.5)
+
+
+def test_the_dashboard_in_a_browser(tmp_path):
+    sync_playwright = chromium()
+    port = free_port()
+    swarm = Swarm(tmp_path, 2500, "--dashboard", str(port), every=100)
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=str(CHROMIUM), args=ARGS, headless=True)
+            page = open_page(browser, f"http://127.0.0.1:{port}/")
+            page.evaluate(CLICK_CLOCK)
+            t0 = time.monotonic()
+            page.wait_for_function("document.querySelectorAll('#grid circle.agent').length === 18", timeout=60000)
+            page.wait_for_function(f"document.querySelectorAll(\"{AGENT_ROWS}\").length === 18", timeout=30000)
+            assert page.text_content("#agents-count") == "18"
+            print(f"\n18 agents on the grid and in the process table {time.monotonic() - t0:.1f} s after the page opened")
+            page.wait_for_function(
+                "Number(document.getElementById('si').textContent) > Number(document.getElementById('si').dataset.first)",
+                timeout=30000,
+            )
+            si, first = page.text_content("#si"), page.get_attribute("#si", "data-first")
+            print(f"SI rose from {float(first or 0):.3f} to {si}")
+
+            victim = 5
+            page.click(f"button.kill[data-id='{victim}']")
+            gone = page.evaluate(GONE_JS, victim)
+            print(f"kill agent {victim}: gone from the grid after {gone['grid']:.0f} ms, from the table after {gone['table']:.0f} ms")
+            assert gone["grid"] is not None and gone["grid"] < 1000, gone
+            assert gone["table"] is not None and gone["table"] < 1000, gone
+
+            page.fill("#add-count", "2")
+            page.click("#add-button")
+            seen = page.evaluate(COUNT_JS, [19, AGENT_ROWS])
+            print(f"add 2 agents: on the grid after {seen['grid']:.0f} ms, in the table after {seen['table']:.0f} ms")
+            assert seen["grid"] is not None and seen["table"] is not None, seen
+            assert page.locator("#grid circle[data-id='18']").count() == 1
+            assert page.locator("#grid circle[data-id='19']").count() == 1
+            assert page.locator("#notes li", has_text="killed agent 5").count() == 1
+
+            out = subprocess.run(
+                [PY, "-c", BAD_TICK.format(tests=str(ROOT / "tests"), name=swarm.name)],
+                cwd=ROOT,
+                capture_output=True,
+                text=True,
+                timeout=90,
+            )
+            assert out.returncode == 0, out.stderr
+            step = int(page.text_content("#step") or 0)
+            page.wait_for_function(f"Number(document.getElementById('step').textContent) > {step + 20}", timeout=30000)
+            dropped = int(page.text_content("#dropped") or 0)
+            print(f"garbage on the bus: the dashboard dropped {dropped} messages and went on")
+            assert dropped > 0
+
+            page.check("#show-pheromone")
+            page.wait_for_timeout(500)
+            shot = tmp_path / "dashboard.png"
+            page.screenshot(path=str(shot), full_page=True)
+
+            page.wait_for_selector("#report:not([hidden])", timeout=240000)
+            assert page.text_content("#report-path") == str(swarm.report)
+            href = page.get_attribute("#report-link", "href") or ""
+            shown = page.evaluate("async (href) => (await fetch(href)).json()", href)
+            assert href.startswith("blob:") and shown["steps"] == 2500 and shown["final_agents"] == 19
+            page.screenshot(path=str(tmp_path / "dashboard-end.png"), full_page=True)
+            browser.close()
+        assert swarm.proc.wait(60) == 0, "".join(swarm.lines[-20:])
+        report = json.loads(swarm.report.read_text())
+        assert report["final_si"] == shown["final_si"]
+        assert any(e["kind"] == "exited" and e["process"] == "agent-5" for e in report["timeline"])
+        print(f"screenshots: {shot} and {tmp_path / 'dashboard-end.png'}")
+    finally:
+        swarm.kill_all()
