@@ -3,7 +3,9 @@
 A variant fixes what differs between SIRL and its ablations: the conflict-avoidance
 neighbourhood, the net input (own state, the Moore block of states for JL, own
 coordinates instead of the attractor for -O), whether an Evaluation Module is trained,
-and which reward the Behavior Module learns from.
+and which reward the Behavior Module learns from. `sirl-w` (not in the paper) adds what the
+agent reads of its window (learning.window) to the input and learns from that module's
+reward.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from learning import window
 from learning.handset import random_actions
 from learning.nets import Brain
 from step import rng, rules
@@ -38,9 +41,12 @@ class Variant:
     evaluation: bool  # trains and uses an Evaluation Module (priorities)
     stigmergy: bool = True  # False (-O): own coordinates replace the attractor, Table II reward
     block: bool = False  # JL: the input is the Moore block of local states
+    window: bool = False  # sirl-w: the input adds what the agent reads of its window (learning.window)
 
     @property
     def input_size(self) -> int:
+        if self.window:
+            return window.SIZE
         return 9 * local.SIZE if self.block else local.SIZE
 
 
@@ -54,12 +60,15 @@ VARIANTS = {
         Variant("jl", "none", evaluation=False, block=True),
         Variant("irl-o", "none", evaluation=False, stigmergy=False),
         Variant("jl-o", "none", evaluation=False, stigmergy=False, block=True),
+        Variant("sirl-w", "moore", evaluation=True, window=True),
     ]
 }
 
 
 def inputs(view: View, variant: Variant) -> np.ndarray:
     """The net input of every agent, (R, N, input_size)."""
+    if variant.window:
+        return window.inputs(view)
     own = view.state if variant.stigmergy else local.own_coordinates(view.state, view.pos, view.labeled.shape)
     if not variant.block:
         return own

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from learning import window
 from learning.federal import FederalAverager
 from learning.learned import Variant, inputs
 from learning.nets import Brain
@@ -55,7 +56,10 @@ class Step:
 
 def step_reward(variant: Variant, cfg: SirlConfig, view, pos, now_in, dsi) -> np.ndarray:
     """Each agent's reward for the step it took from `view` to `pos` (see the module
-    docstring); `dsi` (R,) is the step's change of SI, which only Table II reads."""
+    docstring); `dsi` (R,) is the step's change of SI, which only Table II reads; sirl-w learns
+    from learning.window.reward."""
+    if variant.window:
+        return window.reward(view, pos, now_in, cfg)
     if variant.stigmergy:
         return rules.medium_reward(
             view.pos, pos, view.attractor, view.has_attractor, view.inside, now_in, view.radius, cfg.reward

@@ -111,6 +111,13 @@ METHODS: tuple[Method, ...] = (
     _learned("jl", "joint learning: the input is the Moore block of 9 local states (63 numbers)"),
     _learned("irl-o", "IRL without stigmergy: own coordinates replace the attractor, Table II reward"),
     _learned("jl-o", "JL without stigmergy: own coordinates replace the attractor, Table II reward"),
+    _learned(
+        "sirl-w",
+        "SIRL that reads its window (not in the paper): path distance to the nearest vacancy round the "
+        "strokes, depth of neighbouring vacancies, labels of the cells around; a reward that pays no "
+        "back and forth (docs/learning.md)",
+        bundled="data/sirl-w.pt",
+    ),
     Method(
         "dc",
         "hand-set",

@@ -45,6 +45,7 @@ class View:
     inside: np.ndarray  # (R, N) standing in the labeled area
     state: np.ndarray  # (R, N, 7) float32
     radius: int
+    window: np.ndarray | None = None  # (R, N, side, side) candidate pheromone, as sensed
 
     @classmethod
     def perceived(
@@ -85,6 +86,7 @@ class View:
             inside=inside,
             state=state,
             radius=cfg.sensing.radius,
+            window=window,
         )
 
     def uniform(self, stream: int) -> np.ndarray:

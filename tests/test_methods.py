@@ -33,7 +33,7 @@ def test_table_has_a_row_per_method():
 
 
 def test_registry_order_and_kinds():
-    assert methods.learned() == ["sirl", "sirl-a", "sirl-ws", "irl", "jl", "irl-o", "jl-o"]
+    assert methods.learned() == ["sirl", "sirl-a", "sirl-ws", "irl", "jl", "irl-o", "jl-o", "sirl-w"]
     assert methods.baselines() == ["dc", "cs", "oracle", "random"]
     assert {m.name: m.kind for m in methods.METHODS if not m.learned} == {
         "dc": "hand-set",
@@ -51,8 +51,8 @@ def test_every_learned_variant_is_registered_with_its_variant():
         assert methods.get(name).variant is VARIANTS[name]
 
 
-def test_only_sirl_has_a_bundled_checkpoint():
-    assert [m.name for m in methods.METHODS if m.bundled] == ["sirl"]
+def test_only_sirl_and_sirl_w_have_a_bundled_checkpoint():
+    assert [m.name for m in methods.METHODS if m.bundled] == ["sirl", "sirl-w"]
     path = default_checkpoint("sirl")
     assert path is not None and path.is_file() and path.parts[-3:] == ("learning", "data", "sirl.pt")
     assert default_checkpoint("irl") is None and default_checkpoint("dc") is None

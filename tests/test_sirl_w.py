@@ -1,0 +1,112 @@
+"""sirl-w (learning.window): what it reads is local, its reward pays no back and forth, and the
+bundled checkpoint forms a shape."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from learning import window
+from learning.learned import VARIANTS, inputs
+from sim.methods import get, make_policy
+from sim.simulator import Simulator
+from step import medium, rules
+from step.config import SirlConfig
+from step.grid import windows
+from step.shapes import load_shape
+from step.view import View
+
+VARIANT = VARIANTS["sirl-w"]
+
+
+def swarm(shape: str = "4", seeds=(0, 1), steps: int = 8) -> Simulator:
+    sim = Simulator(load_shape(shape), SirlConfig(), list(seeds))
+    policy = make_policy("sirl-w")
+    for _ in range(steps):
+        sim.step(policy)
+    return sim
+
+
+def test_input_size_and_registry():
+    view = swarm().sense()
+    x = inputs(view, VARIANT)
+    assert x.shape == (2, view.pos.shape[1], VARIANT.input_size) and x.dtype == np.float32
+    assert np.isfinite(x).all()
+    method = get("sirl-w")
+    assert method.one_agent and method.checkpoint is not None and method.checkpoint.is_file()
+
+
+def test_depth_is_one_at_the_outer_edge_and_grows_inward():
+    labeled = load_shape("8").labeled
+    depth = window.depth_map(labeled)
+    assert (depth[~labeled] == 0).all() and (depth[labeled] >= 1).all()
+    pad = np.pad(labeled, 1)
+    # every labeled cell of depth k > 1 has a neighbour of depth k - 1
+    for r, c in zip(*np.nonzero(labeled & (depth > 1) & (depth < window.FAR))):
+        around = [depth[r + dr, c + dc] for dr, dc in ((-1, 0), (0, 1), (1, 0), (0, -1)) if pad[r + 1 + dr, c + 1 + dc]]
+        assert min(around) == depth[r, c] - 1
+
+
+def test_the_decision_does_not_read_the_whole_world():
+    """With View.occ and View.pheromone None (an agent process's view) the decisions are the same."""
+    view = swarm().sense()
+    policy = make_policy("sirl-w")
+    local = dataclasses.replace(view, occ=None, pheromone=None)
+    for got, want in zip(policy.decide(local), policy.decide(view)):
+        np.testing.assert_array_equal(got, want)
+
+
+def test_one_agent_view_gives_its_row_of_the_batched_input():
+    """An agent process perceives with R = N = 1 from its cell, block and window: its input
+    is its row of the simulator's."""
+    cfg = SirlConfig()
+    sim = swarm("8", seeds=(3, 4), steps=12)
+    view = sim.sense()
+    x = inputs(view, VARIANT)
+    cand = windows(medium.candidates(view.pheromone, view.occ != rules.EMPTY), view.pos, cfg.sensing.radius)
+    for r in range(2):
+        for i in range(0, view.pos.shape[1], 9):
+            one = View.perceived(
+                step=view.step,
+                seeds=view.seeds[r : r + 1],
+                ids=view.ids[i : i + 1],
+                pos=view.pos[r : r + 1, i : i + 1],
+                block=view.block[r : r + 1, i : i + 1],
+                window=cand[r : r + 1, i : i + 1],
+                labeled=view.labeled,
+                cfg=cfg,
+            )
+            np.testing.assert_array_equal(inputs(one, VARIANT)[0, 0], x[r, i])
+
+
+def test_a_step_and_its_way_back_earn_nothing():
+    """An agent outside the shape steps toward a vacancy and back: the two rewards add up to
+    two move costs."""
+    cfg = SirlConfig()
+    shape = load_shape("txt:" + str(_small()))
+    start = np.array([[[0, 0], [2, 3]]])  # one agent outside, far from the single vacancy, one inside
+    sim = Simulator(shape, cfg, [0], start=start)
+    total = 0.0
+    for action in (rules.RIGHT, rules.LEFT):
+        view = sim.sense()
+        out = sim.advance(view, np.zeros((1, 2)), np.array([[action, rules.STOP]]), "none")
+        assert out.moved[0, 0]
+        total += float(window.reward(view, out.pos, out.now_in, cfg)[0, 0])
+    assert total == pytest.approx(-2 * cfg.reward.move_cost)
+
+
+def _small():
+    import tempfile
+    from pathlib import Path
+
+    path = Path(tempfile.mkdtemp()) / "small.txt"
+    path.write_text("......\n......\n...##.\n......\n")
+    return path
+
+
+def test_the_bundled_checkpoint_forms_a_shape():
+    sim = Simulator(load_shape("1"), SirlConfig(), [0])
+    traj = sim.run(make_policy("sirl-w"), 100)
+    assert traj.si[0, -1] >= 0.9
