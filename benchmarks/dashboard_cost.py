@@ -2,11 +2,12 @@
 agents) without a dashboard, with the dashboard serving and no page, and with a page open in
 headless Chromium (Debian's, through Playwright) for the whole run, in one invocation.
 
-  .venv/bin/python benchmarks/dashboard_cost.py [--steps 150] [--shape 4] [--method sirl] [--screenshot docs/dashboard.png]
+  .venv/bin/python benchmarks/dashboard_cost.py [--steps 150] [--shape 4] [--method sirl] [--repeats 1] [--screenshot docs/dashboard.png]
 
 steps/s is the launcher's own figure (report `steps_per_s`: steps from the first tick to the
-last). The machine and every command are printed; on a shared 2-core machine run-to-run spread
-is 10-15 % (docs/distributed.md), so compare the rows of one invocation only.
+last). With --repeats R the three runs take turns R times and the median of each is shown. The
+machine and every command are printed; on a shared 2-core machine run-to-run spread is 10-15 %
+(docs/distributed.md), so compare the rows of one invocation only.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import argparse
 import json
 import shlex
 import socket
+import statistics
 import subprocess
 import sys
 import time
@@ -68,7 +70,6 @@ def watch(url: str, proc: subprocess.Popen, steps: int, screenshot: str | None) 
         while proc.poll() is None:
             step = page.text_content("#step") or ""  # "-" until the first tick
             if not shot and step.isdigit() and int(step) >= 0.8 * steps:
-                page.check("#show-pheromone")
                 page.wait_for_timeout(1000)
                 page.screenshot(path=screenshot, full_page=True)
                 print(f"  wrote {screenshot}", flush=True)
@@ -77,13 +78,13 @@ def watch(url: str, proc: subprocess.Popen, steps: int, screenshot: str | None) 
         browser.close()
 
 
-def run(args: argparse.Namespace, mode: str, out: Path) -> dict:
+def run(args: argparse.Namespace, mode: str, out: Path, screenshot: str | None) -> dict:
     report, port = out / f"dashboard_cost_{MODES.index(mode)}.json", free_port()
     cmd = command(args, mode, report, port)
     print(f"{mode}: {shlex.join(cmd)}", flush=True)
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     if mode == MODES[2]:
-        watch(f"http://127.0.0.1:{port}/", proc, args.steps, args.screenshot)
+        watch(f"http://127.0.0.1:{port}/", proc, args.steps, screenshot)
     assert proc.wait(600) == 0, f"{mode}: run_swarm exited {proc.returncode}"
     r = json.loads(report.read_text())
     return {"mode": mode, "steps_per_s": r["steps_per_s"], "final_si": r["final_si"], "agents": r["agents"]}
@@ -94,6 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=150)
     ap.add_argument("--shape", default="4")
     ap.add_argument("--method", default="sirl")
+    ap.add_argument("--repeats", type=int, default=1, help="rounds of the three runs, taking turns")
     ap.add_argument("--screenshot", help="save the page near the end of the run with a page here (PNG)")
     ap.add_argument("--json", default="out/dashboard_cost.json")
     args = ap.parse_args(argv)
@@ -104,12 +106,22 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{key}: {value}")
     out = Path(args.json).parent
     out.mkdir(parents=True, exist_ok=True)
-    rows = [run(args, mode, out) for mode in MODES]
-    base = rows[0]["steps_per_s"]
-    print(f"\n| run (shape {args.shape}, {rows[0]['agents']} agents, {args.method}, {args.steps} steps) | steps/s | vs none |")
+    rows = []
+    for i in range(args.repeats):
+        for mode in MODES:
+            rows.append(run(args, mode, out, args.screenshot if i == 0 else None))
+            print(f"  {rows[-1]['steps_per_s']:.2f} steps/s", flush=True)
+    rates = {mode: [r["steps_per_s"] for r in rows if r["mode"] == mode] for mode in MODES}
+    base = statistics.median(rates[MODES[0]])
+    print(
+        f"\n| run (shape {args.shape}, {rows[0]['agents']} agents, {args.method}, {args.steps} steps) | steps/s | vs none |"
+    )
     print("|---|---|---|")
-    for row in rows:
-        print(f"| {row['mode']} | {row['steps_per_s']:.2f} | {100 * (row['steps_per_s'] / base - 1):+.1f} % |")
+    for mode, each in rates.items():
+        shown = " / ".join(f"{x:.2f}" for x in each) + (
+            f" (median {statistics.median(each):.2f})" if len(each) > 1 else ""
+        )
+        print(f"| {mode} | {shown} | {100 * (statistics.median(each) / base - 1):+.1f} % |")
     Path(args.json).write_text(json.dumps(rows, indent=1))
     print(f"wrote {args.json}")
     return 0

@@ -33,7 +33,7 @@ def with_port(argv: list[str]) -> list[str]:
     out = []
     for i, arg in enumerate(argv):
         out.append(arg)
-        if arg == FLAG and (i + 1 == len(argv) or argv[i + 1].startswith("-")):
+        if arg == FLAG and (i + 1 == len(argv) or argv[i + 1].startswith("--")):
             out.append(str(DEFAULT_PORT))
     return out
 

@@ -25,7 +25,7 @@ import zenoh
 from pydantic import BaseModel, Field, TypeAdapter
 
 from deploy import load, swarmctl
-from deploy.run_swarm import cpu_s, pss_mb
+from deploy.dashboard.processes import Processes
 from pheromone_server.core import PheromoneMap
 from transport import bus, wire
 
@@ -34,7 +34,6 @@ NAME = "tap-dashboard"  # a tap: left out of the load figures and of its own pro
 RECV_S = 0.05  # how often the bus thread looks at the page's requests between messages
 PS_EVERY_S, PS_TIMEOUT_S = 1.0, 1.0  # process table: how often, and how long a process has to answer
 LOAD_EVERY_S = 2.0  # load counters
-PSS_EVERY_S = 5.0  # smaps_rollup costs the kernel a walk of every mapping: not every poll
 FROZEN_STEPS = 2  # an agent that missed its deadline this recently is drawn frozen
 
 
@@ -90,28 +89,22 @@ class Feed:
         self.lock = threading.Lock()
         self.info: wire.Info | None = None
         self.medium: PheromoneMap | None = None
-        self.step, self.done, self.agents = -1, False, []  # agents: [id, row, col, code]
+        self.step, self.done = -1, False
+        self.agents: list[list[int | str]] = []  # [id, row, col, code] of the last tick
         self.cells: dict[int, tuple[int, int]] = {}
         self.series: list[list[float]] = []  # [step, si, moves]
         self.first: tuple[int, float] | None = None  # (step, monotonic) of the first tick seen
         self.final: dict[str, Any] | None = None
         self.missed: dict[int, int] = {}  # agent -> step of its last missed deadline
-        self.tokens: dict[int, int] = {}  # agent -> pid, from liveliness
-        self.polled: list[dict] = []
-        self.silent: set[int] = set()  # agents whose token is up that did not answer the last poll
-        self.procs: list[dict] = []
-        self.procs_version = 0
-        self.cpu: dict[int, tuple[float, float]] = {}  # pid -> (monotonic, cpu seconds)
-        self.pss: dict[int, float | None] = {}
-        self.seen: dict[tuple[str, int], float] = {}  # (process, pid) -> last answer
+        self.table = Processes()
         self.load_points: list[dict] = []
-        self.load_before: dict[str, list[int]] | None = None
-        self.agent_steps = 0
+        self.book = load.Book(LOAD_EVERY_S)
+        self.agent_steps = 0  # seen in the ticks so far
         self.notes: list[str] = []
         self.dropped = 0  # bad messages this dashboard dropped (node.counters)
         self.report: Finished | None = None
         self.report_version = 0
-        self.due = dict.fromkeys(("ps", "load", "pss"), 0.0)
+        self.ps_due = 0.0
 
     # ------------------------------------------------------------ the bus thread
 
@@ -150,11 +143,10 @@ class Feed:
         while not self.requests.empty():
             self.ask(self.requests.get())
         now = time.monotonic()
-        if now >= self.due["ps"]:
-            self.due["ps"] = now + PS_EVERY_S
+        if now >= self.ps_due:
+            self.ps_due = now + PS_EVERY_S
             self.poll_processes(now)
-        if now >= self.due["load"]:
-            self.due["load"] = now + LOAD_EVERY_S
+        if self.book.due():
             self.poll_load()
 
     def hello(self, info: wire.Info) -> None:
@@ -176,11 +168,7 @@ class Feed:
             who = self.keys.agent_of_token(key)
             if who is not None:
                 with self.lock:
-                    if appeared:
-                        self.tokens[who[0]] = who[1]
-                    elif self.tokens.get(who[0]) == who[1]:
-                        del self.tokens[who[0]]
-                    self.merge()
+                    self.table.token(*who, appeared)
                 self.on_change()
 
     def on_tick(self, tick: wire.Tick) -> None:
@@ -195,7 +183,7 @@ class Feed:
         agents = []
         for i, (r, c) in zip(ids.tolist(), pos.tolist()):
             before = self.cells.get(i)
-            if self.missed.get(i, -FROZEN_STEPS - 1) >= tick.step - FROZEN_STEPS or i in self.silent:
+            if self.missed.get(i, -FROZEN_STEPS - 1) >= tick.step - FROZEN_STEPS or i in self.table.silent:
                 code = "f"
             elif before is not None and before != (r, c):
                 code = "m"
@@ -250,63 +238,30 @@ class Feed:
         self.on_change()
 
     def poll_processes(self, now: float) -> None:
-        """`swarmctl ps`, with PSS and CPU of the processes on this host."""
-        polled = swarmctl.processes(self.node, timeout=PS_TIMEOUT_S)
-        read_pss = now >= self.due["pss"]
-        if read_pss:
-            self.due["pss"] = now + PSS_EVERY_S
-        for p in polled:
-            pid, local = p["pid"], p["host"] == bus.HOST
-            if p["seen"] is not None:
-                self.seen[p["process"], pid] = p["seen"]
-            p["seen"] = self.seen.get((p["process"], pid))
-            if local and (read_pss or pid not in self.pss):
-                self.pss[pid] = pss_mb(pid)
-            p["pss_mb"] = self.pss.get(pid) if local else None
-            p["cpu_pct"] = self.cpu_pct(pid, now) if local else None
+        polled = self.table.measure(swarmctl.processes(self.node, timeout=PS_TIMEOUT_S), now)
         with self.lock:
-            self.polled = polled
-            self.silent = {p["id"] for p in polled if p["role"] == "agent" and p["state"] == "silent"}
-            self.merge()
+            self.table.take(polled)
         self.on_change()
 
-    def cpu_pct(self, pid: int, now: float) -> float | None:
-        used = cpu_s(pid)
-        if used is None:
-            return None
-        t0, used0 = self.cpu.get(pid, (now, used))
-        self.cpu[pid] = (now, used)
-        return 100 * (used - used0) / (now - t0) if now > t0 else None
-
-    def merge(self) -> None:
-        """The process table (under the lock): the services as polled, and the agents whose
-        token is up, so that a killed agent leaves it and a new one enters it at once."""
-        agents = {(p["id"], p["pid"]): p for p in self.polled if p["role"] == "agent"}
-        rows = [p for p in self.polled if p["role"] != "agent"]
-        for agent, pid in sorted(self.tokens.items()):
-            rows.append(
-                agents.get((agent, pid))
-                or {"process": f"agent-{agent}", "role": "agent", "id": agent, "pid": pid, "state": "starting"}
-            )
-        self.procs = rows
-        self.procs_version += 1
-
     def poll_load(self) -> None:
-        """The swarm's load since the last poll, per agent-step, by key class (deploy.load)."""
+        """The swarm's load since the last poll, per agent-step, by key class, from the latest
+        counters of every process (deploy.load.Book: one that answered late this time still counts)."""
         loads = []
         for m in load.collect(self.node, timeout=1.0):
             if all(len(row) == 5 for row in m.counters.values()):
                 loads.append(m)
             else:
                 self.node.counters.dropped("load", f"{m.process}: a counter row that is not 5 numbers")
-        now = load.totals(loads)
+        before = (load.totals(self.book.all()), self.book.agent_steps) if self.book.latest else None
+        self.book.update(loads, self.agent_steps)
+        if before is None or self.book.agent_steps == before[1]:
+            return
+        diff = load.difference(load.totals(self.book.all()), before[0])
+        rates = load.per_agent_step(diff, self.book.agent_steps - before[1], len(self.book.latest))
+        by = {c: [v[k] for k in ("messages", "bytes", "received_messages", "received_bytes", "dropped")]
+              for c, v in rates["by_key_class"].items()}  # fmt: skip
         with self.lock:
-            if self.load_before is not None and self.agent_steps:
-                rates = load.per_agent_step(load.difference(now, self.load_before), self.agent_steps, len(loads))
-                by = {c: [v[k] for k in ("messages", "bytes", "received_messages", "received_bytes", "dropped")]
-                      for c, v in rates["by_key_class"].items()}  # fmt: skip
-                self.load_points.append({"step": self.step, "by": by})
-            self.load_before, self.agent_steps = now, 0
+            self.load_points.append({"step": self.step, "by": by})
         self.on_change()
 
     # ------------------------------------------------------------ the pages' side
@@ -344,8 +299,8 @@ class Feed:
                 out["series"], cur.series = self.series[cur.series :], len(self.series)
             if len(self.load_points) > cur.load:
                 out["load"], cur.load = self.load_points[cur.load :], len(self.load_points)
-            if self.procs_version != cur.procs:
-                out["procs"], cur.procs = self.procs, self.procs_version
+            if self.table.version != cur.procs:
+                out["procs"], cur.procs = self.table.rows, self.table.version
             if len(self.notes) > cur.notes:
                 out["notes"], cur.notes = self.notes[cur.notes :], len(self.notes)
             if self.final is not None and not cur.final:

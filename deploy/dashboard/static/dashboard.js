@@ -59,18 +59,7 @@ function hello(h) {
   const canvas = $("medium");
   canvas.width = h.cols;
   canvas.height = h.rows;
-  for (let r = 0; r < h.rows; r++) {
-    for (let c = 0; c < h.cols; c++) {
-      if (h.labeled[r * h.cols + c] !== "1") continue;
-      const cell = document.createElementNS(SVG, "rect");
-      cell.setAttribute("x", c + 0.04);
-      cell.setAttribute("y", r + 0.04);
-      cell.setAttribute("width", 0.92);
-      cell.setAttribute("height", 0.92);
-      cell.setAttribute("class", "target");
-      svg.appendChild(cell);
-    }
-  }
+  cells(null);
   page.charts.si = chart($("si-chart"), "SI", [{label: "SI", stroke: "#2ca02c", width: 2}], [0, 1]);
   page.charts.moves = chart($("moves-chart"), "moves per step", [{label: "moves", stroke: "#1f77b4"}]);
 }
@@ -117,25 +106,27 @@ function grid(f) {
   }
 }
 
-function medium(values) {
+// The grid's cells, one canvas pixel each: the target shape, and the pheromone map over it.
+function cells(values) {
   const h = page.hello;
-  if (!h || !$("show-pheromone").checked) return;
-  const canvas = $("medium");
-  const ctx = canvas.getContext("2d");
+  const ctx = $("medium").getContext("2d");
   const img = ctx.createImageData(h.cols, h.rows);
-  const top = Math.max(...values, 1e-9);
-  values.forEach((v, i) => {
-    const a = Math.sqrt(Math.max(v, 0) / top);  // sqrt: faint trails stay visible
-    img.data.set([120, 60, 200, Math.round(230 * a)], 4 * i);
-  });
+  const top = values ? Math.max(...values, 1e-9) : 1;
+  for (let i = 0; i < h.rows * h.cols; i++) {
+    const base = h.labeled[i] === "1" ? [255, 233, 168] : [255, 255, 255];
+    const a = values ? Math.sqrt(Math.max(values[i], 0) / top) * 0.85 : 0;  // sqrt: faint trails show
+    const rgb = base.map((x, k) => Math.round(x * (1 - a) + [110, 50, 190][k] * a));
+    img.data.set([...rgb, 255], 4 * i);
+  }
   ctx.putImageData(img, 0, 0);
 }
 
+function medium(values) {
+  if (page.hello && $("show-pheromone").checked) cells(values);
+}
+
 $("show-pheromone").onchange = (e) => {
-  if (!e.target.checked) {
-    const canvas = $("medium");
-    canvas.getContext("2d").clearRect(0, 0, canvas.width, canvas.height);
-  }
+  if (!e.target.checked && page.hello) cells(null);
   send({op: "pheromone", on: e.target.checked});
 };
 
