@@ -108,9 +108,11 @@ def test_the_dashboard_in_a_browser(tmp_path):
             page.evaluate(CLICK_CLOCK)
             t0 = time.monotonic()
             page.wait_for_function("document.querySelectorAll('#grid circle.agent').length === 18", timeout=60000)
-            page.wait_for_function(f"document.querySelectorAll(\"{AGENT_ROWS}\").length === 18", timeout=30000)
+            page.wait_for_function(f'document.querySelectorAll("{AGENT_ROWS}").length === 18', timeout=30000)
             assert page.text_content("#agents-count") == "18"
-            print(f"\n18 agents on the grid and in the process table {time.monotonic() - t0:.1f} s after the page opened")
+            print(
+                f"\n18 agents on the grid and in the process table {time.monotonic() - t0:.1f} s after the page opened"
+            )
             page.wait_for_function(
                 "Number(document.getElementById('si').textContent) > Number(document.getElementById('si').dataset.first)",
                 timeout=30000,
@@ -121,7 +123,9 @@ def test_the_dashboard_in_a_browser(tmp_path):
             victim = 5
             page.click(f"button.kill[data-id='{victim}']")
             gone = page.evaluate(GONE_JS, victim)
-            print(f"kill agent {victim}: gone from the grid after {gone['grid']:.0f} ms, from the table after {gone['table']:.0f} ms")
+            print(
+                f"kill agent {victim}: gone from the grid after {gone['grid']:.0f} ms, from the table after {gone['table']:.0f} ms"
+            )
             assert gone["grid"] is not None and gone["grid"] < 1000, gone
             assert gone["table"] is not None and gone["table"] < 1000, gone
 
