@@ -44,7 +44,7 @@ from rich.console import Console  # noqa: E402
 from rich.live import Live  # noqa: E402
 from rich.text import Text  # noqa: E402
 
-from deploy import load  # noqa: E402
+from deploy import dashboard, load  # noqa: E402
 from learning.checkpoint import CheckpointError, check_fits, restore  # noqa: E402
 from sim import methods  # noqa: E402
 from sim import samples as sample_set  # noqa: E402
@@ -111,6 +111,13 @@ class RunConfig(SwarmSpec):
         None, description="with --train: sample set (default runs/samples-<shape>.npz, made if missing)"
     )
     out: str = Field("runs/bus-train", description="with --train: directory for the virtual agent's checkpoint.pt")
+    dashboard: int | None = Field(
+        None,
+        ge=0,
+        le=65535,
+        description=f"serve the live dashboard on 127.0.0.1:PORT ({dashboard.DEFAULT_PORT} "
+        "if no PORT is given, 0: a free one; docs/dashboard.md)",
+    )
 
 
 class Children:
@@ -407,8 +414,18 @@ class Launcher:
         )
         va = ["--method", cfg.method.lower()] + (["--checkpoint", str(prep.checkpoint)] if prep.checkpoint else [])
         self.children.start("virtual_agent", SERVICES["virtual_agent"], va)
+        self.dashboard_port = None if cfg.dashboard is None else cfg.dashboard or bus.free_port()
+        if self.dashboard_port is not None:  # one more child, not restarted: the swarm never needs it
+            self.children.start("dashboard", dashboard.ENTRY, ["--port", str(self.dashboard_port)])
+            self.console.print(f"dashboard: {dashboard.url(self.dashboard_port)}", highlight=False)
         for i in range(prep.agents):
             self.add_agent(i)
+
+    def hand_over(self, report: dict) -> dict:
+        """The report to the dashboard, if one runs, before close stops it: its pages keep it."""
+        if self.dashboard_port is not None:
+            dashboard.hand_over(self.dashboard_port, self.cfg.report, report)
+        return report
 
     def add_agent(self, agent: int) -> None:
         self.children.start(f"agent-{agent}", AGENT, ["--id", str(agent), "--method", self.cfg.method])
@@ -560,7 +577,7 @@ def launch(cfg: RunConfig, console: Console) -> dict:
     try:
         launcher.start()
         launcher.follow()
-        return launcher.report(interrupted=False)
+        return launcher.hand_over(launcher.report(interrupted=False))
     except KeyboardInterrupt as stop:  # the report of what was seen, with the last load figures taken
         console.print("interrupted: stopping every process", style="bold yellow")
         return launcher.report(interrupted=True, ended=str(stop) or "SIGINT")
@@ -581,6 +598,7 @@ def write_report(cfg: RunConfig, report: dict) -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     bus.set_title("launcher")
+    argv = dashboard.with_port(sys.argv[1:] if argv is None else argv)  # a bare --dashboard takes the default port
     cfg = bus.parse_config(RunConfig, argv, "deploy/run_swarm.py", __doc__.split("\n\n")[0])
     console = Console(stderr=cfg.quiet)
     for sig in (signal.SIGTERM, signal.SIGHUP):
