@@ -7,12 +7,16 @@ the code do not change: zenoh routes between the routers.
   python -m deploy.router --listen tcp/0.0.0.0:7447                               (first host)
   python -m deploy.router --listen tcp/127.0.0.1:7447 --connect tcp/10.0.0.1:7447  (others)
 
-It runs until Ctrl-C or SIGTERM, as the process `sirl-router`, and answers `swarmctl ps` of
-every swarm it routes (a queryable on `sirl/*/proc/router`).
+It runs until Ctrl-C or SIGTERM. The router itself is a child process, `sirl-router`, which
+answers `swarmctl ps` of every swarm it routes (a queryable on `sirl/*/proc/router`); this
+process, `sirl-router-supervisor`, restarts it when it dies, within the restart budget of
+`deploy.supervise` (docs/faults.md). The host's clients reconnect to the new router by
+themselves and declare their subscriptions and tokens again.
 """
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import signal
 import sys
@@ -22,7 +26,10 @@ import time
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from deploy import supervise
 from transport import bus, cli, wire
+
+RESTART_DELAY_S = 0.2  # between a router's death and its successor: the kernel frees the port
 
 
 class RouterConfig(BaseModel):
@@ -53,14 +60,16 @@ def answer_proc(started: float):
     return on_query
 
 
-def main(argv: list[str] | None = None) -> int:
-    cfg = bus.parse_config(RouterConfig, argv, "python -m deploy.router", __doc__.split("\n\n")[0])
+def serve(cfg: RouterConfig, up, supervisor: int) -> None:
+    """The router process: listen (failing at once if the address is taken or not this host's;
+    connecting retries, in the background), answer `ps`, and end with its supervisor."""
+    bus.watch_launcher(supervisor)
     bus.set_title("router")
     started, stop = time.time(), threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     zenoh.init_log_from_env_or("off")
-    try:  # listening fails at once (address in use, not this host's); connecting retries, in the background
+    try:
         session = zenoh.open(bus.router_config([cfg.listen], [cfg.connect] if cfg.connect else []))
     except zenoh.ZError as exc:
         cli.fail(f"router on {cfg.listen}: {bus.zenoh_reason(exc)}")
@@ -68,12 +77,48 @@ def main(argv: list[str] | None = None) -> int:
         session.declare_queryable(
             f"{wire.ROOT}/*/proc/router", zenoh.handlers.Callback(answer_proc(started), indirect=False)
         )
-        print(
-            f"router listening on {cfg.listen}"
-            + (f", joining {cfg.connect} (retrying until it is up)" if cfg.connect else ""),
-            flush=True,
-        )
+        up.set()
         stop.wait()
+
+
+def main(argv: list[str] | None = None) -> int:
+    cfg = bus.parse_config(RouterConfig, argv, "python -m deploy.router", __doc__.split("\n\n")[0])
+    bus.set_title("router-supervisor")
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    ctx, budget = multiprocessing.get_context("fork"), supervise.Budget()  # no session here yet: safe
+    router = None
+    try:
+        while not stop.is_set():
+            up = ctx.Event()
+            router = ctx.Process(target=serve, args=(cfg, up, os.getpid()), name="router")
+            router.start()
+            while router.is_alive() and not up.wait(0.1) and not stop.is_set():
+                pass
+            if not up.is_set():  # it never listened: the address, not a crash (its error line is out)
+                router.join()
+                return router.exitcode or cli.USAGE
+            if budget.total == 0:
+                print(
+                    f"router listening on {cfg.listen}"
+                    + (f", joining {cfg.connect} (retrying until it is up)" if cfg.connect else ""),
+                    flush=True,
+                )
+            while router.is_alive() and not stop.wait(0.1):
+                pass
+            if stop.is_set():
+                break
+            why = f"router (pid {router.pid}) exited (code {router.exitcode})"
+            if not budget.spend():
+                print(f"error: {why}, {budget.why()}: giving up", file=sys.stderr, flush=True)
+                return 1
+            print(f"{why}: restarting it ({budget.total} restarts)", file=sys.stderr, flush=True)
+            time.sleep(RESTART_DELAY_S)
+    finally:
+        if router is not None and router.is_alive():
+            router.terminate()
+            router.join(3.0)
     return 0
 
 

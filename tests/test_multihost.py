@@ -198,3 +198,66 @@ def test_a_cut_host_link_leaves_the_other_hosts_going(three_hosts, tmp_path):
     for i in (200, 201):  # back on the network, evicted agents leave by themselves
         assert remote[i].wait(30) == 0, remote[i].stderr.read()
     assert time.monotonic() - cut < 60
+
+
+def router_of(supervisor: subprocess.Popen, besides: int = 0) -> int:
+    """The pid of the router (other than `besides`) that `python -m deploy.router` runs now."""
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        for child in Path(f"/proc/{supervisor.pid}/task/{supervisor.pid}/children").read_text().split():
+            title = Path(f"/proc/{child}/cmdline").read_bytes().split(b"\0")[0]
+            if title == b"sirl-router" and int(child) != besides:
+                return int(child)
+        time.sleep(0.2)
+    raise AssertionError("deploy.router started no sirl-router")
+
+
+def test_a_killed_host_router_is_restarted_and_its_agents_rejoin(hosts, tmp_path):
+    """kill -9 of host B's router: its supervisor (deploy.router) starts a new one, B's agents
+    reconnect by themselves, and the world, which saw them leave, places them again (on the cell
+    each left where it is still free). Host A steps on throughout; no agent process is lost."""
+    a, b, start = hosts
+    (tmp_path / "small.txt").write_text(SMALL)
+    name, report_path = f"m{uuid.uuid4().hex[:6]}", tmp_path / "report.json"
+    swarm = start(
+        a, "deploy/run_swarm.py", "--swarm", name, "--shape", f"txt:{tmp_path / 'small.txt'}", "--method", "dc",
+        "--steps", "100000", "--record", "--quiet", "--every", "1000", "--report", str(report_path),
+        "--listen", f"tcp/{A_IP}:{PORT}",
+    )  # fmt: skip
+    router = start(b, "-m", "deploy.router", "--listen", f"tcp/127.0.0.1:{PORT}", "--connect", f"tcp/{A_IP}:{PORT}")
+    remote = {
+        i: start(
+            b, "-m", "agent", "--connect", f"tcp/127.0.0.1:{PORT}", "--swarm", name, "--id", str(i), "--method", "dc"
+        )  # fmt: skip
+        for i in (100, 101, 102)
+    }
+    deadline = time.monotonic() + 90
+    while not {100, 101, 102} <= listed(a, name):
+        assert swarm.poll() is None and time.monotonic() < deadline, swarm.stderr.read() if swarm.poll() else "late"
+        time.sleep(0.5)
+    time.sleep(2.0)
+    first = router_of(router)
+    os.kill(first, signal.SIGKILL)
+    killed = time.monotonic()
+    router_of(router, besides=first)
+    print(f"host B's router killed: a new one runs after {time.monotonic() - killed:.2f} s")
+    deadline = time.monotonic() + 30
+    while not {100, 101, 102} <= listed(a, name):
+        assert time.monotonic() < deadline, "B's agents did not come back"
+        time.sleep(0.5)
+    print(f"host B's router killed: its agents listed again after {time.monotonic() - killed:.1f} s")
+    time.sleep(3.0)
+    assert all(p.poll() is None for p in remote.values())  # no agent process was lost
+    os.killpg(swarm.pid, signal.SIGINT)
+    assert swarm.wait(60) == 130, swarm.stderr.read()
+    report = json.loads(report_path.read_text())
+    steps = [{i: (r, c) for i, r, c in step} for step in report["positions"]]
+    assert all(len(set(s.values())) == len(s) for s in steps)  # one agent per cell throughout
+    timeline = [e for e in report["timeline"] if e.get("id") in remote]
+    for e in (e for e in timeline if e["kind"] == "left"):  # each that left (*) joined again
+        assert any(j["kind"] == "joined" and j["id"] == e["id"] and j["at"] >= e["at"] for j in timeline), timeline
+    # (*) the world sees them leave unless the new router is up before host A's router has noticed
+    # the old one's death: zenoh then keeps their tokens (one key, declared again) and they never left
+    assert all(set(remote) <= set(s) for s in steps[-20:])  # members again, and they stay
+    gone = [k for k, s in enumerate(steps) if not set(remote) <= set(s) and k > 0]
+    print(f"router killed: B's agents out of {len(gone)} of {len(steps)} steps; timeline: {timeline[3:]}")

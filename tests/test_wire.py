@@ -117,6 +117,21 @@ def test_world_frees_cells_and_places_joiners_on_free_cells():
     assert not w.intents
 
 
+def test_a_member_that_left_comes_back_to_its_cell_if_it_is_free():
+    w = World(SMALL, 0, 3, 10)
+    for i in range(3):
+        w.join(i)
+    w.next_tick()
+    w.pos[0] = (0, 0)  # it moved there
+    cells = dict(w.pos)
+    w.leave(0), w.leave(1)  # their host's router died
+    w.join(2)  # still placed: nothing happens
+    w.pos[5] = cells[1]  # a newcomer took agent 1's cell meanwhile
+    w.join(0), w.join(1)
+    w.next_tick()
+    assert w.pos[0] == cells[0] and w.pos[1] != cells[1] and len(set(w.pos.values())) == 4
+
+
 def test_medium_parks_nothing_and_rejects_bad_ticks():
     m = PheromoneMap(SMALL, SirlConfig())
     tick = wire.Tick(step=0, ids=wire.array_bytes([0], wire.IDS), pos=wire.array_bytes([[50, 0]], wire.POS))

@@ -133,6 +133,11 @@ def connect(endpoint: str, timeout: float | None = None) -> zenoh.Session:
 STALLED_LINK_S = 1.0  # a client that reads nothing for this long (a blocked observer) is cut off
 
 
+# a lost router is tried again after 0.1 s, then every 0.2, 0.4, ... 1 s (zenoh's default: 1 s
+# up to 4 s), so that the clients of a restarted router are back within about a second
+RETRY = {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}
+
+
 def router_config(listen: list[str], connect: Sequence[str] = ()) -> zenoh.Config:
     """A router on `listen`, joined to the routers of other hosts on `connect` (retrying
     until they come up). Puts are BLOCKing, so a client whose queue stays full (its callback
@@ -144,7 +149,7 @@ def router_config(listen: list[str], connect: Sequence[str] = ()) -> zenoh.Confi
             {
                 "mode": "router",
                 "listen": {"endpoints": list(listen)},
-                "connect": {"endpoints": list(connect), "timeout_ms": -1},
+                "connect": {"endpoints": list(connect), "timeout_ms": -1, "retry": RETRY},
                 "scouting": {"multicast": {"enabled": False}},
                 "transport": {
                     "shared_memory": {"enabled": False},  # as for clients
@@ -168,7 +173,11 @@ def client_config(endpoint: str, timeout: float | None = None) -> zenoh.Config:
         json.dumps(
             {
                 "mode": "client",
-                "connect": {"endpoints": [endpoint], "timeout_ms": round(timeout * 1000) if timeout else -1},
+                "connect": {
+                    "endpoints": [endpoint],
+                    "timeout_ms": round(timeout * 1000) if timeout else -1,
+                    "retry": RETRY,
+                },
                 "scouting": {"multicast": {"enabled": False}},
                 "transport": {"shared_memory": {"enabled": False}},
             }

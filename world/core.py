@@ -62,6 +62,7 @@ class World:
         self.start = random_start(labeled, agents, seed)
         self.pos: dict[int, tuple[int, int]] = {}
         self.waiting: set[int] = set()  # alive agents whose tokens appeared, not yet placed
+        self.departed: dict[int, tuple[int, int]] = {}  # cell of each member whose token went: it may come back
         self.intents: dict[int, wire.Intent] = {}
         self.expected: set[int] = set()  # agents of the current tick still to answer
         self.t = -1  # no tick published yet
@@ -93,6 +94,7 @@ class World:
         cell = self.pos.pop(agent, None)
         if cell is None:
             return None
+        self.departed[agent] = cell
         return wire.Event(kind="left", id=agent, step=max(self.t, 0), row=cell[0], col=cell[1])
 
     def ready_to_start(self) -> bool:
@@ -114,13 +116,17 @@ class World:
         self.t = max([clock, *(step for step, _ in cells.values())])
 
     def _place(self, cells: dict[int, tuple[int, int]]) -> list[wire.Event]:
-        """Give every waiting agent a cell: its cell in `cells` if it has one, else the first
-        free cell of its own permutation."""
+        """Give every waiting agent a cell: its cell in `cells` if it has one, else the cell it
+        left (a member back after its host's router or link came back) if that is free, else
+        the first free cell of its own permutation."""
         events = []
         taken = set(self.pos.values())
         for agent in sorted(self.waiting):
+            back = self.departed.pop(agent, None)
             if agent in cells:
                 cell = cells[agent]
+            elif back is not None and back not in taken:
+                cell = back
             else:
                 order = np.random.default_rng([self.seed, rng.START, agent]).permutation(self.labeled.size)
                 free = next(int(c) for c in order if divmod(int(c), self.labeled.shape[1]) not in taken)
