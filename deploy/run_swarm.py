@@ -29,7 +29,6 @@ import signal
 import sys
 import tempfile
 import time
-from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -44,7 +43,7 @@ from rich.console import Console  # noqa: E402
 from rich.live import Live  # noqa: E402
 from rich.text import Text  # noqa: E402
 
-from deploy import dashboard, load  # noqa: E402
+from deploy import dashboard, load, supervise  # noqa: E402
 from learning.checkpoint import CheckpointError, check_fits, restore  # noqa: E402
 from sim import methods  # noqa: E402
 from sim import samples as sample_set  # noqa: E402
@@ -72,7 +71,6 @@ SERVICES = {
 AGENT = "agent.process:main"
 GRACE_S = 3.0
 CHILD_CONNECT_TIMEOUT_S = 60.0  # a forked child's router is known to be up: only a swamped machine makes it wait
-RESTARTS, RESTART_WINDOW_S = 3, 60.0  # a service restarted 3 times within a minute that dies again ends the run
 SUPERVISE_S = 0.5  # how often the launcher looks for children that ended
 SETTLE_S = 5.0  # training with a restarted virtual agent: how long its last version may take
 
@@ -387,8 +385,7 @@ class Launcher:
         self.shown = 0.0
         self.before_load: tuple[dict, int] | None = None
         self.timeline: list[dict] = []  # joins, departures, missed deadlines, exits and restarts
-        self.restarts: dict[str, int] = dict.fromkeys(SERVICES, 0)
-        self.recent: dict[str, deque[float]] = {name: deque() for name in SERVICES}  # restart times, last minute
+        self.budgets = {name: supervise.Budget() for name in SERVICES}  # a service that cannot stay up ends the run
         self.supervised = 0.0
 
     def note(self, kind: str, **what: Any) -> None:
@@ -452,31 +449,27 @@ class Launcher:
                 elif item is not None:
                     self.on_tick(item[1])
         if self.cfg.train:
-            restarted = self.restarts["virtual_agent"] > 0
+            restarted = self.budgets["virtual_agent"].total > 0
             self.run.training["weights_version"] = final_weights(self.node, self.run.training["updates"], restarted)
         self.book.update(load.collect(self.node), self.run.agent_steps)
 
     def supervise(self) -> None:
-        """Note every child that ended; restart a service that died, unless it died RESTARTS
-        times already in the last RESTART_WINDOW_S (a service that cannot stay up ends the run)."""
+        """Note every child that ended; restart a service that died, within its restart budget
+        (deploy.supervise: a service that cannot stay up ends the run)."""
         self.supervised = time.monotonic()
         for name, proc in self.children.exited():
             self.note("exited", process=name, pid=proc.pid, code=proc.exitcode)
             if name not in SERVICES:
                 continue
-            recent, now = self.recent[name], time.monotonic()
-            while recent and now - recent[0] > RESTART_WINDOW_S:
-                recent.popleft()
             why = f"the {name} process exited (code {proc.exitcode})"
             if name == "world" and self.cfg.train:
                 raise RunError(f"{why} during training (a training world is not restarted)", self.report(False, why))
-            if len(recent) >= RESTARTS:
-                why += f", its {RESTARTS + 1}th death within {RESTART_WINDOW_S:.0f} s"
+            budget = self.budgets[name]
+            if not budget.spend():
+                why += f", {budget.why()}"
                 raise RunError(why, self.report(interrupted=False, ended=why))
-            recent.append(now)
-            self.restarts[name] += 1
             pid = self.children.restart(name, ["--resume"] if name == "world" else [])
-            self.note("restarted", process=name, pid=pid, restarts=self.restarts[name])
+            self.note("restarted", process=name, pid=pid, restarts=budget.total)
 
     def on_add(self, query, req: wire.AddRequest) -> None:
         ids = list(range(self.next_id, self.next_id + req.count))
@@ -550,7 +543,7 @@ class Launcher:
             "ended": ended,
             "started_at": self.started_at,
             "timeline": self.timeline,
-            "restarts": self.restarts,
+            "restarts": {name: b.total for name, b in self.budgets.items()},
         }
         if cfg.record:
             out["positions"] = run.positions
