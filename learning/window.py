@@ -84,21 +84,24 @@ def _spread(a: np.ndarray) -> np.ndarray:
 
 def path_distance(free: np.ndarray, source: np.ndarray, until: np.ndarray | None = None) -> np.ndarray:
     """(B, H, W) breadth-first distance over `free` cells from `source` cells, FAR where
-    unreached. With `until` (B, 2) cells, it stops once each of them and its four neighbours
-    hold their distance."""
+    unreached. With `until` (B, 2) cells, the search of a row stops once its cell and the
+    cell's four neighbours hold their distance (one level after the cell)."""
     dist = np.where(source, 0, FAR).astype(np.uint8)
     reached = source.copy()
     frontier = source.copy()
-    b = np.arange(len(free))
+    rows = np.arange(len(free))  # rows still searching
+    last = np.full(len(free), FAR - 1)  # the level at which each row stops
     k = 0
-    stop_at = FAR - 1
-    while k < stop_at and frontier.any():
+    while rows.size and k < FAR - 1:
         k += 1
-        frontier = _spread(frontier) & free & ~reached
-        dist[frontier] = k
-        reached |= frontier
-        if until is not None and stop_at == FAR - 1 and reached[b, until[:, 0], until[:, 1]].all():
-            stop_at = k + 1
+        grown = _spread(frontier) & free[rows] & ~reached[rows]
+        dist[rows] = np.where(grown, k, dist[rows])
+        reached[rows] |= grown
+        if until is not None:
+            hit = reached[rows, until[rows, 0], until[rows, 1]] & (last[rows] == FAR - 1)
+            last[rows[hit]] = k + 1
+        keep = grown.any(axis=(1, 2)) & (k < last[rows])
+        rows, frontier = rows[keep], grown[keep]
     return dist
 
 

@@ -110,3 +110,17 @@ def test_the_bundled_checkpoint_forms_a_shape():
     sim = Simulator(load_shape("1"), SirlConfig(), [0])
     traj = sim.run(make_policy("sirl-w"), 100)
     assert traj.si[0, -1] >= 0.9
+
+
+def test_the_distributed_cores_equal_the_simulator():
+    """The four service cores on the simulated bus (harness/), every agent its own AgentCore
+    with the bundled nets served by the virtual agent: the simulator's run, step for step."""
+    from harness.swarm import formation
+
+    shape = load_shape("1")
+    rec = formation(shape, "sirl-w", 0, 20)
+    traj = Simulator(shape, SirlConfig(), [0]).run(make_policy("sirl-w"), 20, record=True)
+    assert len(rec.frames) == traj.frames.shape[1]
+    for t, frame in enumerate(rec.frames):
+        np.testing.assert_array_equal(frame, traj.frames[0, t], err_msg=f"step {t}")
+    assert rec.moves == traj.moves[0]
