@@ -19,13 +19,18 @@ import socket
 import statistics
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from pathlib import Path
 
-from sim_speed import machine  # benchmarks/: the same machine lines as the other benchmarks
-
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from sim_speed import machine  # noqa: E402 - benchmarks/: the same machine lines as the other benchmarks
+
+from deploy.run_swarm import cpu_s  # noqa: E402
+
 CHROMIUM = "/usr/bin/chromium"
 ARGS = [
     "--headless",
@@ -78,16 +83,57 @@ def watch(url: str, proc: subprocess.Popen, steps: int, screenshot: str | None) 
         browser.close()
 
 
+def parent(pid: int) -> int | None:
+    try:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def dashboard_of(launcher: int) -> int | None:
+    """The pid of the launcher's dashboard: titled sirl-tap-dashboard, a child of its forkserver."""
+    for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
+        try:
+            titled = cmdline.read_bytes().startswith(b"sirl-tap-dashboard")
+        except OSError:
+            continue
+        pid = int(cmdline.parent.name)
+        if titled and (fork := parent(pid)) is not None and parent(fork) == launcher:
+            return pid
+    return None
+
+
+def dashboard_cpu(proc: subprocess.Popen, used: list[float]) -> None:
+    """The CPU seconds of the run's dashboard, read every 0.5 s until the run ends."""
+    pid = None
+    while proc.poll() is None:
+        pid = pid or dashboard_of(proc.pid)
+        if pid is not None and (c := cpu_s(pid)) is not None:
+            used[:] = [c]
+        time.sleep(0.5)
+
+
 def run(args: argparse.Namespace, mode: str, out: Path, screenshot: str | None) -> dict:
     report, port = out / f"dashboard_cost_{MODES.index(mode)}.json", free_port()
     cmd = command(args, mode, report, port)
     print(f"{mode}: {shlex.join(cmd)}", flush=True)
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    used: list[float] = []
+    sampler = threading.Thread(target=dashboard_cpu, args=(proc, used), daemon=True)
+    sampler.start()
     if mode == MODES[2]:
         watch(f"http://127.0.0.1:{port}/", proc, args.steps, screenshot)
     assert proc.wait(600) == 0, f"{mode}: run_swarm exited {proc.returncode}"
+    sampler.join()
     r = json.loads(report.read_text())
-    return {"mode": mode, "steps_per_s": r["steps_per_s"], "final_si": r["final_si"], "agents": r["agents"]}
+    return {
+        "mode": mode,
+        "steps_per_s": r["steps_per_s"],
+        "wall_s": r["wall_s"],
+        "dashboard_cpu_s": used[0] if used else None,
+        "final_si": r["final_si"],
+        "agents": r["agents"],
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -113,15 +159,15 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {rows[-1]['steps_per_s']:.2f} steps/s", flush=True)
     rates = {mode: [r["steps_per_s"] for r in rows if r["mode"] == mode] for mode in MODES}
     base = statistics.median(rates[MODES[0]])
-    print(
-        f"\n| run (shape {args.shape}, {rows[0]['agents']} agents, {args.method}, {args.steps} steps) | steps/s | vs none |"
-    )
-    print("|---|---|---|")
+    head = f"run (shape {args.shape}, {rows[0]['agents']} agents, {args.method}, {args.steps} steps)"
+    print(f"\n| {head} | steps/s | vs none | dashboard CPU (s of the run's wall time) |")
+    print("|---|---|---|---|")
     for mode, each in rates.items():
-        shown = " / ".join(f"{x:.2f}" for x in each) + (
-            f" (median {statistics.median(each):.2f})" if len(each) > 1 else ""
-        )
-        print(f"| {mode} | {shown} | {100 * (statistics.median(each) / base - 1):+.1f} % |")
+        shown = " / ".join(f"{x:.2f}" for x in each)
+        shown += f" (median {statistics.median(each):.2f})" if len(each) > 1 else ""
+        mine = [r for r in rows if r["mode"] == mode and r["dashboard_cpu_s"] is not None]
+        cpu = " / ".join(f"{r['dashboard_cpu_s']:.1f} of {r['wall_s']:.0f}" for r in mine) or "-"
+        print(f"| {mode} | {shown} | {100 * (statistics.median(each) / base - 1):+.1f} % | {cpu} |")
     Path(args.json).write_text(json.dumps(rows, indent=1))
     print(f"wrote {args.json}")
     return 0

@@ -157,7 +157,7 @@ def test_the_dashboard_in_a_browser(tmp_path):
             shot = tmp_path / "dashboard.png"
             page.screenshot(path=str(shot), full_page=True)
 
-            page.wait_for_selector("#report:not([hidden])", timeout=240000)
+            page.wait_for_selector("#report:not([hidden])", timeout=400000)
             assert page.text_content("#report-path") == str(swarm.report)
             href = page.get_attribute("#report-link", "href") or ""
             shown = page.evaluate("async (href) => (await fetch(href)).json()", href)

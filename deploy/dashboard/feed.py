@@ -37,6 +37,11 @@ LOAD_EVERY_S = 2.0  # load counters
 FROZEN_STEPS = 2  # an agent that missed its deadline this recently is drawn frozen
 
 
+def agent_ticks(loads: list[wire.Load]) -> int:
+    """The ticks the agents of `loads` received: the agent-steps their counters cover."""
+    return sum(m.counters.get("tick", [0] * 5)[wire.RECV_MSGS] for m in loads if m.process.startswith("agent-"))
+
+
 class Kill(BaseModel):
     op: Literal["kill"]
     id: int = Field(ge=0)
@@ -99,7 +104,6 @@ class Feed:
         self.table = Processes()
         self.load_points: list[dict] = []
         self.book = load.Book(LOAD_EVERY_S)
-        self.agent_steps = 0  # seen in the ticks so far
         self.notes: list[str] = []
         self.dropped = 0  # bad messages this dashboard dropped (node.counters)
         self.report: Finished | None = None
@@ -116,9 +120,12 @@ class Feed:
         node.watch(self.keys.alive_agents(), "alive")
         while self.info is None and not self.stopping.is_set():
             replies = node.get(self.keys.info(), wire.Empty(), wire.Info, timeout=1.0)
-            if replies:
-                self.hello(replies[0])
-            else:
+            try:
+                if replies:
+                    self.hello(replies[0])
+            except ValueError as exc:  # a config that is not a SirlConfig: asked again
+                node.counters.dropped("info", str(exc))
+            if self.info is None:
                 self.stopping.wait(0.2)
         while not self.stopping.is_set():
             try:
@@ -197,9 +204,7 @@ class Feed:
                 self.first = (tick.step, time.monotonic())
             if tick.si is not None:
                 self.series.append([tick.step, tick.si, tick.moves])
-            if not tick.done:
-                self.agent_steps += tick.agents
-            else:
+            if tick.done:
                 self.final = self.summary(tick)
         self.on_change()
 
@@ -244,20 +249,23 @@ class Feed:
         self.on_change()
 
     def poll_load(self) -> None:
-        """The swarm's load since the last poll, per agent-step, by key class, from the latest
-        counters of every process (deploy.load.Book: one that answered late this time still counts)."""
+        """The swarm's load since the last poll, by key class, from the latest counters of every
+        process (deploy.load.Book: one that answered late this time still counts), per agent-step
+        as the agents count them (the ticks they received, in the same answers): a late answer
+        then skews neither side, where the ticks this dashboard saw would be off by a poll's wait."""
         loads = []
         for m in load.collect(self.node, timeout=1.0):
             if all(len(row) == 5 for row in m.counters.values()):
                 loads.append(m)
             else:
                 self.node.counters.dropped("load", f"{m.process}: a counter row that is not 5 numbers")
-        before = (load.totals(self.book.all()), self.book.agent_steps) if self.book.latest else None
-        self.book.update(loads, self.agent_steps)
-        if before is None or self.book.agent_steps == before[1]:
+        before, ticks = load.totals(self.book.all()), agent_ticks(self.book.all())
+        self.book.update(loads, 0)  # the agent-steps come from the agents' own counters
+        steps = agent_ticks(self.book.all()) - ticks
+        if not before or steps <= 0:
             return
-        diff = load.difference(load.totals(self.book.all()), before[0])
-        rates = load.per_agent_step(diff, self.book.agent_steps - before[1], len(self.book.latest))
+        diff = load.difference(load.totals(self.book.all()), before)
+        rates = load.per_agent_step(diff, steps, len(self.book.latest))
         by = {c: [v[k] for k in ("messages", "bytes", "received_messages", "received_bytes", "dropped")]
               for c, v in rates["by_key_class"].items()}  # fmt: skip
         with self.lock:
