@@ -5,9 +5,10 @@ headless Chromium (Debian's, through Playwright) for the whole run, in one invoc
   .venv/bin/python benchmarks/dashboard_cost.py [--steps 150] [--shape 4] [--method sirl] [--repeats 1] [--screenshot docs/dashboard.png]
 
 steps/s is the launcher's own figure (report `steps_per_s`: steps from the first tick to the
-last). With --repeats R the three runs take turns R times and the median of each is shown. The
-machine and every command are printed; on a shared 2-core machine run-to-run spread is 10-15 %
-(docs/distributed.md), so compare the rows of one invocation only.
+last). With --repeats R the three runs take turns R times (every other round in reverse
+order) and the median of each is shown. The machine and every command are printed; on a shared
+2-core machine run-to-run spread is 10-15 % (docs/distributed.md), so compare the rows of one
+invocation only.
 """
 
 from __future__ import annotations
@@ -154,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     rows = []
     for i in range(args.repeats):
-        for mode in MODES:
+        for mode in MODES if i % 2 == 0 else MODES[::-1]:  # every other round backwards: no order bias
             rows.append(run(args, mode, out, args.screenshot if i == 0 else None))
             print(f"  {rows[-1]['steps_per_s']:.2f} steps/s", flush=True)
     rates = {mode: [r["steps_per_s"] for r in rows if r["mode"] == mode] for mode in MODES}
