@@ -399,6 +399,10 @@ class Launcher:
         self.node.listen(self.keys.tick(), "tick", wire.Tick)
         self.node.listen(self.keys.event("*"), "event", wire.Event)
         self.node.serve(self.keys.add(), "add", wire.AddRequest)
+        self.dashboard_port = None if cfg.dashboard is None else cfg.dashboard or bus.free_port()
+        if self.dashboard_port is not None:  # first, to see every tick; not restarted: the swarm never needs it
+            self.children.start("dashboard", dashboard.ENTRY, ["--port", str(self.dashboard_port)])
+            self.console.print(f"dashboard: {dashboard.url(self.dashboard_port)}", highlight=False)
         world = ["--shape", cfg.shape, "--seed", str(cfg.seed), "--steps", str(cfg.steps), "--agents", str(prep.agents)]
         world += ["--mnist-dir", cfg.mnist_dir] if cfg.mnist_dir else []
         world += ["--config", cfg.config] if cfg.config else []
@@ -411,10 +415,6 @@ class Launcher:
         )
         va = ["--method", cfg.method.lower()] + (["--checkpoint", str(prep.checkpoint)] if prep.checkpoint else [])
         self.children.start("virtual_agent", SERVICES["virtual_agent"], va)
-        self.dashboard_port = None if cfg.dashboard is None else cfg.dashboard or bus.free_port()
-        if self.dashboard_port is not None:  # one more child, not restarted: the swarm never needs it
-            self.children.start("dashboard", dashboard.ENTRY, ["--port", str(self.dashboard_port)])
-            self.console.print(f"dashboard: {dashboard.url(self.dashboard_port)}", highlight=False)
         for i in range(prep.agents):
             self.add_agent(i)
 
