@@ -50,7 +50,7 @@ from sim import samples as sample_set  # noqa: E402
 from sim.methods import MethodError  # noqa: E402
 from step.config import ConfigError, NetConfig, SirlConfig  # noqa: E402
 from step.shapes import Shape, ShapeError, load_shape  # noqa: E402
-from transport import bus, cli, wire  # noqa: E402
+from transport import bus, checks, cli, wire  # noqa: E402
 from world.process import SwarmSpec, WorldConfig, load_plan, swarm_size  # noqa: E402
 
 PRELOAD = [
@@ -222,8 +222,9 @@ def write_png(path: Path, labeled: np.ndarray, pos: np.ndarray, scale: int = 12)
 class Run:
     """What the launcher sees of the run, from the ticks, for the display and the report."""
 
-    def __init__(self, steps: int | None):
+    def __init__(self, steps: int | None, shape: tuple[int, int]):
         self.steps = steps  # None: training, as many as the sessions take
+        self.shape, self.clock = shape, checks.Clock()
         self.si: list[float] = []
         self.moves = 0
         self.agent_steps = 0
@@ -233,9 +234,11 @@ class Run:
         self.t_end: float | None = None
         self.training: dict[str, Any] = {"sessions": 0, "updates": 0, "session_si": []}
 
-    def tick(self, tick: wire.Tick, record: bool) -> None:
-        if self.last is not None and tick.step <= self.last.step:
-            return
+    def tick(self, tick: wire.Tick, record: bool) -> str | None:
+        """Take a tick of the world; why it is refused, if it is (a stale one is ignored)."""
+        taken = checks.tick(tick, self.shape) or self.clock.take(tick.step)
+        if taken is not True:
+            return taken or None
         if tick.step == 0:
             self.t0 = time.monotonic()
         if tick.si is not None:
@@ -257,6 +260,7 @@ class Run:
                 self.training["session_si"][-1].append(tick.si)
             self.training["updates"] += s.phase == "act"
         self.last = tick
+        return None
 
     @property
     def done(self) -> bool:
@@ -377,7 +381,7 @@ class Launcher:
         self.node = bus.Node("tap-launcher", cfg.swarm, session=self.session)
         self.keys = self.node.keys
         self.children = Children(ctx, self.endpoint, cfg.swarm)
-        self.run = Run(None if cfg.train else cfg.steps)
+        self.run = Run(None if cfg.train else cfg.steps, prep.shape.labeled.shape)
         self.book = load.Book()
         self.memory: dict = {}
         self.next_id = prep.agents
@@ -472,15 +476,22 @@ class Launcher:
             self.note("restarted", process=name, pid=pid, restarts=budget.total)
 
     def on_add(self, query, req: wire.AddRequest) -> None:
-        ids = list(range(self.next_id, self.next_id + req.count))
-        self.next_id += req.count
+        """Fork `req.count` agents with fresh ids, no more than the grid has free cells for."""
+        alive = sum(p.is_alive() for p in self.children.agents().values())
+        count = max(0, min(req.count, self.prep.shape.labeled.size - alive))
+        if count < req.count:
+            self.node.counters.dropped("ctl", "more agents than free cells", "add")
+        ids = list(range(self.next_id, self.next_id + count))
+        self.next_id += count
         for i in ids:
             self.add_agent(i)
         self.node.reply(query, self.keys.add(), wire.Added(ids=ids))
 
     def on_tick(self, tick: wire.Tick) -> None:
         run, children = self.run, self.children
-        run.tick(tick, self.cfg.record)
+        if (why := run.tick(tick, self.cfg.record)) is not None:
+            self.node.counters.dropped("tick", why, "world")
+            return
         if self.book.due():
             self.book.update(load.collect(self.node, timeout=1.0), run.agent_steps)
         if tick.step == (20 if self.cfg.train else self.cfg.steps // 2) and not self.memory:
