@@ -24,6 +24,7 @@ decides its next step only with the weights of the virtual agent's update that f
 from __future__ import annotations
 
 import logging
+import math
 from collections import deque
 
 import numpy as np
@@ -34,7 +35,7 @@ from sim.methods import make_agent_policy
 from step import rules
 from step.sessions import Kind, Phase, session_neighbourhood
 from step.view import Policy, View, random_start
-from transport import events, wire
+from transport import checks, events, wire
 
 log = logging.getLogger("sirl.agent")
 COORD_TIMEOUT_S = 0.5  # for a silent neighbour's priority (below the world's step deadline)
@@ -61,8 +62,8 @@ class AgentLogic:
         self.pos: tuple[int, int] | None = None
         self.block = np.empty(0)
         self.gone: set[int] = set()
-        self.heard: dict[tuple[int, int], float] = {}  # (step, id) -> priority
-        self.waiting: list[int] = []
+        self.heard: dict[tuple[int, int], tuple[float, tuple[int, int] | None]] = {}  # (step, id) -> priority, cell
+        self.where: dict[int, tuple[int, int]] = {}  # neighbour waited for -> the cell the tick places it on
         self.priority, self.action, self.won, self.coordinated = 0.0, rules.STOP, False, False
 
     @property
@@ -117,26 +118,38 @@ class AgentLogic:
         will not wait for its neighbours and stays put this step."""
         priority, action = self.policy.decide(view)
         self.priority, self.action = float(priority[0, 0]), int(action[0, 0])
-        block = self.block[0, 0].reshape(3, 3)
+        block, (r, c) = self.block[0, 0].reshape(3, 3), self.pos or (0, 0)
         offsets = self.offsets if self.exchanges and coordinated else []
-        self.waiting = [int(block[dr + 1, dc + 1]) for dr, dc in offsets if block[dr + 1, dc + 1] != rules.EMPTY]
+        self.where = {
+            int(block[dr + 1, dc + 1]): (r + dr, c + dc) for dr, dc in offsets if block[dr + 1, dc + 1] != rules.EMPTY
+        }
         self.coordinated = coordinated
         return wire.Coord(step=self.t, id=self.id, priority=self.priority)
 
-    def hear(self, msg: wire.Coord) -> None:
-        if msg.step >= self.t:
-            self.heard[(msg.step, msg.id)] = msg.priority
+    def hear(self, msg: wire.Coord, cell: tuple[int, int] | None) -> None:
+        """A priority published on `cell`'s key, of this step or the next (kept until then)."""
+        if self.t <= msg.step <= self.t + 1:
+            self.heard[(msg.step, msg.id)] = (msg.priority, cell)
+
+    def _heard(self, agent: int) -> bool:
+        """Its priority of this step came, from the cell the tick places it on."""
+        said = self.heard.get((self.t, agent))
+        return said is not None and said[1] == self.where[agent]
+
+    def misplaced(self) -> list[int]:
+        """Neighbours whose priority came from another cell than theirs (refused, not heard)."""
+        return [i for i in self.where if (self.t, i) in self.heard and not self._heard(i)]
 
     def forget(self, agent: int) -> None:
         self.gone.add(agent)
 
     def missing(self) -> list[int]:
-        return [i for i in self.waiting if (self.t, i) not in self.heard and i not in self.gone]
+        return [i for i in self.where if not self._heard(i) and i not in self.gone]
 
     def intent(self) -> wire.Intent:
         """Conflict avoidance over the priorities heard (a silent neighbour counts as absent)."""
-        heard = [i for i in self.waiting if (self.t, i) in self.heard]
-        their_p = np.array([self.heard[(self.t, i)] for i in heard], dtype=np.float64)
+        heard = [i for i in self.where if self._heard(i)]
+        their_p = np.array([self.heard[(self.t, i)][0] for i in heard], dtype=np.float64)
         self.won = self.coordinated and bool(
             rules.outranks(
                 self.priority, self.id, their_p, np.array(heard, dtype=np.int64), np.ones(len(heard), dtype=bool)
@@ -172,6 +185,7 @@ class AgentCore:
         self.learner: Learner | None = None
         self.listening: set[tuple[int, int]] = set()  # coord cells subscribed
         self.ticks: deque[wire.Tick] = deque()  # a tick waits until the step before it is done
+        self.clock = checks.Clock()  # the newest step taken or queued
         self.windows: dict[int, np.ndarray] = {}  # step -> window, of this step or the next
         self.sensing = self.sense_late = False  # waiting for the window / it did not come
         self.listening_for = self.coord_late = False  # waiting for the neighbours / they did not all answer
@@ -213,7 +227,9 @@ class AgentCore:
                 return [events.Ask(k.weights_latest(), wire.Empty(), wire.Weights)]
             case events.Answered(_, wire.Info() as info) if logic is None:
                 return self._joined(info)
-            case events.Answered(_, wire.Weights() as w) if self.learner is None:
+            case events.Answered(key, wire.Weights() as w) if self.learner is None:
+                if (why := checks.params(w.params, self._shapes())) is not None:
+                    return [events.Drop("weights", why, "virtual_agent"), events.ask_later(key)]
                 self.nets.load_parameters(w.tensors(), w.version)
                 self.nets.brain.sync_targets()  # the target nets start as the weights served, as in process
                 self.learner = Learner(self.nets.brain, self.nets.variant, self._logic().cfg)
@@ -221,24 +237,37 @@ class AgentCore:
             case events.Presence(_, True) if logic is not None and logic.pos is not None and logic.t >= 0:
                 self.announcing = logic.t  # the world came back (a restart): where this agent stands
                 return self._announce()
-            case events.Fired("announce") if self.announcing is not None and self._last_step() <= self.announcing:
+            case events.Fired("announce") if self.announcing is not None and self.clock.last <= self.announcing:
                 return self._announce()  # until the restarted world's first tick comes
             case events.Asked(key, _, query) if key == k.kill(self.id):
                 return [events.Answer(query, key, wire.Killed(id=self.id, pid=self.pid)), events.Exit()]
-            case events.Received(_, wire.Tick() as tick) if tick.step > self._last_step():
-                self.ticks.append(tick)  # a repeated or stale tick is never acted on twice
+            case events.Received(_, wire.Tick() as tick):
+                taken = checks.tick(tick, self._logic().labeled.shape) or self.clock.take(tick.step)
+                if isinstance(taken, str):
+                    return [events.Drop("tick", taken, "world")]
+                if taken:
+                    self.ticks.append(tick)  # a repeated or stale tick is never acted on twice
             case events.Received(_, wire.Window() as w) if w.id == self.id and w.step >= self._logic().t:
+                if (why := checks.window(w, 2 * self._logic().cfg.sensing.radius + 1)) is not None:
+                    return [events.Drop("sense", why, "pheromone_server")]
                 self.windows[w.step] = w.array()
                 if len(self.windows) > 2:
                     del self.windows[min(self.windows)]
-            case events.Received(_, wire.Coord() as c):
-                self._logic().hear(c)
+            case events.Received(key, wire.Coord() as c):
+                why = checks.speaker(k, key, c.id) or (None if math.isfinite(c.priority) else "a non-finite priority")
+                if why is not None:
+                    return [events.Drop("coord", why, c.id)]
+                self._logic().hear(c, k.coord_cell(key))
             case events.Received(_, wire.Event() as ev) if ev.id == self.id:
+                if self._logic().pos not in (None, (ev.row, ev.col)):
+                    return [events.Drop("event", "a departure from a cell it does not stand on", "world")]
                 log.warning("agent %d: evicted at step %d (deadlines missed): leaving", self.id, ev.step)
                 return [events.Exit()]
             case events.Received(_, wire.Event() as ev):
                 self._logic().forget(ev.id)
             case events.Received(_, wire.Weights() as w) if w.version > self.nets.version:
+                if (why := checks.params(w.params, self._shapes())) is not None:
+                    return [events.Drop("weights", why, "virtual_agent")]
                 self.nets.load_parameters(w.tensors(), w.version)
             case events.Fired("sense") if self.sensing:
                 self.sense_late = True
@@ -258,11 +287,11 @@ class AgentCore:
         """The cell of the last tick seen, to a restarted world, again every ANNOUNCE_S."""
         r, c = self._logic().pos or (0, 0)
         msg = wire.Announce(id=self.id, step=self._logic().t, row=r, col=c)
-        return [events.Put(self.keys.announce(), msg), events.Arm("announce", ANNOUNCE_S)]
+        return [events.Put(self.keys.announce(self.id), msg), events.Arm("announce", ANNOUNCE_S)]
 
-    def _last_step(self) -> int:
-        """The newest step taken or queued."""
-        return self.ticks[-1].step if self.ticks else self._logic().t
+    def _shapes(self) -> dict[str, tuple[int, ...]]:
+        """The parameters the virtual agent's weights must have: those of this agent's nets."""
+        return {name: tuple(p.shape) for name, p in self.nets.brain.trainable().items()}
 
     def _joined(self, info: wire.Info) -> list[events.Effect]:
         """The swarm's description is in: the policy, then its weights if it has nets."""
@@ -332,7 +361,9 @@ class AgentCore:
                 out += self._listen(ring, keep=True)
                 if logic.session is not None and logic.session.phase == Phase.PLACE:
                     out.append(
-                        events.Put(k.intent(), wire.Intent(step=logic.t, id=self.id, action=rules.STOP, priority=0.0))
+                        events.Put(
+                            k.intent(self.id), wire.Intent(step=logic.t, id=self.id, action=rules.STOP, priority=0.0)
+                        )
                     )
                 else:
                     self.sensing = True
@@ -359,12 +390,12 @@ class AgentCore:
         self.sensing = self.sense_late = False
         out.append(events.Disarm("sense"))
         if self.owed is not None:  # no nets to learn with: it still answers for its step
-            out.append(events.Put(k.grad(), wire.Grad.of(self.owed, self.id, 0, None)))
+            out.append(events.Put(k.grad(self.id), wire.Grad.of(self.owed, self.id, 0, None)))
             self.owed = None
         if self.took is not None:  # the result of the step it took: its gradient to the virtual agent
             assert self.learner is not None and logic.tick is not None and logic.tick.si is not None
             grads = self.learner.gradient(self.took, view, logic.tick.si)
-            out.append(events.Put(k.grad(), wire.Grad.of(self.took.step, self.id, self.nets.version, grads)))
+            out.append(events.Put(k.grad(self.id), wire.Grad.of(self.took.step, self.id, self.nets.version, grads)))
             self.need, self.took = self.nets.version + 1, None
             out.append(events.Arm("weights", WEIGHTS_TIMEOUT_S))
         self.view = None if logic.session is not None and logic.session.phase == Phase.LEARN else view
@@ -380,7 +411,7 @@ class AgentCore:
         assert self.view is not None and logic.pos is not None  # perceived, on a placed cell
         coord = logic.decide(self.view, self.coordinated)
         if logic.exchanges:
-            out.append(events.Put(self.keys.coord(*logic.pos), coord))
+            out.append(events.Put(self.keys.coord(*logic.pos, self.id), coord))
         self.decided, self.view = self.view, None
         if self.learner is not None:
             out.append(events.Disarm("weights"))
@@ -392,10 +423,11 @@ class AgentCore:
         logic = self._logic()
         if logic.missing():
             log.warning("agent %d: no priority from %s at step %d", self.id, logic.missing(), logic.t)
+        out += [events.Drop("coord", "a priority from a cell it does not stand on", i) for i in logic.misplaced()]
         intent = logic.intent()
         if intent.action != rules.STOP:
             out += self._listen(logic.ring(logic.target(intent.action)), keep=False)
-        out.append(events.Put(self.keys.intent(), intent))
+        out.append(events.Put(self.keys.intent(self.id), intent))
         if logic.session is not None and self.learner is None:
             self.owed = logic.t
         elif logic.session is not None:

@@ -114,6 +114,8 @@ def main(argv: list[str] | None = None) -> int:
                 status.append(f"no launcher of swarm {args.swarm!r} answered")
             for r in replies:
                 print("added " + " ".join(map(str, r.ids)))
+                if len(r.ids) < args.count:
+                    status.append(f"add: {args.count - len(r.ids)} not added: the grid has no free cell for them")
         else:
             for agent in args.ids:
                 killed = node.get(node.keys.kill(agent), wire.Empty(), wire.Killed, timeout=3.0)

@@ -160,8 +160,8 @@ class SimBus:
                     self.at(self.now + seconds, partial(self._fire, proc, timer, gen))
                 case events.Disarm(timer):
                     proc.timers.pop(timer, None)
-                case events.Drop(cls, why):
-                    proc.counters.dropped(cls, why)
+                case events.Drop(cls, why, sender):
+                    proc.counters.dropped(cls, why, sender)
                 case events.Save(name, data):
                     self.saved[proc.name, name] = data
                 case events.Exit():
@@ -195,7 +195,7 @@ class SimBus:
         """Decoded by the receiver, as a node does: a bad payload is counted and dropped there."""
         model = proc.subs.get(sub) if proc.alive else None
         if model is not None and (msg := wire.decode(model, payload, wire.key_class(key), proc.counters)) is not None:
-            self._handle(proc, events.Received(sub, msg))
+            self._handle(proc, events.Received(key, msg))
 
     def _presence(self, token: str, alive: bool) -> None:
         for proc in self.procs.values():

@@ -17,7 +17,7 @@ from step import medium, rules
 from step.config import SirlConfig
 from step.grid import windows
 from step.sessions import Phase
-from transport import events, wire
+from transport import checks, events, wire
 
 
 class PheromoneMap:
@@ -64,6 +64,7 @@ class PheromoneCore:
     def __init__(self, keys: wire.Keys, snapshot: bytes | None = None):
         self.keys, self.snapshot = keys, snapshot
         self.map: PheromoneMap | None = None
+        self.clock = checks.Clock()
 
     def start(self) -> list[events.Effect]:
         return [events.Ask(self.keys.info(), wire.Empty(), wire.Info)]
@@ -83,11 +84,11 @@ class PheromoneCore:
                     events.Token(k.alive_service("pheromone_server")),
                 ]
             case events.Received(_, wire.Tick() as tick) if self.map is not None:
-                try:
-                    fresh = self.map.apply(tick)
-                except ValueError as exc:
-                    return [events.Drop("tick", str(exc))]
-                if not fresh:
+                why = checks.tick(tick, self.map.labeled.shape)
+                taken = self.clock.take(tick.step) if why is None else why
+                if isinstance(taken, str):
+                    return [events.Drop("tick", taken, "world")]
+                if not (taken and self.map.apply(tick)):
                     return []
                 out: list[events.Effect] = [events.Save("medium", self._snapshot())]
                 if not tick.done and not (tick.session and tick.session.phase == Phase.PLACE):

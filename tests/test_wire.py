@@ -38,7 +38,8 @@ def info(labeled=SMALL, seed=0, steps=10) -> wire.Info:
 
 def test_keys_are_spatial_and_namespaced():
     k = wire.Keys("s1")
-    assert k.coord(3, 4) == "sirl/s1/coord/3/4"
+    assert k.coord(3, 4, 7) == "sirl/s1/coord/3/4/7" and k.coord(3, 4) == "sirl/s1/coord/3/4/*"
+    assert k.speaker(k.coord(3, 4, 7)) == 7 and k.speaker(k.intent(12)) == 12 and k.speaker(k.intent()) is None
     assert wire.key_class(k.coord(3, 4)) == "coord" and wire.key_class(k.tick()) == "tick"
     assert k.agent_of_token(k.alive_agent(17, 4242)) == (17, 4242)
     assert k.agent_of_token("sirl/s1/alive/agent/x/1") is None

@@ -21,7 +21,7 @@ from transport.wire import Message
 
 @dataclass(frozen=True)
 class Received:
-    """A message published on a key this process subscribed to."""
+    """A message published on `key`, which matches a key this process subscribed to."""
 
     key: str
     msg: Message
@@ -134,10 +134,12 @@ class Disarm:
 
 @dataclass(frozen=True)
 class Drop:
-    """A well-formed message the core refused: counted under key class `cls`, logged."""
+    """A well-formed message the core refused: counted under key class `cls` and, when it
+    came from a known sender (an agent id, a process), by sender and reason; logged."""
 
     cls: str
     why: str
+    sender: int | str | None = None
 
 
 @dataclass(frozen=True)

@@ -51,19 +51,22 @@ class Keys:
         """An agent's pheromone window, pushed by the pheromone server after each tick."""
         return f"{self.base}/sense/{agent}"
 
-    def coord(self, row: int, col: int) -> str:
-        return f"{self.base}/coord/{row}/{col}"
+    # what an agent says is under its own id (the access-control policy lets each speak only
+    # for itself: docs/security.md); the receivers subscribe to the wildcard
+    def coord(self, row: int, col: int, agent: int | str = "*") -> str:
+        """The priority of the agent on cell (row, col)."""
+        return f"{self.base}/coord/{row}/{col}/{agent}"
 
-    def announce(self) -> str:
+    def announce(self, agent: int | str = "*") -> str:
         """Agents to a restarted world: the cell each stood on at its last tick."""
-        return f"{self.base}/announce"
+        return f"{self.base}/announce/{agent}"
 
-    def intent(self) -> str:
-        return f"{self.base}/intent"
+    def intent(self, agent: int | str = "*") -> str:
+        return f"{self.base}/intent/{agent}"
 
-    def grad(self) -> str:
+    def grad(self, agent: int | str = "*") -> str:
         """Training: each agent's gradient of one step, to the virtual agent."""
-        return f"{self.base}/grad"
+        return f"{self.base}/grad/{agent}"
 
     def event(self, kind: str) -> str:
         """Membership events by kind (`joined`, `left`): agents listen to `left` only."""
@@ -111,6 +114,18 @@ class Keys:
 
     def proc_all(self) -> str:
         return f"{self.base}/proc/*"
+
+    def coord_cell(self, key: str) -> tuple[int, int] | None:
+        """The cell of a coord key, None if it is not one."""
+        parts = str(key)[len(self.base) + 1 :].split("/")
+        if len(parts) != 4 or parts[0] != "coord" or not (parts[1].isdigit() and parts[2].isdigit()):
+            return None
+        return int(parts[1]), int(parts[2])
+
+    def speaker(self, key: str) -> int | None:
+        """The agent id a per-agent key (coord, announce, intent, grad) is under, None if none."""
+        last = str(key).rsplit("/", 1)[-1]
+        return int(last) if last.isdigit() else None
 
     def agent_of_token(self, key: str) -> tuple[int, int] | None:
         """(id, pid) of an agent liveliness key, None if it is not one."""
@@ -433,11 +448,13 @@ class Proc(Message):
 
 
 class Load(Message):
-    """One process's counters: class -> [sent msgs, sent bytes, received msgs, received bytes, dropped]."""
+    """One process's counters: class -> [sent msgs, sent bytes, received msgs, received bytes,
+    dropped]. v2: `refused`, the well-formed messages it refused, "class|sender|reason" -> count."""
 
-    v: Literal[1] = 1
+    v: Literal[2] = 2
     process: str
     counters: dict[str, list[int]]
+    refused: dict[str, int] = {}
 
 
 M = TypeVar("M", bound=Message)
@@ -461,6 +478,7 @@ class Counters:
     def __init__(self, process: str):
         self.process = process
         self.table: dict[str, list[int]] = defaultdict(lambda: [0, 0, 0, 0, 0])
+        self.refused: dict[str, int] = defaultdict(int)  # "class|sender|reason" -> count
         self._last_log: dict[str, float] = {}
         self._lock = threading.Lock()
 
@@ -474,22 +492,29 @@ class Counters:
         row[RECV_MSGS] += 1
         row[RECV_BYTES] += nbytes
 
-    def dropped(self, cls: str, why: str) -> None:
+    def dropped(self, cls: str, why: str, sender: int | str | None = None) -> None:
+        """A message dropped: garbage (no sender known) or refused by a check (its sender and
+        reason counted). Logged at most once per LOG_EVERY_S per class and sender."""
         with self._lock:
             self.table[cls][DROPPED] += 1
-            now = time.monotonic()
-            if now - self._last_log.get(cls, -LOG_EVERY_S) >= LOG_EVERY_S:
-                self._last_log[cls] = now
+            if sender is not None:
+                self.refused[f"{cls}|{sender}|{why}"] += 1
+            now, topic = time.monotonic(), f"{cls}|{sender}"
+            if now - self._last_log.get(topic, -LOG_EVERY_S) >= LOG_EVERY_S:
+                self._last_log[topic] = now
                 log.warning(
-                    "%s: dropped a bad %r message (%d so far): %s",
+                    "%s: dropped a bad %r message%s (%d so far): %s",
                     self.process,
                     cls,
+                    "" if sender is None else f" from {sender}",
                     self.table[cls][DROPPED],
                     why[:200],
                 )
 
     def snapshot(self) -> Load:
-        return Load(process=self.process, counters={k: list(v) for k, v in list(self.table.items())})
+        with self._lock:
+            refused = dict(self.refused)
+        return Load(process=self.process, counters={k: list(v) for k, v in list(self.table.items())}, refused=refused)
 
 
 def decode(model: type[M], raw: bytes | None, cls: str, counters: Counters) -> M | None:

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from learning import checkpoint
@@ -30,7 +31,7 @@ from learning.nets import Brain
 from learning.training import syncs_targets
 from step.config import SirlConfig
 from step.sessions import Phase
-from transport import events, wire
+from transport import checks, events, wire
 
 GRAD_TIMEOUT_S = 0.5  # a step's gradients: then the update goes on without the missing ones
 
@@ -109,27 +110,28 @@ class GradientLedger:
             owed.discard(agent)
 
     def grad(self, g: wire.Grad) -> str | None:
-        """Take one agent's gradient; the reason it is refused, if it is."""
+        """Take one agent's gradient; the reason it is refused, if it is (its sender is counted
+        with it: a NaN gradient names the agent that sent it)."""
         if not self.owed:
-            return f"gradient of agent {g.id} for step {g.step}: no step is waiting for gradients"
+            return "no step is waiting for gradients"
         step = min(self.owed)
         if g.step != step or g.id not in self.owed[step]:
-            return f"gradient of agent {g.id} for step {g.step}: not owed (waiting for step {step})"
+            return "a gradient not owed"
         if g.acted and g.version != self.store.va.version:  # one that did not act sends nothing to date
-            return f"gradient of agent {g.id}: taken at version {g.version}, the weights are at {self.store.va.version}"
-        tensors = g.tensors()
-        for name, t in tensors.items():
-            p = self.store.va.params.get(name)
-            if p is None or p.shape != t.shape:
-                return f"gradient of agent {g.id}: parameter {name!r} {tuple(t.shape)} does not fit the nets"
+            return "taken at another weights version"
+        if not g.acted and g.params:
+            return "tensors from an agent that did not act"
+        params = self.store.va.params
+        if any(name not in params or list(params[name].shape) != t.shape for name, t in g.params.items()):
+            return "a parameter that does not fit the nets"
+        if not all(np.isfinite(np.frombuffer(t.data, np.float32)).all() for t in g.params.values()):
+            return "NaN or infinite values"
         others = next(iter(self.grads[step].values()), None)
-        if g.acted and (not tensors or (others is not None and set(others) != set(tensors))):
-            return (
-                f"gradient of agent {g.id}: parameters {sorted(tensors)} differ from the other agents' of step {step}"
-            )
+        if g.acted and (not g.params or (others is not None and set(others) != set(g.params))):
+            return "parameters that differ from the other agents'"
         self.owed[step].discard(g.id)
         if g.acted:
-            self.grads[step][g.id] = tensors
+            self.grads[step][g.id] = g.tensors()
         return None
 
     def expire(self) -> tuple[int, list[int]]:
@@ -194,13 +196,13 @@ class VirtualAgentCore:
                 self.ledger.tick(tick)
             case events.Received(_, wire.Event() as ev) if self.ledger is not None:
                 self.ledger.leave(ev.id)
-            case events.Received(_, wire.Grad() as grad) if self.ledger is not None:
-                if (why := self.ledger.grad(grad)) is not None:
-                    out.append(events.Drop("grad", why))
+            case events.Received(key, wire.Grad() as grad) if self.ledger is not None:
+                if (why := checks.speaker(k, key, grad.id) or self.ledger.grad(grad)) is not None:
+                    out.append(events.Drop("grad", why, grad.id))
             case events.Fired("grads") if self.ledger is not None and self.ledger.owed:
-                step, late = self.ledger.expire()
+                _, late = self.ledger.expire()
                 self.timed = None
-                out.append(events.Drop("grad", f"step {step}: no gradient from agents {late} in time"))
+                out += [events.Drop("grad", "no gradient in time", agent) for agent in late]
         if self.ledger is not None:
             for weights in self.ledger.ready():
                 self.latest = weights

@@ -23,6 +23,7 @@ without acting (wire.Session).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -33,7 +34,7 @@ from sim.samples import Samples
 from step import rng, rules
 from step.sessions import Kind, Phase
 from step.view import random_start
-from transport import events, wire
+from transport import checks, events, wire
 
 RESUME_S = 2.0  # a restarted world: after the first announcement, time for the other members' ones
 DEADLINE_S = 1.5  # an agent's time for its intent: above its own sense + coordination timeouts
@@ -261,6 +262,7 @@ class WorldCore:
         self.start_timeout, self.step_deadline, self.resume = start_timeout, step_deadline, resume
         self.clock = int(clock) if clock is not None and clock.strip().isdigit() else -1
         self.announced: dict[int, tuple[int, tuple[int, int]]] = {}  # agent -> (step, cell)
+        self.tokens: dict[int, int] = {}  # member -> the pid of its token: only that token counts
         self.gathering = False
 
     def start(self) -> list[events.Effect]:
@@ -282,13 +284,13 @@ class WorldCore:
             case events.Asked(key, _, query) if key == self.keys.info():
                 out.append(events.Answer(query, key, self.info))
             case events.Presence(key, alive):
-                who = self.keys.agent_of_token(key)
-                if who is not None and alive:
-                    world.join(who[0])
-                elif who is not None and (ev := world.leave(who[0])) is not None:
-                    out.append(events.Put(self.keys.event(ev.kind), ev))
-            case events.Received(_, wire.Intent() as intent):
+                out += self._presence(key, alive)
+            case events.Received(key, wire.Intent() as intent):
+                if (why := self._refuse(key, intent.id, intent.priority)) is not None:
+                    return [events.Drop("intent", why, intent.id)]
                 world.intent(intent)
+            case events.Received(key, wire.Announce() as a) if (why := self._refuse(key, a.id)) is not None:
+                return [events.Drop("announce", why, a.id)]
             case events.Received(_, wire.Announce() as a) if self.resume and world.t < 0:
                 if not self.announced:  # the others have RESUME_S to be heard
                     out += [events.Disarm("start"), events.Arm("gather", RESUME_S)]
@@ -309,6 +311,27 @@ class WorldCore:
             world.resolve()
             out += self._publish()
         return out
+
+    def _presence(self, key: str, alive: bool) -> list[events.Effect]:
+        """A member is the first token of its id; another token of that id (a forgery, or a
+        process started twice) is refused, and only the member's own token leaving frees its cell."""
+        who = self.keys.agent_of_token(key)
+        if who is None:
+            return []
+        agent, pid = who
+        if self.tokens.get(agent, pid) != pid:
+            return [events.Drop("alive", "a second token for a member", agent)]
+        if alive:
+            self.tokens[agent] = pid
+            self.world.join(agent)
+            return []
+        self.tokens.pop(agent, None)
+        ev = self.world.leave(agent)
+        return [] if ev is None else [events.Put(self.keys.event(ev.kind), ev)]
+
+    def _refuse(self, key: str, agent: int, priority: float = 0.0) -> str | None:
+        """Why an agent's message is refused: not under its own key, or not a finite priority."""
+        return checks.speaker(self.keys, key, agent) or (None if math.isfinite(priority) else "a non-finite priority")
 
     def _resume(self) -> list[events.Effect]:
         self.world.resume(self.announced, self.clock)
