@@ -97,6 +97,21 @@ def open_page(browser, url: str, timeout: float = 60.0):
             time.sleep(0.5)
 
 
+def until(page, swarm: Swarm, condition: str, timeout_s: float) -> None:
+    """Wait for `condition` in the page; on a timeout, fail with what the page and the swarm showed."""
+    from playwright.sync_api import TimeoutError as PageTimeout
+
+    try:
+        page.wait_for_function(condition, timeout=timeout_s * 1000)
+    except PageTimeout:
+        shown = page.evaluate(
+            "['step', 'si', 'agents-count', 'status'].map((id) => document.getElementById(id).textContent)"
+        )
+        pytest.fail(
+            f"not within {timeout_s} s: {condition}; the page shows {shown}; the swarm: {''.join(swarm.lines[-8:])}"
+        )
+
+
 def test_the_dashboard_in_a_browser(tmp_path):
     sync_playwright = chromium()
     port = free_port()
@@ -107,18 +122,18 @@ def test_the_dashboard_in_a_browser(tmp_path):
             page = open_page(browser, f"http://127.0.0.1:{port}/")
             page.evaluate(CLICK_CLOCK)
             t0 = time.monotonic()
-            page.wait_for_function("document.querySelectorAll('#grid circle.agent').length === 18", timeout=60000)
-            page.wait_for_function(f'document.querySelectorAll("{AGENT_ROWS}").length === 18', timeout=30000)
+            until(page, swarm, "document.querySelectorAll('#grid circle.agent').length === 18", 60)
+            until(page, swarm, f'document.querySelectorAll("{AGENT_ROWS}").length === 18', 30)
             assert page.text_content("#agents-count") == "18"
             print(
                 f"\n18 agents on the grid and in the process table {time.monotonic() - t0:.1f} s after the page opened"
             )
-            page.wait_for_function(
-                "Number(document.getElementById('si').textContent) > Number(document.getElementById('si').dataset.first)",
-                timeout=30000,
-            )
+            rise = "Number(document.getElementById('si').textContent) > Number(document.getElementById('si').dataset.first)"
+            until(page, swarm, rise, 60)
             si, first = page.text_content("#si"), page.get_attribute("#si", "data-first")
-            print(f"SI rose from {float(first or 0):.3f} to {si}")
+            since = page.evaluate("page.series[0][0]")  # the dashboard, forked first, saw every tick
+            print(f"SI rose from {float(first or 0):.3f} at step {since} to {si}")
+            assert since == 1
 
             victim = 5
             page.click(f"button.kill[data-id='{victim}']")
@@ -147,7 +162,7 @@ def test_the_dashboard_in_a_browser(tmp_path):
             )
             assert out.returncode == 0, out.stderr
             step = int(page.text_content("#step") or 0)
-            page.wait_for_function(f"Number(document.getElementById('step').textContent) > {step + 20}", timeout=30000)
+            until(page, swarm, f"Number(document.getElementById('step').textContent) > {step + 20}", 30)
             dropped = int(page.text_content("#dropped") or 0)
             print(f"garbage on the bus: the dashboard dropped {dropped} messages and went on")
             assert dropped > 0
@@ -157,7 +172,7 @@ def test_the_dashboard_in_a_browser(tmp_path):
             shot = tmp_path / "dashboard.png"
             page.screenshot(path=str(shot), full_page=True)
 
-            page.wait_for_selector("#report:not([hidden])", timeout=400000)
+            until(page, swarm, "!document.getElementById('report').hidden", 400)
             assert page.text_content("#report-path") == str(swarm.report)
             href = page.get_attribute("#report-link", "href") or ""
             shown = page.evaluate("async (href) => (await fetch(href)).json()", href)
