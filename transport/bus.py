@@ -35,7 +35,8 @@ import zenoh
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 from setproctitle import setproctitle
 
-from transport import cli, events, wire
+from transport import cli, credentials, events, wire
+from transport.credentials import Identity
 
 log = logging.getLogger("sirl.bus")
 BLOCK = zenoh.CongestionControl.BLOCK
@@ -57,6 +58,11 @@ class BusConfig(BaseModel):
     connect_timeout: float = Field(
         CONNECT_TIMEOUT_S, ge=0, description="seconds to wait for the router before giving up (0: wait forever)"
     )
+    credentials: str | None = Field(
+        None,
+        description="directory of the swarm's credentials, for a tls/ endpoint; this process presents its own "
+        "subject's certificate (default: the one the local run names, else ~/.sirl/<swarm>)",
+    )
 
     @field_validator("swarm")
     @classmethod
@@ -70,6 +76,23 @@ class BusConfig(BaseModel):
 
     def endpoint(self) -> str:
         return self.connect or read_endpoint(self.swarm)
+
+    def identity(self, process: str) -> Identity | None:
+        """What process `process` presents to its router: None unless the endpoint is tls/;
+        ConnectError, naming the file, if its credentials are missing or bad."""
+        endpoint = self.endpoint()
+        if not endpoint.startswith("tls/"):
+            return None
+        where = self.credentials or (None if self.connect else read_endpoint_credentials(self.swarm))
+        return identity(where or credentials.default_dir(self.swarm), process)
+
+
+def identity(directory: str | os.PathLike[str], process: str) -> credentials.Identity:
+    """The identity process `process` takes from a credentials directory, else ConnectError."""
+    try:
+        return credentials.Credentials(directory).identity_of(process)
+    except credentials.CredentialError as exc:
+        raise ConnectError(str(exc)) from None
 
 
 def check_endpoint(endpoint: str) -> str:
@@ -88,12 +111,13 @@ def zenoh_reason(exc: BaseException) -> str:
     return re.sub(r" at /\S+?\.rs:\d+\.?", "", " ".join(str(exc).split())).strip()
 
 
-def connect(endpoint: str, timeout: float | None = None) -> zenoh.Session:
+def connect(endpoint: str, timeout: float | None = None, tls: credentials.Identity | None = None) -> zenoh.Session:
     """A client session of the router at `endpoint`, after at most `timeout` seconds (None or
     0: however long it takes), else ConnectError. zenoh.open blocks in Rust, where Python never
     handles a signal, so it runs in a worker thread while this one waits: Ctrl-C (and SIGTERM)
-    still end the wait at once, and a session that opens after that is closed."""
-    config = client_config(endpoint, timeout)
+    still end the wait at once, and a session that opens after that is closed. `tls`: the
+    identity to present to a tls/ endpoint (client_config)."""
+    config = client_config(endpoint, timeout, tls)
     done, lock = threading.Event(), threading.Lock()
     result: list[Any] = []  # the session or the exception, once known
     gave_up = False
@@ -126,7 +150,9 @@ def connect(endpoint: str, timeout: float | None = None) -> zenoh.Session:
     if isinstance(out, zenoh.Session):
         return out
     if "Timeout" in str(out):
-        raise ConnectError(f"no zenoh router at {endpoint} within {timeout:g} s")
+        # a router that refuses our certificate (another swarm's CA) looks the same as none to zenoh
+        why = " (or it refused these credentials)" if endpoint.startswith("tls/") else ""
+        raise ConnectError(f"no zenoh router at {endpoint} within {timeout:g} s{why}")
     raise ConnectError(f"cannot connect to {endpoint}: {zenoh_reason(out)}")
 
 
@@ -138,37 +164,64 @@ STALLED_LINK_S = 1.0  # a client that reads nothing for this long (a blocked obs
 RETRY = {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}
 
 
-def router_config(listen: list[str], connect: Sequence[str] = ()) -> zenoh.Config:
+def tls_config(me: credentials.Identity, listen: bool = False) -> dict:
+    """zenoh's `transport/link/tls` for mutual TLS: this swarm's CA is the only root trusted,
+    `me` is presented when connecting (and, for a router, when accepting), and a peer must
+    present a certificate of that CA (enable_mtls). The name in the certificate of the router a
+    client dials is checked (verify_name_on_connect, zenoh's default)."""
+    out = {
+        "root_ca_certificate": str(me.ca),
+        "connect_private_key": str(me.key),
+        "connect_certificate": str(me.cert),
+        "enable_mtls": True,
+    }
+    if listen:
+        out |= {"listen_private_key": str(me.key), "listen_certificate": str(me.cert)}
+    return out
+
+
+def router_config(
+    listen: list[str],
+    connect: Sequence[str] = (),
+    tls: credentials.Identity | None = None,
+    access: dict | None = None,
+) -> zenoh.Config:
     """A router on `listen`, joined to the routers of other hosts on `connect` (retrying
     until they come up). Puts are BLOCKing, so a client whose queue stays full (its callback
     blocks) would hold up everybody's messages: the router closes such a link after
-    STALLED_LINK_S instead of zenoh's 5 s (docs/faults.md)."""
+    STALLED_LINK_S instead of zenoh's 5 s (docs/faults.md). `tls`: the router's identity for
+    tls/ endpoints (mutual TLS, tls_config); `access`: the `access_control` block
+    (transport.acl.policy), enforced on every client and router link."""
     block = {"wait_before_close": int(STALLED_LINK_S * 1e6)}  # microseconds
-    return zenoh.Config.from_json5(
-        json.dumps(
-            {
-                "mode": "router",
-                "listen": {"endpoints": list(listen)},
-                "connect": {"endpoints": list(connect), "timeout_ms": -1, "retry": RETRY},
-                "scouting": {"multicast": {"enabled": False}},
-                "transport": {
-                    "shared_memory": {"enabled": False},  # as for clients
-                    "link": {"tx": {"queue": {"congestion_control": {"block": block}}}},
-                },
-            }
-        )
-    )
+    link: dict[str, Any] = {"tx": {"queue": {"congestion_control": {"block": block}}}}
+    if tls is not None:
+        link["tls"] = tls_config(tls, listen=True)
+    config: dict[str, Any] = {
+        "mode": "router",
+        "listen": {"endpoints": list(listen)},
+        "connect": {"endpoints": list(connect), "timeout_ms": -1, "retry": RETRY},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {"shared_memory": {"enabled": False}, "link": link},  # shared memory off as for clients
+    }
+    if access is not None:
+        config["access_control"] = access
+    return zenoh.Config.from_json5(json.dumps(config))
 
 
-def client_config(endpoint: str, timeout: float | None = None) -> zenoh.Config:
+def client_config(endpoint: str, timeout: float | None = None, tls: credentials.Identity | None = None) -> zenoh.Config:
     """A client that waits `timeout` seconds for its router (None or 0: however late it
     starts, timeout_ms -1; zenoh.open then raises ZError). Shared memory is off: zenoh would
     move every payload over 3 kB (the weights) through a 16 MB pool with a watchdog thread in
-    each receiver, about 3 MB more per agent process."""
+    each receiver, about 3 MB more per agent process. A tls/ endpoint needs `tls`, the identity
+    to present; without one, that of the local run whose endpoint file names `endpoint`
+    (its operator's), else ConnectError."""
     try:
         check_endpoint(endpoint)
     except ValueError as exc:
         raise ConnectError(f"--connect {endpoint}: {exc}") from None
+    transport: dict[str, Any] = {"shared_memory": {"enabled": False}}
+    if endpoint.startswith("tls/"):
+        transport["link"] = {"tls": tls_config(tls or local_identity(endpoint))}
     return zenoh.Config.from_json5(
         json.dumps(
             {
@@ -179,10 +232,20 @@ def client_config(endpoint: str, timeout: float | None = None) -> zenoh.Config:
                     "retry": RETRY,
                 },
                 "scouting": {"multicast": {"enabled": False}},
-                "transport": {"shared_memory": {"enabled": False}},
+                "transport": transport,
             }
         )
     )
+
+
+def local_identity(endpoint: str, process: str = "tap-ctl") -> credentials.Identity:
+    """The identity `process` takes for `endpoint` from the credentials of the local run whose
+    endpoint file names it, else ConnectError."""
+    for path in sorted(endpoint_file("*").parent.glob("*.endpoint")):
+        lines = path.read_text().splitlines()
+        if lines and lines[0].strip() == endpoint and len(lines) > 2 and lines[2].strip():
+            return identity(lines[2].strip(), process)
+    raise ConnectError(f"{endpoint}: a tls/ endpoint needs credentials (--credentials DIR)")
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -195,18 +258,28 @@ def endpoint_file(swarm: str) -> Path:
     return Path(tempfile.gettempdir()) / "sirl" / f"{swarm}.endpoint"
 
 
-def write_endpoint(swarm: str, endpoint: str) -> None:
+def write_endpoint(swarm: str, endpoint: str, creds: str | os.PathLike[str] | None = None) -> None:
     """The endpoint of a local swarm, with the launcher's pid (a file left by a killed launcher
-    is known stale by its dead pid)."""
+    is known stale by its dead pid) and the directory of its credentials, if it has them."""
     path = endpoint_file(swarm)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(f"{endpoint}\n{os.getpid()}\n")
+    path.write_text(f"{endpoint}\n{os.getpid()}\n{Path(creds).resolve() if creds else ''}\n")
+
+
+def read_endpoint_credentials(swarm: str) -> str | None:
+    """The credentials directory the local run of `swarm` named in its endpoint file, if any."""
+    try:
+        lines = endpoint_file(swarm).read_text().splitlines()
+    except OSError:
+        return None
+    return (lines[2].strip() or None) if len(lines) > 2 else None
 
 
 def read_endpoint(swarm: str) -> str:
     path = endpoint_file(swarm)
     try:
         endpoint, _, pid = path.read_text().partition("\n")
+        pid = pid.partition("\n")[0]
     except OSError:
         raise ConnectError(f"swarm {swarm!r}: no --connect given and no {path} (is run_swarm.py running?)") from None
     if pid.strip() and not alive(int(pid)):
@@ -267,6 +340,7 @@ class Node:
         endpoint: str | None = None,
         session: zenoh.Session | None = None,
         connect_timeout: float | None = None,
+        tls: credentials.Identity | None = None,
     ):
         self.name, self.keys = name, wire.Keys(swarm)
         self.counters = wire.Counters(name)
@@ -276,7 +350,7 @@ class Node:
         if session is None:
             if endpoint is None:
                 raise ValueError(f"node {name}: an endpoint or a session")
-            session = connect(endpoint, connect_timeout)
+            session = connect(endpoint, connect_timeout, tls)
         self.session = session
         self._load = self.session.declare_queryable(
             self.keys.load(name), zenoh.handlers.Callback(self._answer_load, indirect=False)
@@ -300,11 +374,13 @@ class Node:
         with query:
             query.reply(self.keys.proc(self.name), wire.encode(me))
 
-    def listen(self, key: str, tag: Tag, model: type[wire.Message]) -> zenoh.Subscriber:
+    def listen(self, key: str, tag: Tag, model: type[wire.Message], keyed: bool = False) -> zenoh.Subscriber:
+        """Messages on `key` arrive in the inbox as (tag, message); `keyed`: as ((tag, the
+        key each was published on), message), for a receiver that checks who speaks."""
         cls, put = wire.key_class(key), self.inbox.put
 
         def on_sample(s: zenoh.Sample) -> None:
-            put((tag, model, cls, s.payload.to_bytes(), None))
+            put(((tag, str(s.key_expr)) if keyed else tag, model, cls, s.payload.to_bytes(), None))
 
         return self.session.declare_subscriber(key, zenoh.handlers.Callback(on_sample, indirect=False))
 
@@ -440,7 +516,7 @@ def drive(node: Node, core: Core, state: Path | None = None) -> None:
                 case events.Put(key, msg):
                     node.put(key, msg)
                 case events.Subscribe(key, model):
-                    subs[key] = node.listen(key, ("received", key), model)
+                    subs[key] = node.listen(key, "received", model, keyed=True)
                 case events.Unsubscribe(key):
                     subs.pop(key).undeclare()
                 case events.Serve(key, model):
@@ -458,8 +534,8 @@ def drive(node: Node, core: Core, state: Path | None = None) -> None:
                     timers[timer] = time.monotonic() + seconds
                 case events.Disarm(timer):
                     timers.pop(timer, None)
-                case events.Drop(cls, why):
-                    node.counters.dropped(cls, why)
+                case events.Drop(cls, why, sender):
+                    node.counters.dropped(cls, why, sender)
                 case events.Save(name, data) if state is not None:
                     state.mkdir(parents=True, exist_ok=True)
                     (state / f"{name}.tmp").write_bytes(data)
@@ -528,7 +604,7 @@ def run_node(name: str, bus: BusConfig, body: Callable[[Node], None]) -> int:
     signal.signal(signal.SIGTERM, _terminate)
     node = None
     try:
-        node = Node(name, bus.swarm, bus.endpoint(), connect_timeout=bus.connect_timeout)
+        node = Node(name, bus.swarm, bus.endpoint(), connect_timeout=bus.connect_timeout, tls=bus.identity(name))
         body(node)
     except ConnectError as exc:
         if node is not None:
