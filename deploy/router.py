@@ -6,6 +6,13 @@ the code do not change: zenoh routes between the routers.
 
   python -m deploy.router --listen tcp/0.0.0.0:7447                               (first host)
   python -m deploy.router --listen tcp/127.0.0.1:7447 --connect tcp/10.0.0.1:7447  (others)
+  python -m deploy.router --swarm lab --credentials DIR --listen tls/127.0.0.1:7447 --connect tls/10.0.0.1:7447
+
+With `--credentials` (the swarm's directory, transport.credentials; ~/.sirl/<swarm> when a
+tls/ endpoint is given without it) the router takes mutual TLS on its tls/ endpoints with the
+`router` certificate and enforces the swarm's access-control policy (transport.acl) for agent
+ids below `--max-agents`. A router listening beyond loopback without credentials is refused
+unless `--insecure`.
 
 It runs until Ctrl-C or SIGTERM. The router itself is a child process, `sirl-router`, which
 answers `swarmctl ps` of every swarm it routes (a queryable on `sirl/*/proc/router`); this
@@ -27,7 +34,7 @@ import zenoh
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from deploy import supervise
-from transport import bus, cli, wire
+from transport import acl, bus, cli, credentials, wire
 
 RESTART_DELAY_S = 0.2  # between a router's death and its successor: the kernel frees the port
 
@@ -36,11 +43,48 @@ class RouterConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
     listen: str = Field(description="endpoint to listen on, e.g. tcp/0.0.0.0:7447")
     connect: str | None = Field(None, description="another host's router to connect to")
+    swarm: str = Field("swarm", description="with credentials: the swarm whose access-control policy it enforces")
+    credentials: str | None = Field(
+        None,
+        description="the swarm's credentials directory: mutual TLS and access control (default with tls/: ~/.sirl/<swarm>)",
+    )
+    max_agents: int = Field(acl.MAX_AGENTS, ge=1, description="with credentials: agent ids admitted, 0..N-1")
+    insecure: bool = Field(False, description="no credentials although --listen reaches other hosts")
 
     @field_validator("listen", "connect")
     @classmethod
     def _endpoint(cls, endpoint: str | None) -> str | None:
         return None if endpoint is None else bus.check_endpoint(endpoint)
+
+    @field_validator("swarm")
+    @classmethod
+    def _swarm(cls, swarm: str) -> str:
+        return wire.check_swarm(swarm)
+
+    def secured(self) -> bool:
+        return self.credentials is not None or any(e and e.startswith("tls/") for e in (self.listen, self.connect))
+
+
+def security(cfg: RouterConfig) -> tuple[credentials.Identity | None, dict | None]:
+    """The router's identity and access-control block, or (None, None) without credentials;
+    one error line for a missing or bad credential file, or an open router beyond loopback."""
+    if not cfg.secured():
+        if not credentials.on_loopback(cfg.listen) and not cfg.insecure:
+            cli.fail(
+                f"--listen {cfg.listen} reaches other hosts: give --credentials DIR (tls/ endpoints) or --insecure"
+            )
+        return None, None
+    for flag, e in (("--listen", cfg.listen), ("--connect", cfg.connect)):
+        if e is not None and not e.startswith("tls/"):
+            cli.fail(f"{flag} {e}: with credentials every endpoint is tls/")
+    where = cfg.credentials or credentials.default_dir(cfg.swarm)
+    try:
+        creds = credentials.Credentials(where)
+        # with the CA's key here, the routers' certificate also names the address this one listens on
+        me = creds.router(credentials.router_names([cfg.listen])) if creds.has_ca() else creds.identity("router")
+        return me, acl.policy(cfg.swarm, cfg.max_agents)
+    except credentials.CredentialError as exc:
+        cli.fail(str(exc))
 
 
 def answer_proc(started: float):
@@ -60,7 +104,7 @@ def answer_proc(started: float):
     return on_query
 
 
-def serve(cfg: RouterConfig, up, supervisor: int) -> None:
+def serve(cfg: RouterConfig, up, supervisor: int, tls=None, access=None) -> None:
     """The router process: listen (failing at once if the address is taken or not this host's;
     connecting retries, in the background), answer `ps`, and end with its supervisor."""
     bus.watch_launcher(supervisor)
@@ -70,7 +114,7 @@ def serve(cfg: RouterConfig, up, supervisor: int) -> None:
         signal.signal(sig, lambda *_: stop.set())
     zenoh.init_log_from_env_or("off")
     try:
-        session = zenoh.open(bus.router_config([cfg.listen], [cfg.connect] if cfg.connect else []))
+        session = zenoh.open(bus.router_config([cfg.listen], [cfg.connect] if cfg.connect else [], tls, access))
     except zenoh.ZError as exc:
         cli.fail(f"router on {cfg.listen}: {bus.zenoh_reason(exc)}")
     with session:
@@ -83,6 +127,7 @@ def serve(cfg: RouterConfig, up, supervisor: int) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     cfg = bus.parse_config(RouterConfig, argv, "python -m deploy.router", __doc__.split("\n\n")[0])
+    tls, access = security(cfg)  # refused here, before the router starts
     bus.set_title("router-supervisor")
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -92,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         while not stop.is_set():
             up = ctx.Event()
-            router = ctx.Process(target=serve, args=(cfg, up, os.getpid()), name="router")
+            router = ctx.Process(target=serve, args=(cfg, up, os.getpid(), tls, access), name="router")
             router.start()
             while router.is_alive() and not up.wait(0.1) and not stop.is_set():
                 pass

@@ -12,7 +12,10 @@ the virtual agent averages them and broadcasts the new weights after every step;
 checkpoint (OUT/checkpoint.pt) is the project's format, for deploy.evaluate --checkpoint.
 
 With no --connect it starts an embedded zenoh router on 127.0.0.1 and a free port, and writes
-that endpoint where deploy.swarmctl and deploy.load find it. Agents and services are forked
+that endpoint where deploy.swarmctl and deploy.load find it. Every link is mutual TLS with the
+swarm's credentials (made on first use in --credentials, default ~/.sirl/<swarm>; an agent's
+certificate is minted as it is started) under the swarm's access-control policy
+(transport.acl, agent ids below --max-agents); --insecure (loopback only) runs plain tcp. Agents and services are forked
 from a forkserver that imported torch and zenoh but never opened a session (copy-on-write
 memory); each opens its own session after the fork.
 """
@@ -50,7 +53,7 @@ from sim import samples as sample_set  # noqa: E402
 from sim.methods import MethodError  # noqa: E402
 from step.config import ConfigError, NetConfig, SirlConfig  # noqa: E402
 from step.shapes import Shape, ShapeError, load_shape  # noqa: E402
-from transport import bus, checks, cli, wire  # noqa: E402
+from transport import acl, bus, checks, cli, credentials, wire  # noqa: E402
 from world.process import SwarmSpec, WorldConfig, load_plan, swarm_size  # noqa: E402
 
 PRELOAD = [
@@ -116,14 +119,23 @@ class RunConfig(SwarmSpec):
         description=f"serve the live dashboard on 127.0.0.1:PORT ({dashboard.DEFAULT_PORT} "
         "if no PORT is given, 0: a free one; docs/dashboard.md)",
     )
+    insecure: bool = Field(
+        False, description="no credentials: plain tcp, no access control (refused with a --listen beyond loopback)"
+    )
+    max_agents: int = Field(
+        acl.MAX_AGENTS,
+        ge=1,
+        description="with credentials: the agent ids the router admits, 0..N-1 (its policy is fixed when it starts)",
+    )
 
 
 class Children:
     """The processes this launcher forked (through the forkserver), by name."""
 
-    def __init__(self, ctx, endpoint: str, swarm: str):
+    def __init__(self, ctx, endpoint: str, swarm: str, creds: Path | None = None):
         self.ctx = ctx
         self.common = ["--connect", endpoint, "--swarm", swarm, "--connect-timeout", str(CHILD_CONNECT_TIMEOUT_S)]
+        self.common += ["--credentials", str(creds)] if creds is not None else []
         self.procs: dict[str, multiprocessing.Process] = {}
         self.args: dict[str, tuple[str, list[str]]] = {}
         self.ended: set[str] = set()  # exits already seen
@@ -326,6 +338,34 @@ class Prepared:
     agents: int
     checkpoint: str | Path | None
     samples: str | None = None
+    creds: credentials.Credentials | None = None  # None: --insecure, or joining a router over tcp/
+
+
+def secure(cfg: RunConfig, agents: int) -> credentials.Credentials | None:
+    """The swarm's credentials, made in --credentials (default ~/.sirl/<swarm>) on first use;
+    None with --insecure (loopback only) or when joining a router over tcp/. A --listen must
+    then be a tls/ endpoint, named in the router's certificate."""
+    where = Path(cfg.credentials) if cfg.credentials else credentials.default_dir(cfg.swarm)
+    try:
+        if cfg.connect:
+            if not cfg.connect.startswith("tls/"):
+                return None
+            creds = credentials.Credentials(where)
+            if not creds.has_ca():  # the launcher mints its agents' certificates
+                cli.fail(f"credentials: {creds.path(credentials.CA, 'key')}: missing (the launcher mints its agents)")
+            return creds
+        if cfg.insecure:
+            if cfg.listen and (cfg.listen.startswith("tls/") or not credentials.on_loopback(cfg.listen)):
+                cli.fail(f"--insecure: --listen {cfg.listen} is not a tcp/ endpoint on loopback")
+            return None
+        if cfg.listen and not cfg.listen.startswith("tls/"):
+            cli.fail(f"--listen {cfg.listen}: with credentials the router listens on tls/ (or --insecure on loopback)")
+        if agents > cfg.max_agents:
+            cli.fail(f"--max-agents {cfg.max_agents}: the swarm starts with {agents} agents")
+        names = credentials.router_names([cfg.listen] if cfg.listen else [])
+        return credentials.Credentials(where).make(cfg.swarm, names)
+    except credentials.CredentialError as exc:
+        cli.fail(str(exc))
 
 
 def reach(cfg: RunConfig) -> None:
@@ -333,7 +373,7 @@ def reach(cfg: RunConfig) -> None:
     and exit code 2 (Ctrl-C while waiting: 130), before the forkserver or any child starts."""
     assert cfg.connect is not None
     try:
-        bus.connect(cfg.connect, cfg.connect_timeout).close()
+        bus.connect(cfg.connect, cfg.connect_timeout, cfg.identity("tap-launcher")).close()
     except bus.ConnectError as exc:
         cli.fail(str(exc))
     except KeyboardInterrupt:
@@ -347,18 +387,19 @@ def prepare(cfg: RunConfig, console: Console) -> Prepared:
     method.agent_policy(NetConfig())  # refuses a method no single agent can run
     sirl = SirlConfig.load(cfg.config)
     agents = swarm_size(cfg, shape)
+    creds = secure(cfg, agents)
     if cfg.connect:
         reach(cfg)
     if cfg.train:
         samples, fresh = training_files(cfg, sirl, shape, console)
-        return Prepared(shape, sirl, agents, fresh, samples)
+        return Prepared(shape, sirl, agents, fresh, samples, creds)
     ckpt = cfg.checkpoint or method.checkpoint
     if method.learned:
         if ckpt is None:
             raise MethodError(f"--method {cfg.method}: no bundled checkpoint; pass --checkpoint FILE")
         _, _, data = restore(ckpt, cfg.method.lower())
         check_fits(data, sirl, ckpt)
-    return Prepared(shape, sirl, agents, ckpt)
+    return Prepared(shape, sirl, agents, ckpt, creds=creds)
 
 
 class Launcher:
@@ -371,16 +412,24 @@ class Launcher:
         ctx.set_forkserver_preload(PRELOAD)
         multiprocessing.forkserver.ensure_running()  # before any zenoh session exists in this process
         self.started, self.started_at = time.monotonic(), time.time()
+        creds = prep.creds
         if cfg.connect:
-            self.endpoint, self.session = cfg.connect, zenoh.open(bus.client_config(cfg.connect))
-        else:
-            self.endpoint = f"tcp/127.0.0.1:{bus.free_port()}"
-            self.session = zenoh.open(bus.router_config([self.endpoint] + ([cfg.listen] if cfg.listen else [])))
-            bus.write_endpoint(cfg.swarm, self.endpoint)
+            me = cfg.identity("tap-launcher")
+            self.endpoint, self.session = cfg.connect, zenoh.open(bus.client_config(cfg.connect, tls=me))
+        else:  # with credentials: mutual TLS and the swarm's access-control policy (transport.acl)
+            self.endpoint = f"{'tls' if creds else 'tcp'}/127.0.0.1:{bus.free_port()}"
+            self.session = zenoh.open(
+                bus.router_config(
+                    [self.endpoint] + ([cfg.listen] if cfg.listen else []),
+                    tls=creds.identity(credentials.ROUTER) if creds else None,
+                    access=acl.policy(cfg.swarm, cfg.max_agents) if creds else None,
+                )
+            )
+            bus.write_endpoint(cfg.swarm, self.endpoint, creds.dir if creds else None)
         self.state = Path(tempfile.mkdtemp(prefix=f"sirl-{cfg.swarm}-"))  # what restarted services go on from
         self.node = bus.Node("tap-launcher", cfg.swarm, session=self.session)
         self.keys = self.node.keys
-        self.children = Children(ctx, self.endpoint, cfg.swarm)
+        self.children = Children(ctx, self.endpoint, cfg.swarm, creds.dir if creds else None)
         self.run = Run(None if cfg.train else cfg.steps, prep.shape.labeled.shape)
         self.book = load.Book()
         self.memory: dict = {}
@@ -429,6 +478,8 @@ class Launcher:
         return report
 
     def add_agent(self, agent: int) -> None:
+        if self.prep.creds is not None:
+            self.prep.creds.agent(agent)  # its certificate, minted before it starts
         self.children.start(f"agent-{agent}", AGENT, ["--id", str(agent), "--method", self.cfg.method])
 
     def follow(self) -> None:
@@ -479,6 +530,8 @@ class Launcher:
         """Fork `req.count` agents with fresh ids, no more than the grid has free cells for."""
         alive = sum(p.is_alive() for p in self.children.agents().values())
         count = max(0, min(req.count, self.prep.shape.labeled.size - alive))
+        if self.prep.creds is not None:  # the router's policy admits ids below --max-agents only
+            count = max(0, min(count, self.cfg.max_agents - self.next_id))
         if count < req.count:
             self.node.counters.dropped("ctl", "more agents than free cells", "add")
         ids = list(range(self.next_id, self.next_id + count))

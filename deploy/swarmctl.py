@@ -78,6 +78,10 @@ def parser() -> cli.Parser:
         default=bus.CONNECT_TIMEOUT_S,
         help=f"seconds to wait for the router (0: forever; default {bus.CONNECT_TIMEOUT_S:g})",
     )
+    ap.add_argument(
+        "--credentials",
+        help="the swarm's credentials directory, for a tls/ endpoint (default: the local run's, else ~/.sirl/<swarm>)",
+    )
     sub = ap.add_subparsers(dest="op", required=True)
     sub.add_parser("ls", help="list the agents alive")
     ps = sub.add_parser("ps", help="list every process of the swarm")
@@ -92,7 +96,9 @@ def parser() -> cli.Parser:
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     try:
-        cfg = bus.BusConfig(connect=args.connect, swarm=args.swarm, connect_timeout=args.connect_timeout)
+        cfg = bus.BusConfig(
+            connect=args.connect, swarm=args.swarm, connect_timeout=args.connect_timeout, credentials=args.credentials
+        )
     except ValidationError as exc:
         cli.fail(cli.validation_line(exc))
     if args.op == "add" and args.count > 1000:  # wire.AddRequest's bound

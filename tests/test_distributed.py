@@ -277,7 +277,9 @@ def spray(swarm_name: str, rows: int, cols: int) -> None:
 
 
 def test_garbage_on_every_key_is_dropped(swarm):
-    s = swarm(100000, "--record", "--seed", "1", every=10)  # stopped with Ctrl-C after the spray
+    # --insecure: the spray must reach the receivers' own checks (with credentials the router's
+    # access-control policy stops it first: tests/test_security.py)
+    s = swarm(100000, "--record", "--seed", "1", "--insecure", every=10)  # stopped with Ctrl-C after the spray
     s.wait_step(10)
     out = subprocess.run(
         [
