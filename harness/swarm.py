@@ -23,7 +23,7 @@ from sim import methods
 from sim.samples import Samples
 from step.config import SirlConfig
 from step.shapes import Shape
-from transport import events, wire
+from transport import checks, events, wire
 from transport.bus import Core
 from virtual_agent.core import VirtualAgentCore
 from world.core import DEADLINE_S, Plan, World, WorldCore
@@ -33,18 +33,21 @@ START_TIMEOUT_S = 120.0
 
 @dataclass
 class Recorder:
-    """An observer core: every tick, as the launcher sees them."""
+    """An observer core: every tick, as the launcher sees them (and refuses them: transport.checks)."""
 
     keys: wire.Keys
+    shape: tuple[int, int]
     ticks: list[wire.Tick] = field(default_factory=list)
+    clock: checks.Clock = field(default_factory=checks.Clock)
 
     def start(self) -> list[events.Effect]:
         return [events.Subscribe(self.keys.tick(), wire.Tick)]
 
     def handle(self, event: events.Event) -> list[events.Effect]:
         match event:
-            case events.Received(_, wire.Tick() as tick) if not self.ticks or tick.step > self.ticks[-1].step:
-                self.ticks.append(tick)
+            case events.Received(_, wire.Tick() as tick):
+                if (checks.tick(tick, self.shape) or self.clock.take(tick.step)) is True:
+                    self.ticks.append(tick)
         return []
 
     @property
@@ -133,7 +136,7 @@ def build(
     }
     for name, make in services.items():
         bus.add(name, make(False))
-    tap = Recorder(bus.keys)
+    tap = Recorder(bus.keys, shape.labeled.shape)
     bus.add("tap", tap)
     swarm = Swarm(bus, tap, entry.name, services)
     for i in range(agents):

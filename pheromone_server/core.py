@@ -111,4 +111,5 @@ class PheromoneCore:
         if saved is None or (saved.rows, saved.cols) != self.map.labeled.shape:
             return [events.Drop("medium", "a saved map that does not fit this swarm: starting from the initial one")]
         self.map.map, self.map.step = saved.array(), saved.step
+        self.clock = checks.Clock(last=saved.step)
         return []

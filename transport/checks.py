@@ -19,7 +19,7 @@ def tick(t: wire.Tick, shape: tuple[int, int]) -> str | None:
     h, w = shape
     ids, pos = t.arrays()
     if len(ids) != len(pos):
-        return "as many ids as cells"
+        return "not as many ids as cells"
     if len(ids) > h * w:
         return "more agents than cells"
     if len(ids) > 1 and not bool(np.all(np.diff(ids) > 0)):
@@ -42,18 +42,19 @@ def tick(t: wire.Tick, shape: tuple[int, int]) -> str | None:
 class Clock:
     """The step window of a receiver of ticks: a newer step is taken, an older or repeated one
     ignored (not refused: a late copy), and one more than MAX_AHEAD steps ahead refused, unless
-    the next out-of-window tick follows it (a receiver that was cut off, a world restarted far
-    ahead): then the receiver goes on from there. One forged tick cannot move it; the
-    world's own ticks, one after another, always do."""
+    the next out-of-window tick follows it (a receiver that was cut off, one that joins a
+    running swarm, a world restarted far ahead): then the receiver goes on from there, one
+    tick later. One forged tick cannot move it; the world's own ticks, one after another,
+    always do. `last`: the step a receiver restarted from (else a fresh one, before step 0)."""
 
-    def __init__(self, ahead: int = MAX_AHEAD):
-        self.ahead, self.last, self.candidate = ahead, -1, -1
+    def __init__(self, ahead: int = MAX_AHEAD, last: int = -1):
+        self.ahead, self.last, self.candidate = ahead, last, -1
 
     def take(self, step: int) -> bool | str:
         """True: a new step, now the last; False: old, ignore it; a string: refused, why."""
         if step <= self.last:
             return False
-        if self.last < 0 or step <= self.last + self.ahead or step == self.candidate + 1:
+        if step <= self.last + self.ahead or step == self.candidate + 1:
             self.last, self.candidate = step, -1
             return True
         self.candidate = step
