@@ -60,6 +60,17 @@ def totals(loads: list[wire.Load]) -> dict[str, list[int]]:
     return out
 
 
+def refused(loads: list[wire.Load]) -> list[dict]:
+    """Every refusal the processes counted (transport.checks), most frequent first: who
+    refused what, from whom, why, how often. A NaN gradient names its agent here."""
+    rows = []
+    for load in loads:
+        for entry, count in load.refused.items():
+            cls, sender, why = entry.split("|", 2)
+            rows.append({"process": load.process, "class": cls, "sender": sender, "reason": why, "count": count})
+    return sorted(rows, key=lambda r: (-r["count"], r["process"], r["class"], r["sender"]))
+
+
 def difference(now: dict[str, list[int]], before: dict[str, list[int]]) -> dict[str, list[int]]:
     return {cls: [a - b for a, b in zip(row, before.get(cls, [0] * 5))] for cls, row in now.items()}
 

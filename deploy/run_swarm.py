@@ -595,6 +595,7 @@ class Launcher:
             "wall_s": time.monotonic() - self.started,
             "endpoint": self.endpoint,
             "message_load": load.per_agent_step(load.totals(loads), self.book.agent_steps, len(loads)),
+            "refused": load.refused(loads),
             "memory": self.memory,
             "cpu_ms_per_agent_step": 1000 * sum(cpu) / max(run.agent_steps, 1),
             "cpu_s": {

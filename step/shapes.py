@@ -5,6 +5,8 @@ One `--shape` syntax everywhere:
   `mnist:<index>`     a t10k test image: shipped, or read from `--mnist-dir DIR`
   `png:PATH`          the user's own image; a pixel is labeled when its grey level >= 128
   `txt:PATH`          a text grid, `#` labeled and `.` free, one row per line
+  `SPEC@K`            any of these scaled up by the integer K (each cell a K x K block, the
+                      grid K times larger each way: `mnist:1679@3`, 84 x 84, 1,044 agents)
 Every failure raises `ShapeError` with one line saying what and where.
 """
 
@@ -18,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 THRESHOLD = 128
+MAX_SCALE = 8  # `@K`: a 28 x 28 digit up to 224 x 224
 # digit -> t10k index of the paper's shape (docs/design.md §6)
 PAPER_SHAPES = {1: 265, 4: 1679, 2: 1381, 0: 6264, 6: 1458, 8: 7524}
 PAPER_ORDER = (1, 4, 2, 0, 6, 8)
@@ -137,6 +140,13 @@ def _text(path: Path) -> np.ndarray:
 def load_shape(spec: str, mnist_dir: str | Path | None = None) -> Shape:
     """Parse one `--shape` value (see the module docstring)."""
     spec = str(spec).strip()
+    base, at, factor = spec.rpartition("@")
+    if at:
+        if not factor.isdigit() or not 1 <= int(factor) <= MAX_SCALE:
+            raise ShapeError(f"--shape {spec!r}: the scale after @ must be an integer from 1 to {MAX_SCALE}")
+        shape = load_shape(base, mnist_dir)
+        k = int(factor)
+        return validate(Shape(spec, np.kron(shape.labeled, np.ones((k, k), dtype=bool)).astype(bool)))
     kind, _, arg = spec.partition(":")
     if not arg:
         if not spec.isdigit() or int(spec) not in PAPER_SHAPES:

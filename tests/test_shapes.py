@@ -299,3 +299,12 @@ def test_cli_same_seed_same_json(tmp_path: Path) -> None:
     report = json.loads(outs[0])
     assert report["seed"] == 3 and [r["seed"] for r in report["runs"]] == [3, 4]
     assert len(report["runs"][0]["si"]) == 15 and report["target"][1] == ".##..."
+
+
+def test_a_shape_scaled_up_by_an_integer_factor():
+    base, big = load_shape("4"), load_shape("mnist:1679@3")
+    assert big.labeled.shape == (84, 84) and big.agents == 9 * base.agents == 1071
+    assert (big.labeled[::3, ::3] == base.labeled).all() and (big.labeled[1::3, 2::3] == base.labeled).all()
+    for bad in ("4@0", "4@x", "4@9", "4@"):
+        with pytest.raises(ShapeError, match="scale after @"):
+            load_shape(bad)

@@ -456,6 +456,14 @@ class Load(Message):
     counters: dict[str, list[int]]
     refused: dict[str, int] = {}
 
+    @model_validator(mode="after")
+    def _check(self):
+        if any(len(row) != 5 or min(row) < 0 for row in self.counters.values()):
+            raise ValueError("a counter row is not 5 counts")
+        if any(entry.count("|") < 2 or n < 0 for entry, n in self.refused.items()):
+            raise ValueError("a refusal is not class|sender|reason -> count")
+        return self
+
 
 M = TypeVar("M", bound=Message)
 
