@@ -2,6 +2,7 @@
 a table on the terminal and a JSON report with the lower bounds of every start.
 
   python -m deploy.evaluate --method dc --shape 4 --runs 5 --steps 400 --seed 0 --json out/dc4.json
+  python -m deploy.evaluate --method dc --shape 4 --then 1@200 --steps 400     (a change of target)
 """
 
 from __future__ import annotations
@@ -19,30 +20,41 @@ from learning.checkpoint import CheckpointError
 from sim import methods
 from sim.bounds import lower_bounds
 from sim.methods import MethodError, make_policy
-from sim.simulator import Simulator
+from sim.simulator import Simulator, Trajectory
+from step import retarget
 from step.config import ConfigError, SirlConfig
+from step.retarget import Change
 from step.shapes import Shape, ShapeError, load_shape
 from transport import cli
 
 
 def evaluate(
-    method: str, shape: Shape, runs: int, steps: int, seed: int, cfg: SirlConfig, checkpoint: str | Path | None = None
+    method: str,
+    shape: Shape,
+    runs: int,
+    steps: int,
+    seed: int,
+    cfg: SirlConfig,
+    checkpoint: str | Path | None = None,
+    then: list[Change] | None = None,
 ) -> dict:
-    """The report of `runs` runs seeded seed, seed + 1, ...: deterministic in its arguments."""
+    """The report of `runs` runs seeded seed, seed + 1, ...: deterministic in its arguments.
+    With `then` (changes of target, step.retarget) it also tells, per change, the steps to
+    re-form 95 % and 99 % after it."""
     seeds = np.arange(seed, seed + runs)
     sim = Simulator(shape, cfg, seeds)
     start = sim.pos.copy()
-    traj = sim.run(make_policy(method, checkpoint, cfg), steps)
+    traj = sim.run(make_policy(method, checkpoint, cfg), steps, record=bool(then), then=then or ())
     bounds = [lower_bounds(p, shape.labeled) for p in start]
     s95, s99 = traj.steps_to(0.95), traj.steps_to(0.99)
-    return {
+    report = {
         "method": method,
         "shape": shape.name,
         "agents": shape.agents,
         "grid": list(shape.grid),
         "steps": steps,
         "seed": seed,
-        "target": ["".join("#" if c else "." for c in row) for row in shape.labeled],
+        "target": _target(shape.labeled),
         "config": cfg.model_dump(),
         "runs": [
             {
@@ -59,6 +71,32 @@ def evaluate(
         ],
         "lower_bound": {k: [b[k] for b in bounds] for k in ("total_moves", "makespan")},
     }
+    if then:
+        report["changes"] = changes_report(then, traj)
+    return report
+
+
+def _target(labeled: np.ndarray) -> list[str]:
+    return ["".join("#" if c else "." for c in row) for row in labeled]
+
+
+def changes_report(then: list[Change], traj: Trajectory) -> list[dict]:
+    """Per change of target: its step and shape, per run the steps to re-form 95 % and 99 %
+    after it, and the positions just before it (the formation it started from)."""
+    assert traj.frames is not None  # recorded with changes
+    r95, r99 = retarget.reform(traj.si, then, 0.95), retarget.reform(traj.si, then, 0.99)
+    return [
+        {
+            "step": c.step,
+            "shape": c.shape.name,
+            "cells": c.shape.agents,
+            "target": _target(c.shape.labeled),
+            "reform_95": [row[k] for row in r95],
+            "reform_99": [row[k] for row in r99],
+            "positions_before": [traj.frames[i, c.step].tolist() for i in range(len(traj.si))],
+        }
+        for k, c in enumerate(then)
+    ]
 
 
 def summary_table(report: dict, wall_s: float) -> Table:
@@ -68,7 +106,10 @@ def summary_table(report: dict, wall_s: float) -> Table:
     )
     for col in ("seed", "final SI", "steps to 95%", "steps to 99%", "moves", "bound moves", "bound makespan"):
         table.add_column(col, justify="right")
-    for run in report["runs"]:
+    changes = report.get("changes", [])
+    for c in changes:
+        table.add_column(f"re-form 95% after {c['shape']}@{c['step']}", justify="right")
+    for i, run in enumerate(report["runs"]):
         table.add_row(
             str(run["seed"]),
             f"{run['final_si']:.3f}",
@@ -77,6 +118,7 @@ def summary_table(report: dict, wall_s: float) -> Table:
             str(run["total_moves"]),
             str(run["lower_bound"]["total_moves"]),
             str(run["lower_bound"]["makespan"]),
+            *(str(c["reform_95"][i] or "-") for c in changes),
         )
     mean = lambda key: np.mean([r[key] for r in report["runs"]])
     table.add_row(
@@ -87,9 +129,16 @@ def summary_table(report: dict, wall_s: float) -> Table:
         f"{mean('total_moves'):.0f}",
         f"{np.mean(report['lower_bound']['total_moves']):.0f}",
         f"{np.mean(report['lower_bound']['makespan']):.1f}",
+        *(_mean_steps(c["reform_95"]) for c in changes),
         style="bold",
     )
     return table
+
+
+def _mean_steps(steps: list[int | None]) -> str:
+    """Mean over the runs that re-formed, and how many did."""
+    hit = [s for s in steps if s is not None]
+    return f"{np.mean(hit):.1f} ({len(hit)}/{len(steps)})" if hit else f"- (0/{len(steps)})"
 
 
 def parser() -> cli.Parser:
@@ -106,6 +155,12 @@ def parser() -> cli.Parser:
     ap.add_argument("--runs", type=cli.positive, default=5)
     ap.add_argument("--steps", type=cli.positive, default=None, help="default: the config's steps (400)")
     ap.add_argument("--seed", type=cli.natural, default=0)
+    ap.add_argument(
+        "--then",
+        action="append",
+        metavar="SHAPE@STEP",
+        help="change the target to SHAPE from step STEP on (same grid; repeatable, steps increasing)",
+    )
     ap.add_argument("--config", help="JSON file overriding defaults of step.config.SirlConfig")
     ap.add_argument("--json", help="write the report here")
     ap.add_argument("--plot", help="also draw the report's PNGs into this directory")
@@ -119,6 +174,8 @@ def main(argv: list[str] | None = None) -> int:
         cfg = SirlConfig.load(args.config)
         shape = load_shape(args.shape, args.mnist_dir)
         make_policy(args.method, args.checkpoint, cfg)
+        steps = args.steps or cfg.steps
+        then = retarget.schedule(shape, args.then, steps, args.mnist_dir)
         outputs = {"--json": Path(args.json).parent if args.json else None, "--plot": args.plot}
         for option, folder in outputs.items():  # refused before the runs, not after them
             try:
@@ -127,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
             except OSError as exc:
                 raise ValueError(f"{option}: {exc}") from None
         t0 = time.perf_counter()
-        report = evaluate(args.method, shape, args.runs, args.steps or cfg.steps, args.seed, cfg, args.checkpoint)
+        report = evaluate(args.method, shape, args.runs, steps, args.seed, cfg, args.checkpoint, then)
         wall = time.perf_counter() - t0
     except (ShapeError, ConfigError, MethodError, CheckpointError, ValueError) as exc:
         console.print(f"error: {exc}", style="bold red", highlight=False, markup=False, soft_wrap=True)

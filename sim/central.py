@@ -71,20 +71,23 @@ def greedy_fill(pos: np.ndarray, labeled: np.ndarray) -> np.ndarray:
 
 class Oracle:
     """The paper's Oracle: a centre that knows every position assigns each vacancy the
-    nearest free agent (greedy, once at the start) and walks every assigned agent to its
-    cell. When a walker's way is barred by an agent nearer to the walker's cell, the two
-    swap targets when that does not lengthen the plan: a parked agent moves on and the
-    walker takes its place; two walkers facing each other turn back.
+    nearest free agent (greedy, once at the start and again after a change of target) and
+    walks every assigned agent to its cell. When a walker's way is barred by an agent nearer
+    to the walker's cell, the two swap targets when that does not lengthen the plan: a parked
+    agent moves on and the walker takes its place; two walkers facing each other turn back.
     Nearer agents move first (priority -distance), so queues drain front to back."""
 
     neighbourhood: Neighbourhood = "none"
 
     def __init__(self) -> None:
         self.targets: np.ndarray | None = None
+        self.planned: np.ndarray | None = None  # the labeled map the targets fill
 
     def decide(self, view: View) -> tuple[np.ndarray, np.ndarray]:
-        if self.targets is None or view.step == 0:
+        fresh = self.planned is None or not np.array_equal(self.planned, view.labeled)
+        if self.targets is None or view.step == 0 or fresh:  # a new run, or a change of target: plan again
             self.targets = np.stack([greedy_fill(p, view.labeled) for p in view.pos])
+            self.planned = view.labeled
         self._swap_blocked(view)
         delta = self.targets - view.pos
         priority = -np.abs(delta).sum(axis=-1).astype(np.float64)

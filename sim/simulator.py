@@ -9,12 +9,14 @@ functions.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from step import medium, rules
 from step.config import Neighbourhood, SirlConfig
+from step.retarget import Change
 from step.shapes import Shape
 from step.view import Policy, View, random_start, sense
 
@@ -84,11 +86,23 @@ class Simulator:
         priority, action = policy.decide(view)
         return view, priority, action, self.advance(view, priority, action, policy.neighbourhood)
 
-    def run(self, policy: Policy, steps: int, record: bool = False) -> Trajectory:
+    def retarget(self, shape: Shape) -> None:
+        """From the next step on the target is `shape` (same grid; step.retarget): the labeled
+        map is its, and the medium restarts from its initial map (docs/retarget.md)."""
+        if shape.labeled.shape != self.labeled.shape:
+            raise ValueError(f"shape {shape.name}: a {shape.labeled.shape} grid, the swarm's is {self.labeled.shape}")
+        self.shape, self.labeled = shape, shape.labeled
+        self.pheromone = medium.initial_map(self.labeled, len(self.seeds), self.cfg.medium)
+
+    def run(self, policy: Policy, steps: int, record: bool = False, then: Sequence[Change] = ()) -> Trajectory:
+        """`steps` steps with `policy`; each change of `then` applies from its step on."""
         si = np.zeros((len(self.seeds), steps))
         moves = np.zeros(len(self.seeds), dtype=np.int64)
         frames = [self.pos.copy()] if record else []
+        changes = {c.step: c.shape for c in then}
         for t in range(steps):
+            if self.t in changes:
+                self.retarget(changes[self.t])
             out = self.step(policy)[-1]
             si[:, t] = out.si
             moves += out.moved.sum(axis=-1)

@@ -112,9 +112,12 @@ def resolve_moves(
 
 
 def similarity(labeled: np.ndarray, pos: np.ndarray, alive: np.ndarray) -> np.ndarray:
-    """SI per run: agents in the labeled area / alive agents."""
+    """SI per run: labeled cells covered / min(alive agents, labeled cells). With as many agents
+    as cells (the paper's runs) that is agents in the labeled area / agents; after a change of
+    target (step.retarget) or with agents added or killed, SI is 1 when every agent stands in
+    the shape (fewer agents than cells) or every cell is covered (more agents)."""
     inside = on_labeled(labeled, pos) & alive
-    return inside.sum(axis=-1) / np.maximum(alive.sum(axis=-1), 1)
+    return inside.sum(axis=-1) / np.maximum(np.minimum(alive.sum(axis=-1), int(labeled.sum())), 1)
 
 
 def distance(a: np.ndarray, b: np.ndarray, radius: int) -> np.ndarray:

@@ -193,7 +193,10 @@ def test_similarity() -> None:
     labeled = _labeled([(0, 0), (0, 1)], (2, 2))
     pos = np.array([[[0, 0], [0, 1], [1, 0], [1, 1]], [[0, 0], [1, 1], [1, 0], [0, 1]]])
     alive = np.array([[True] * 4, [False, True, True, True]])
-    np.testing.assert_allclose(rules.similarity(labeled, pos, alive), [0.5, 1 / 3])
+    # more agents than the 2 labeled cells: covered cells / 2 (run 0: both; run 1: one)
+    np.testing.assert_allclose(rules.similarity(labeled, pos, alive), [1.0, 0.5])
+    few = np.array([[True, False, False, True]])  # fewer agents than cells: agents inside / agents
+    np.testing.assert_allclose(rules.similarity(_labeled([(0, 0), (0, 1), (1, 0)], (2, 2)), pos[:1], few), [0.5])
     assert rules.similarity(labeled, pos, np.zeros_like(alive)).tolist() == [0.0, 0.0]
 
 
