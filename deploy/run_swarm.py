@@ -5,6 +5,7 @@ virtual agent services, showing the grid and SI live; a JSON report and a PNG at
   python deploy/run_swarm.py --connect tcp/10.0.0.1:7447 --swarm lab ...   (join a network)
   python deploy/run_swarm.py --listen tcp/10.0.0.1:7447 ...                  (hosts join this one)
   python deploy/run_swarm.py --train --rounds 20 --out runs/bus-sirl          (federal training)
+  python deploy/run_swarm.py --shape 4 --then 1@200 --steps 400              (a change of target)
 
 With --train the swarm runs the paper's Algorithm 1 instead of one formation run: the world
 plays the sessions from the sample set, each agent computes the gradient of its own loss, and
@@ -51,6 +52,7 @@ from learning.checkpoint import CheckpointError, check_fits, restore  # noqa: E4
 from sim import methods  # noqa: E402
 from sim import samples as sample_set  # noqa: E402
 from sim.methods import MethodError  # noqa: E402
+from step import retarget  # noqa: E402
 from step.config import ConfigError, NetConfig, SirlConfig  # noqa: E402
 from step.shapes import Shape, ShapeError, load_shape  # noqa: E402
 from transport import acl, bus, checks, cli, credentials, wire  # noqa: E402
@@ -234,9 +236,11 @@ def write_png(path: Path, labeled: np.ndarray, pos: np.ndarray, scale: int = 12)
 class Run:
     """What the launcher sees of the run, from the ticks, for the display and the report."""
 
-    def __init__(self, steps: int | None, shape: tuple[int, int]):
+    def __init__(self, steps: int | None, shape: tuple[int, int], labeled: np.ndarray | None = None):
         self.steps = steps  # None: training, as many as the sessions take
         self.shape, self.clock = shape, checks.Clock()
+        self.labeled = np.zeros(shape, dtype=bool) if labeled is None else labeled  # the target now
+        self.changes: list[dict] = []  # changes of target seen on the ticks: step, shape, cells
         self.si: list[float] = []
         self.moves = 0
         self.agent_steps = 0
@@ -253,6 +257,10 @@ class Run:
             return taken or None
         if tick.step == 0:
             self.t0 = time.monotonic()
+        target = tick.labeled_map(self.shape)
+        if target is not None and not np.array_equal(target, self.labeled):  # a change of target
+            self.labeled = target
+            self.changes.append({"step": tick.step, "shape": tick.target, "cells": int(target.sum())})
         if tick.si is not None:
             self.si.append(tick.si)
             self.moves += tick.moves
@@ -387,6 +395,9 @@ def prepare(cfg: RunConfig, console: Console) -> Prepared:
     method.agent_policy(NetConfig())  # refuses a method no single agent can run
     sirl = SirlConfig.load(cfg.config)
     agents = swarm_size(cfg, shape)
+    if cfg.then and cfg.train:
+        raise ShapeError("--then: a training run keeps its shape")
+    retarget.schedule(shape, [cfg.then] if cfg.then else [], cfg.steps, cfg.mnist_dir)
     creds = secure(cfg, agents)
     if cfg.connect:
         reach(cfg)
@@ -430,7 +441,7 @@ class Launcher:
         self.node = bus.Node("tap-launcher", cfg.swarm, session=self.session)
         self.keys = self.node.keys
         self.children = Children(ctx, self.endpoint, cfg.swarm, creds.dir if creds else None)
-        self.run = Run(None if cfg.train else cfg.steps, prep.shape.labeled.shape)
+        self.run = Run(None if cfg.train else cfg.steps, prep.shape.labeled.shape, prep.shape.labeled)
         self.book = load.Book()
         self.memory: dict = {}
         self.next_id = prep.agents
@@ -452,6 +463,7 @@ class Launcher:
         self.node.listen(self.keys.tick(), "tick", wire.Tick)
         self.node.listen(self.keys.event("*"), "event", wire.Event)
         self.node.serve(self.keys.add(), "add", wire.AddRequest)
+        self.node.serve(self.keys.shape(), "shape", wire.ShapeRequest)
         self.dashboard_port = None if cfg.dashboard is None else cfg.dashboard or bus.free_port()
         if self.dashboard_port is not None:  # first, to see every tick; not restarted: the swarm never needs it
             self.children.start("dashboard", dashboard.ENTRY, ["--port", str(self.dashboard_port)])
@@ -459,6 +471,7 @@ class Launcher:
         world = ["--shape", cfg.shape, "--seed", str(cfg.seed), "--steps", str(cfg.steps), "--agents", str(prep.agents)]
         world += ["--mnist-dir", cfg.mnist_dir] if cfg.mnist_dir else []
         world += ["--config", cfg.config] if cfg.config else []
+        world += ["--then", cfg.then] if cfg.then else []
         world += ["--state-dir", str(self.state / "world")]
         if cfg.train:
             world += ["--train", cfg.method.lower(), "--rounds", str(cfg.rounds), "--samples", str(prep.samples)]
@@ -498,6 +511,8 @@ class Launcher:
                     self.supervise()
                 if item is not None and item[0] == "add":
                     self.on_add(*item[1])
+                elif item is not None and item[0] == "shape":
+                    self.on_shape(*item[1])
                 elif item is not None and item[0] == "event":
                     ev = item[1]
                     self.note(ev.kind, id=ev.id, at=ev.step, cell=[ev.row, ev.col])
@@ -540,6 +555,27 @@ class Launcher:
             self.add_agent(i)
         self.node.reply(query, self.keys.add(), wire.Added(ids=ids))
 
+    def on_shape(self, query, req: wire.ShapeRequest) -> None:
+        """`swarmctl shape SPEC`: the shape read here (this host's files and --mnist-dir),
+        refused unless it lies on the swarm's grid, then asked of the world (ctl/target), which
+        answers the step it applies from; its answer, or why not, goes back to swarmctl."""
+        try:
+            shape = load_shape(req.spec, self.cfg.mnist_dir)
+            retarget.fits(self.prep.shape, shape)
+        except ShapeError as exc:
+            answer = wire.Retargeted(error=str(exc))
+        else:
+            if self.cfg.train:
+                replies = [wire.Retargeted(error="a training run keeps its shape")]
+            else:
+                replies = self.node.get(self.keys.target(), wire.Target.of(shape), wire.Retargeted, timeout=5.0)
+            answer = replies[0] if replies else wire.Retargeted(error="the world did not answer")
+        if answer.error is None:
+            self.note("retarget", shape=answer.shape, cells=answer.cells, at=answer.step)
+        else:
+            self.node.counters.dropped("ctl", "a change of target refused", "shape")
+        self.node.reply(query, self.keys.shape(), answer)
+
     def on_tick(self, tick: wire.Tick) -> None:
         run, children = self.run, self.children
         if (why := run.tick(tick, self.cfg.record)) is not None:
@@ -573,7 +609,7 @@ class Launcher:
                 )
             self.before_load = (now, self.run.agent_steps)
         assert self.live is not None  # not quiet
-        self.live.update(render(self.prep.shape.labeled, tick, line), refresh=True)
+        self.live.update(render(self.run.labeled, tick, line), refresh=True)
         self.shown = time.monotonic()
 
     def report(self, interrupted: bool, ended: str = "finished") -> dict:
@@ -609,7 +645,10 @@ class Launcher:
             "started_at": self.started_at,
             "timeline": self.timeline,
             "restarts": {name: b.total for name, b in self.budgets.items()},
+            "changes": run.changes,
         }
+        if run.changes:  # the target the final positions are scored on
+            out["final_target"] = ["".join("#" if c else "." for c in row) for row in run.labeled]
         if cfg.record:
             out["positions"] = run.positions
         if cfg.train:
@@ -672,9 +711,11 @@ def main(argv: list[str] | None = None) -> int:
         Console(stderr=True).print(f"error: {exc}", style="bold red", highlight=False, markup=False, soft_wrap=True)
         return 2
     path = write_report(cfg, report)
-    shape = load_shape(cfg.shape, cfg.mnist_dir)
+    labeled = load_shape(cfg.shape, cfg.mnist_dir).labeled
+    if "final_target" in report:  # after a change of target
+        labeled = np.array([[c == "#" for c in row] for row in report["final_target"]], dtype=bool)
     pos = np.array([p[1:] for p in report["final_positions"]], dtype=np.int64).reshape(-1, 2)
-    write_png(path.with_suffix(".png"), shape.labeled, pos)
+    write_png(path.with_suffix(".png"), labeled, pos)
     ml = report["message_load"]
     si = f"{report['final_si']:.4f}" if report["final_si"] is not None else "-"
     console.print(

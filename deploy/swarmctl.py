@@ -4,8 +4,10 @@
   python -m deploy.swarmctl --swarm NAME ps [--json] every process: role, id, pid, host, state, last seen
   python -m deploy.swarmctl --swarm NAME add 5       the launcher forks 5 agents with fresh ids
   python -m deploy.swarmctl --swarm NAME kill 17 18  those agents exit (their cells are freed)
+  python -m deploy.swarmctl --swarm NAME shape 1     the target becomes shape 1 from the next step
 
-`add` asks the launcher that runs the swarm (run_swarm.py); `kill` asks the agent itself, so
+`add` and `shape` ask the launcher that runs the swarm (run_swarm.py; `shape` reads SPEC on
+the launcher's host, which asks the world: docs/retarget.md); `kill` asks the agent itself, so
 it works for agents on any machine; `ps` asks every process (each answers `proc/<name>`
 itself, transport.wire.Proc) and lists, as `silent`, agents whose liveliness token is up but
 that did not answer (frozen, or swamped). `--connect` defaults to the local run's endpoint file.
@@ -88,6 +90,8 @@ def parser() -> cli.Parser:
     ps.add_argument("--json", action="store_true", help="a JSON list of objects instead of a table")
     add = sub.add_parser("add", help="add agents")
     add.add_argument("count", type=cli.positive)
+    shape = sub.add_parser("shape", help="change the target shape (same grid) from the next step on")
+    shape.add_argument("spec", help="4 | mnist:<index> | png:PATH | txt:PATH, read on the launcher's host")
     kill = sub.add_parser("kill", help="stop agents by id")
     kill.add_argument("ids", type=cli.natural, nargs="+")
     return ap
@@ -122,6 +126,15 @@ def main(argv: list[str] | None = None) -> int:
                 print("added " + " ".join(map(str, r.ids)))
                 if len(r.ids) < args.count:
                     status.append(f"add: {args.count - len(r.ids)} not added: the grid has no free cell for them")
+        elif args.op == "shape":
+            answers = node.get(node.keys.shape(), wire.ShapeRequest(spec=args.spec), wire.Retargeted, timeout=10.0)
+            if not answers:
+                status.append(f"no launcher of swarm {args.swarm!r} answered")
+            for a in answers:
+                if a.error is not None:
+                    status.append(f"shape {args.spec}: {a.error}")
+                else:
+                    print(f"target {a.shape} ({a.cells} cells) from step {a.step}")
         else:
             for agent in args.ids:
                 killed = node.get(node.keys.kill(agent), wire.Empty(), wire.Killed, timeout=3.0)

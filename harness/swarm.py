@@ -9,7 +9,7 @@ deploy/run_swarm.py starts as processes, with the faults a test chooses.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -22,6 +22,7 @@ from pheromone_server.core import PheromoneCore
 from sim import methods
 from sim.samples import Samples
 from step.config import SirlConfig
+from step.retarget import Change
 from step.shapes import Shape
 from transport import checks, events, wire
 from transport.bus import Core
@@ -69,6 +70,30 @@ class Recorder:
 
 
 @dataclass
+class Retargeter:
+    """An operator core: on the tick of step `at` it asks the world to change the target to
+    `shape` (ctl/target, as the launcher does for `swarmctl shape`); `answer` is the reply."""
+
+    keys: wire.Keys
+    shape: Shape
+    at: int
+    answer: wire.Retargeted | None = None
+    asked: bool = False
+
+    def start(self) -> list[events.Effect]:
+        return [events.Subscribe(self.keys.tick(), wire.Tick)]
+
+    def handle(self, event: events.Event) -> list[events.Effect]:
+        match event:
+            case events.Received(_, wire.Tick() as tick) if tick.step >= self.at and not self.asked:
+                self.asked = True
+                return [events.Ask(self.keys.target(), wire.Target.of(self.shape), wire.Retargeted)]
+            case events.Answered(_, wire.Retargeted() as answer):
+                self.answer = answer
+        return []
+
+
+@dataclass
 class Swarm:
     """The bus, the world's state and the recorder of one harness run."""
 
@@ -111,10 +136,11 @@ def build(
     bus_seed: int = 0,
     step_deadline: float = DEADLINE_S,
     evict_after: int = 3,
+    then: Sequence[Change] = (),
 ) -> Swarm:
     """A swarm as run_swarm.py starts it: the services, then agents 0..agents-1. A learned
     method's virtual agent serves `checkpoint` (default: the bundled one; a training run
-    starts from fresh nets seeded by `seed`)."""
+    starts from fresh nets seeded by `seed`); `then`, changes of target on schedule."""
     cfg = cfg or SirlConfig()
     entry = methods.get(method)
     agents = agents or shape.agents
@@ -125,9 +151,9 @@ def build(
     path = Path(checkpoint) if checkpoint else None
 
     def world(resume: bool) -> WorldCore:
-        state = World(shape.labeled, seed, agents, steps, plan, evict_after)
-        clock = bus.saved.get(("world", "clock"))
-        return WorldCore(state, info, bus.keys, START_TIMEOUT_S, step_deadline, resume, clock)
+        state = World(shape.labeled, seed, agents, steps, plan, evict_after, then)
+        clock, target = bus.saved.get(("world", "clock")), bus.saved.get(("world", "target"))
+        return WorldCore(state, info, bus.keys, START_TIMEOUT_S, step_deadline, resume, clock, target)
 
     services: dict[str, Callable[[bool], Core]] = {
         "world": world,

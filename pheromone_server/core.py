@@ -6,7 +6,8 @@ and on every tick t >= 1 applies step.medium.update once with the cells of that 
 positions after the moves of step t - 1): deposits, diffusion, decay. It then pushes to every
 agent of the tick its candidate window of step t, step.grid.windows(step.medium.candidates(...)),
 on `sense/<id>`: one message per agent and step. A tick that carries a pheromone map (the
-start of a training session) replaces the map instead.
+start of a training session) replaces the map instead; one that carries a labeled map other
+than its own (a change of target) restarts it from that shape's initial map.
 """
 
 from __future__ import annotations
@@ -38,8 +39,11 @@ class PheromoneMap:
             raise ValueError(f"tick {tick.step}: a position lies off the {self.labeled.shape} grid")
         occupied = rules.occupancy(*rules.one_run(pos), self.labeled.shape) != rules.EMPTY
         restart = tick.pheromone_map(self.labeled.shape)
+        target = tick.labeled_map(self.labeled.shape)
         if restart is not None:
             self.map = restart
+        elif target is not None and not np.array_equal(target, self.labeled):
+            self.retarget(target)  # the medium of the new target, as the simulator's retarget
         elif tick.step >= 1:
             self.map = medium.update(self.map, occupied, self.labeled, self.cfg.medium)
         cand = medium.candidates(self.map, occupied)
@@ -47,6 +51,13 @@ class PheromoneMap:
         self.windows = {int(i): w for i, w in zip(ids, win)}
         self.step = tick.step
         return True
+
+    def retarget(self, labeled: np.ndarray) -> None:
+        """A change of target (docs/retarget.md): the medium restarts from the new shape's
+        initial map, instead of the update of this tick (the old shape's traces would be
+        attractors outside the new one, and its empty cells must be advertised)."""
+        self.labeled = labeled
+        self.map = medium.initial_map(labeled, 1, self.cfg.medium)
 
     def window(self, agent: int) -> wire.Window | None:
         """An agent's window of the current step; None for an agent not in its tick."""

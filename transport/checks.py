@@ -15,7 +15,8 @@ MAX_AHEAD = 10  # a tick more steps ahead than this is believed only when the ne
 
 
 def tick(t: wire.Tick, shape: tuple[int, int]) -> str | None:
-    """Cells on the grid, ids ascending (so each once), one agent per cell, a medium that fits."""
+    """Cells on the grid, ids ascending (so each once), one agent per cell, a medium and a
+    labeled map (after a change of target) that fit."""
     h, w = shape
     ids, pos = t.arrays()
     if len(ids) != len(pos):
@@ -36,6 +37,18 @@ def tick(t: wire.Tick, shape: tuple[int, int]) -> str | None:
             return "a medium with negative or non-finite values"
     if t.si is not None and not 0.0 <= t.si <= 1.0:
         return "SI outside [0, 1]"
+    if t.labeled is not None and len(t.labeled) != wire.packed_size(h, w):
+        return "a labeled map that does not fit the grid"
+    return None
+
+
+def target(t: wire.Target, shape: tuple[int, int]) -> str | None:
+    """A change of target: a labeled map of the swarm's grid (the schema checked its size
+    against its own rows and cols) with at least one labeled cell."""
+    if (t.rows, t.cols) != tuple(shape):
+        return "a target on another grid"
+    if not t.labeled_map().any():
+        return "a target with no labeled cell"
     return None
 
 

@@ -96,6 +96,14 @@ class Keys:
     def add(self) -> str:
         return f"{self.base}/ctl/add"
 
+    def shape(self) -> str:
+        """swarmctl -> the launcher: a change of target (ShapeRequest -> Retargeted)."""
+        return f"{self.base}/ctl/shape"
+
+    def target(self) -> str:
+        """The launcher -> the world: the new labeled map (Target -> Retargeted)."""
+        return f"{self.base}/ctl/target"
+
     def kill(self, agent: int | str) -> str:
         return f"{self.base}/ctl/kill/{agent}"
 
@@ -219,11 +227,25 @@ class Session(Message):
     t: int = Field(0, ge=0)
 
 
+def packed_size(rows: int, cols: int) -> int:
+    """Bytes of np.packbits of a (rows, cols) bool map."""
+    return (rows * cols + 7) // 8
+
+
+def unpack_map(data: bytes, grid: tuple[int, int]) -> np.ndarray:
+    """The (rows, cols) bool map of np.packbits bytes (sized: ValueError if they do not fit)."""
+    _sized(data, np.uint8, packed_size(*grid), "labeled")
+    return np.unpackbits(np.frombuffer(data, np.uint8))[: grid[0] * grid[1]].reshape(grid).astype(bool)
+
+
 class Tick(Message):
     """Start of step `step` and result of step - 1: the ids and cells of all agents placed.
-    v2: `session` and `pheromone` (the medium a training session starts from)."""
+    v2: `session` and `pheromone` (the medium a training session starts from).
+    v3: `labeled` and `target`, on every tick from the first change of target on (the
+    labeled map the step is decided on, and its shape's name; docs/retarget.md): a receiver
+    whose map differs takes it, so one lost tick delays nobody's change for more than a step."""
 
-    v: Literal[2] = 2
+    v: Literal[3] = 3
     step: int = Field(ge=0)
     ids: bytes  # int32, ascending
     pos: bytes  # int16 (n, 2) row, col in the order of ids
@@ -232,6 +254,8 @@ class Tick(Message):
     done: bool = False  # the run is over: nobody acts on this tick
     session: Session | None = None
     pheromone: bytes | None = None  # float64 (rows, cols): the medium restarts from this map
+    labeled: bytes | None = None  # np.packbits of the (rows, cols) target, after a change of target
+    target: str | None = Field(None, max_length=4096)  # the name of that target's shape
 
     @model_validator(mode="after")
     def _check(self):
@@ -239,6 +263,10 @@ class Tick(Message):
         _sized(self.ids, IDS, n, "ids")
         _sized(self.pos, POS, 2 * n, "pos")
         return self
+
+    def labeled_map(self, grid: tuple[int, int]) -> np.ndarray | None:
+        """The target of this step when it changed during the run, else None (the info's)."""
+        return None if self.labeled is None else unpack_map(self.labeled, grid)
 
     def pheromone_map(self, grid: tuple[int, int]) -> np.ndarray | None:
         if self.pheromone is None:
@@ -410,6 +438,49 @@ class AddRequest(Message):
 class Added(Message):
     v: Literal[1] = 1
     ids: list[int]
+
+
+class ShapeRequest(Message):
+    """swarmctl -> the launcher: change the target to this `--shape` spec (read on the
+    launcher's host: its files and --mnist-dir)."""
+
+    v: Literal[1] = 1
+    spec: str = Field(min_length=1, max_length=4096)
+
+
+class Target(Message):
+    """The launcher -> the world: the labeled map the swarm forms from the next step on."""
+
+    v: Literal[1] = 1
+    shape: str = Field(max_length=4096)
+    rows: int = Field(gt=0, le=4096)
+    cols: int = Field(gt=0, le=4096)
+    labeled: bytes  # np.packbits of the (rows, cols) bool map
+    step: int | None = Field(None, ge=0)  # the step it applies from: set in what the world saves
+
+    @model_validator(mode="after")
+    def _check(self):
+        _sized(self.labeled, np.uint8, packed_size(self.rows, self.cols), "labeled")
+        return self
+
+    @classmethod
+    def of(cls, shape: Shape) -> Target:
+        rows, cols = shape.grid
+        return cls(shape=shape.name, rows=rows, cols=cols, labeled=np.packbits(shape.labeled).tobytes())
+
+    def labeled_map(self) -> np.ndarray:
+        return unpack_map(self.labeled, (self.rows, self.cols))
+
+
+class Retargeted(Message):
+    """The answer to a change of target: the step it applies from and the new shape's cells,
+    or why it was refused (`error`, one line)."""
+
+    v: Literal[1] = 1
+    step: int | None = Field(None, ge=0)
+    shape: str = Field("", max_length=4096)
+    cells: int = Field(0, ge=0)
+    error: str | None = Field(None, max_length=4096)
 
 
 class Killed(Message):

@@ -24,7 +24,7 @@ without acting (wire.Session).
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,6 +32,7 @@ import numpy as np
 from learning.training import round_draw
 from sim.samples import Samples
 from step import rng, rules
+from step.retarget import Change
 from step.sessions import Kind, Phase
 from step.view import random_start
 from transport import checks, events, wire
@@ -54,9 +55,20 @@ class World:
     """The world's state machine, free of any transport (tested in-process)."""
 
     def __init__(
-        self, labeled: np.ndarray, seed: int, agents: int, steps: int, plan: Plan | None = None, evict_after: int = 3
+        self,
+        labeled: np.ndarray,
+        seed: int,
+        agents: int,
+        steps: int,
+        plan: Plan | None = None,
+        evict_after: int = 3,
+        then: Sequence[Change] = (),
     ):
         self.labeled, self.seed, self.agents, self.steps, self.plan = labeled, seed, agents, steps, plan
+        # changes of target (docs/retarget.md): step -> (labeled map, shape name); `then` and live ones
+        self.changes: dict[int, tuple[np.ndarray, str]] = {c.step: (c.shape.labeled, c.shape.name) for c in then}
+        self.applied = -1  # the step of the last change applied
+        self.target: str | None = None  # the name of the target after a change, None before any
         self.evict_after = evict_after
         self.misses: dict[int, int] = {}  # agent -> steps running it missed the deadline
         self.evicted: set[int] = set()  # removed for missing deadlines: never placed again
@@ -82,6 +94,20 @@ class World:
     def acting(self) -> bool:
         """Agents act on the current tick (not the learn-only end of a session)."""
         return self.running and not (self.session is not None and self.session.phase == Phase.LEARN)
+
+    def retarget(self, labeled: np.ndarray, name: str) -> int:
+        """A change of target asked while the swarm runs: it applies from the next tick (whose
+        step is returned) and replaces a scheduled one of that step."""
+        step = self.t + 1
+        self.changes[step] = (labeled, name)
+        return step
+
+    def _change_target(self) -> None:
+        """Apply the newest change due by now (a restarted world may have jumped past several)."""
+        due = [s for s in self.changes if self.applied < s <= self.t]
+        if due:
+            self.applied = max(due)
+            self.labeled, self.target = self.changes[self.applied]
 
     def join(self, agent: int) -> None:
         if agent not in self.pos and agent not in self.evicted:
@@ -143,6 +169,7 @@ class World:
         self.t += 1
         pheromone, si = None, self.si[-1] if self.si else None
         if self.plan is None:
+            self._change_target()
             self.finished = self.t >= self.steps
             start = (
                 {i: (int(self.start[i][0]), int(self.start[i][1])) for i in range(self.agents)} if self.t == 0 else {}
@@ -173,6 +200,8 @@ class World:
             done=not self.running,
             session=self.session,
             pheromone=pheromone,
+            labeled=None if self.target is None else np.packbits(self.labeled).tobytes(),
+            target=self.target,
         )
         return tick, events
 
@@ -254,22 +283,28 @@ class WorldCore:
         step_deadline: float,
         resume: bool = False,
         clock: bytes | None = None,
+        target: bytes | None = None,
     ):
         """With `resume` it takes over a running swarm (a restart): it starts from the cells the
         members announce, and `clock` (what it saved: the last step it published), never from
-        the start cells."""
+        the start cells; `target` (what it saved: the last live change of target) is applied
+        again from its step."""
         self.world, self.info, self.keys = world, info, keys
         self.start_timeout, self.step_deadline, self.resume = start_timeout, step_deadline, resume
         self.clock = int(clock) if clock is not None and clock.strip().isdigit() else -1
         self.announced: dict[int, tuple[int, tuple[int, int]]] = {}  # agent -> (step, cell)
         self.tokens: dict[int, int] = {}  # member -> the pid of its token: only that token counts
         self.gathering = False
+        saved = wire.decode(wire.Target, target, "ctl", wire.Counters("restore")) if target is not None else None
+        if saved is not None and saved.step is not None and saved.rows * saved.cols == world.labeled.size:
+            world.changes[saved.step] = (saved.labeled_map(), saved.shape)
 
     def start(self) -> list[events.Effect]:
         k = self.keys
         return [
             *([events.Arm("gather", RESUME_S)] if self.resume else []),
             events.Serve(k.info(), wire.Empty),
+            events.Serve(k.target(), wire.Target),
             events.Subscribe(k.intent(), wire.Intent),
             events.Subscribe(k.announce(), wire.Announce),
             events.Watch(k.alive_agents()),
@@ -283,6 +318,8 @@ class WorldCore:
         match event:
             case events.Asked(key, _, query) if key == self.keys.info():
                 out.append(events.Answer(query, key, self.info))
+            case events.Asked(key, wire.Target() as target, query) if key == self.keys.target():
+                out += self._retarget(query, target)
             case events.Presence(key, alive):
                 out += self._presence(key, alive)
             case events.Received(key, wire.Intent() as intent):
@@ -311,6 +348,25 @@ class WorldCore:
             world.resolve()
             out += self._publish()
         return out
+
+    def _retarget(self, query, target: wire.Target) -> list[events.Effect]:
+        """A change of target from the launcher (ctl/target): refused if it does not fit the
+        grid or comes with no run to change (training, or over); else it applies from the next
+        tick, which carries the new labeled map (docs/retarget.md). Saved, so that a restarted
+        world applies it again."""
+        world, key = self.world, self.keys.target()
+        why = checks.target(target, world.labeled.shape)
+        if why is None and world.plan is not None:
+            why = "a training run keeps its shape"
+        if why is None and world.finished:
+            why = "the run is over"
+        if why is not None:
+            return [events.Drop("ctl", why, "launcher"), events.Answer(query, key, wire.Retargeted(error=why))]
+        labeled = target.labeled_map()
+        step = world.retarget(labeled, target.shape)
+        saved = target.model_copy(update={"step": step})
+        answer = wire.Retargeted(step=step, shape=target.shape, cells=int(labeled.sum()))
+        return [events.Save("target", wire.encode(saved)), events.Answer(query, key, answer)]
 
     def _presence(self, key: str, alive: bool) -> list[events.Effect]:
         """A member is the first token of its id; another token of that id (a forgery, or a
@@ -342,6 +398,8 @@ class WorldCore:
         out: list[events.Effect] = []
         while True:
             tick, evs = self.world.next_tick()
+            if tick.target is not None and tick.labeled != self.info.labeled:  # a late joiner's info: the new target
+                self.info = self.info.model_copy(update={"shape": tick.target, "labeled": tick.labeled})
             out += [events.Put(self.keys.event(ev.kind), ev) for ev in evs]
             out += [events.Put(self.keys.tick(), tick), events.Save("clock", str(tick.step).encode())]
             if self.world.acting:

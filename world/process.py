@@ -12,6 +12,7 @@ from pydantic import Field
 from learning.learned import VARIANTS
 from learning.training import sessions
 from sim import samples as sample_set
+from step import retarget
 from step.config import ConfigError, SirlConfig
 from step.shapes import Shape, ShapeError, load_shape
 from transport import bus, cli, wire
@@ -27,6 +28,9 @@ class SwarmSpec(bus.BusConfig):
     steps: int = Field(400, ge=1, description="steps to run")
     agents: int | None = Field(None, ge=1, description="initial swarm size (default: the shape's cells)")
     config: str | None = Field(None, description="JSON file overriding step.config.SirlConfig")
+    then: str | None = Field(
+        None, description="changes of target, SHAPE@STEP[,SHAPE@STEP...]: the shape from that step on (same grid)"
+    )
 
 
 class WorldConfig(SwarmSpec):
@@ -73,11 +77,16 @@ def make_core(cfg: WorldConfig, keys: wire.Keys) -> WorldCore:
     sirl = SirlConfig.load(cfg.config)
     agents = swarm_size(cfg, shape)
     plan = load_plan(cfg, sirl, shape.labeled, agents) if cfg.train else None
-    world = World(shape.labeled, cfg.seed, agents, cfg.steps, plan, cfg.evict_after)
+    then = retarget.schedule(shape, [cfg.then] if cfg.then else [], cfg.steps, cfg.mnist_dir)
+    if then and plan is not None:
+        raise ValueError("--then: a training run keeps its shape")
+    world = World(shape.labeled, cfg.seed, agents, cfg.steps, plan, cfg.evict_after, then)
     info = wire.Info.of(shape, cfg.seed, agents, cfg.steps, sirl)
-    clock = Path(cfg.state_dir) / "clock" if cfg.state_dir else None
-    saved = clock.read_bytes() if clock is not None and clock.is_file() else None
-    return WorldCore(world, info, keys, cfg.start_timeout, cfg.step_deadline, cfg.resume, saved)
+    state = Path(cfg.state_dir) if cfg.state_dir else None
+    clock, target = (
+        (state / name).read_bytes() if state and (state / name).is_file() else None for name in ("clock", "target")
+    )
+    return WorldCore(world, info, keys, cfg.start_timeout, cfg.step_deadline, cfg.resume, clock, target)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,100 @@
+"""A change of target over real processes and a real zenoh router on 127.0.0.1
+(docs/retarget.md): `run_swarm.py --then` on schedule and `swarmctl shape` live make the same
+moves as the simulator across the change, step for step (tests/test_distributed.py's harness)."""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pytest
+from test_distributed import Swarm, frames_of
+from test_retarget import SEVEN
+
+from sim.methods import make_policy
+from sim.simulator import Simulator
+from step.config import SirlConfig
+from step.retarget import Change
+from step.shapes import load_shape
+
+
+def seven_file(tmp_path) -> str:
+    path = tmp_path / "seven.txt"
+    path.write_text("\n".join("".join("#" if c else "." for c in row) for row in SEVEN.labeled))
+    return f"txt:{path}"
+
+
+@pytest.fixture
+def swarm(tmp_path):
+    made = []
+
+    def start(steps, *extra, every=5):
+        made.append(Swarm(tmp_path, steps, *extra, every=every))
+        return made[-1]
+
+    yield start
+    for s in made:
+        s.kill_all()
+
+
+def simulated(shape: str, seed: int, steps: int, method: str, then: list[Change]):
+    sim = Simulator(load_shape(shape), SirlConfig(), [seed])
+    return sim.run(make_policy(method), steps, record=True, then=then)
+
+
+def assert_same(report: dict, traj) -> None:
+    frames = frames_of(report)
+    assert len(frames) == traj.frames.shape[1]
+    for t, f in enumerate(frames):
+        np.testing.assert_array_equal(f, traj.frames[0, t], err_msg=f"step {t}")
+    np.testing.assert_array_equal(report["si"], traj.si[0])
+    assert report["total_moves"] == traj.moves[0]
+
+
+@pytest.mark.parametrize("method", ["dc", "sirl"])
+def test_a_scheduled_change_equals_the_simulator(swarm, tmp_path, method):
+    seven = seven_file(tmp_path)
+    s = swarm(40, "--record", "--seed", "2", "--method", method, "--then", f"{seven}@15")
+    report = s.finish()
+    assert_same(report, simulated(s.shape, 2, 40, method, [Change(15, load_shape(seven))]))
+    assert report["changes"] == [{"step": 15, "shape": seven, "cells": 14}]
+    assert report["final_target"][1] == ".#######.."
+
+
+def test_a_live_change_equals_the_simulator(swarm, tmp_path):
+    """swarmctl shape asks the launcher, which asks the world: the answer names the step the
+    new target applies from, and the run equals the simulator's with that change."""
+    seven = seven_file(tmp_path)
+    s = swarm(100000, "--record", "--seed", "3", "--insecure", every=5)  # ctl/shape: --insecure until the ACL has it
+    s.wait_step(10)
+    said = s.ctl("shape", seven)
+    m = re.match(r"target (\S+) \(14 cells\) from step (\d+)", said)
+    assert m is not None and m.group(1) == seven, said
+    step = int(m.group(2))
+    s.wait_step(step + 30)
+    report = s.interrupt(snapshot=False)
+    frames = frames_of(report)
+    traj = simulated(s.shape, 3, len(frames) - 1, "dc", [Change(step, load_shape(seven))])
+    for t, f in enumerate(frames):
+        np.testing.assert_array_equal(f, traj.frames[0, t], err_msg=f"step {t} (change at {step})")
+    assert report["changes"] == [{"step": step, "shape": seven, "cells": 14}]
+    assert any(e["kind"] == "retarget" and e["at"] == step for e in report["timeline"])
+
+
+def test_a_change_onto_another_grid_is_refused(swarm, tmp_path):
+    s = swarm(100000, "--insecure", every=5)
+    s.wait_step(3)
+    import subprocess
+
+    from test_distributed import PY, ROOT
+
+    out = subprocess.run(
+        [PY, "-m", "deploy.swarmctl", "--swarm", s.name, "shape", "4"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert out.returncode == 1 and "shape 4: shape 4: a 28x28 grid; this swarm runs on 10x10" in out.stderr
+    report = s.interrupt(snapshot=False)
+    assert report["changes"] == []
