@@ -2,6 +2,8 @@
 loopback and its own zenoh router (docs/design.md §4). Host A runs run_swarm.py, whose embedded router
 also listens on A's veth address; host B runs `python -m deploy.router` connected to it, and
 three agents connected to B's router. Nothing leaves the machine: the link is a private veth.
+Every link is mutual TLS with the swarm's credentials (one directory, which the namespaces share
+as hosts would share copies), under the swarm's access-control policy.
 
 Needs root and iproute2 (`ip netns`); skipped where they are missing.
 """
@@ -20,6 +22,8 @@ from pathlib import Path
 
 import pytest
 from test_distributed import SMALL
+
+from transport.credentials import Credentials
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
@@ -93,6 +97,15 @@ def three_hosts():
     yield from make_hosts(3)
 
 
+def credentials(tmp_path: Path, name: str, agents) -> list[str]:
+    """The swarm's credentials, with the certificates of the agents started by hand (run_swarm
+    mints its own), and the option that hands them to a process."""
+    made = Credentials(tmp_path / "creds").make(name, ["10.78.0.1", "10.78.1.1"])
+    for i in agents:
+        made.agent(i)
+    return ["--credentials", str(made.dir)]
+
+
 def listed(ns: str, name: str) -> set[int]:
     """Agent ids swarmctl sees, run from host `ns`."""
     out = subprocess.run(
@@ -109,9 +122,11 @@ def test_swarm_spans_two_hosts(hosts, tmp_path):
     a, b, start = hosts
     (tmp_path / "small.txt").write_text(SMALL)
     name, report_path = f"m{uuid.uuid4().hex[:6]}", tmp_path / "report.json"
+    creds = credentials(tmp_path, name, (100, 101, 102))
     swarm = start(
         a,
         "deploy/run_swarm.py",
+        *creds,
         "--swarm",
         name,
         "--shape",
@@ -125,15 +140,27 @@ def test_swarm_spans_two_hosts(hosts, tmp_path):
         "--every",
         "5",
         "--listen",
-        f"tcp/{A_IP}:{PORT}",
+        f"tls/{A_IP}:{PORT}",
         "--report",
         str(report_path),
     )
-    start(b, "-m", "deploy.router", "--listen", f"tcp/127.0.0.1:{PORT}", "--connect", f"tcp/{A_IP}:{PORT}")
+    start(b, "-m", "deploy.router", "--listen", f"tls/127.0.0.1:{PORT}", "--connect", f"tls/{A_IP}:{PORT}",
+          "--swarm", name, *creds)  # fmt: skip
     remote = {
         i: start(
-            b, "-m", "agent", "--connect", f"tcp/127.0.0.1:{PORT}", "--swarm", name, "--id", str(i), "--method", "dc"
-        )
+            b,
+            "-m",
+            "agent",
+            "--connect",
+            f"tls/127.0.0.1:{PORT}",
+            "--swarm",
+            name,
+            "--id",
+            str(i),
+            "--method",
+            "dc",
+            *creds,
+        )  # fmt: skip
         for i in (100, 101, 102)
     }
 
@@ -163,17 +190,19 @@ def test_a_cut_host_link_leaves_the_other_hosts_going(three_hosts, tmp_path):
     (a, b, c), start, link = three_hosts
     (tmp_path / "small.txt").write_text(SMALL)
     name, report_path = f"m{uuid.uuid4().hex[:6]}", tmp_path / "report.json"
+    creds = credentials(tmp_path, name, (100, 101, 200, 201))
     swarm = start(
         a, "deploy/run_swarm.py", "--swarm", name, "--shape", f"txt:{tmp_path / 'small.txt'}", "--method", "dc",
         "--steps", "100000", "--record", "--quiet", "--every", "1000", "--report", str(report_path),
-        "--listen", f"tcp/0.0.0.0:{PORT}",
+        "--listen", f"tls/0.0.0.0:{PORT}", *creds,
     )  # fmt: skip
     remote = {}
     for host, hub, ids in ((b, "10.78.0.1", (100, 101)), (c, "10.78.1.1", (200, 201))):
-        start(host, "-m", "deploy.router", "--listen", f"tcp/127.0.0.1:{PORT}", "--connect", f"tcp/{hub}:{PORT}")
+        start(host, "-m", "deploy.router", "--listen", f"tls/127.0.0.1:{PORT}", "--connect", f"tls/{hub}:{PORT}",
+              "--swarm", name, *creds)  # fmt: skip
         for i in ids:
-            remote[i] = start(host, "-m", "agent", "--connect", f"tcp/127.0.0.1:{PORT}", "--swarm", name,
-                              "--id", str(i), "--method", "dc")  # fmt: skip
+            remote[i] = start(host, "-m", "agent", "--connect", f"tls/127.0.0.1:{PORT}", "--swarm", name,
+                              "--id", str(i), "--method", "dc", *creds)  # fmt: skip
     deadline = time.monotonic() + 120
     while not {100, 101, 200, 201} <= listed(a, name):
         assert swarm.poll() is None and time.monotonic() < deadline, swarm.stderr.read() if swarm.poll() else "late"
@@ -219,15 +248,28 @@ def test_a_killed_host_router_is_restarted_and_its_agents_rejoin(hosts, tmp_path
     a, b, start = hosts
     (tmp_path / "small.txt").write_text(SMALL)
     name, report_path = f"m{uuid.uuid4().hex[:6]}", tmp_path / "report.json"
+    creds = credentials(tmp_path, name, (100, 101, 102))
     swarm = start(
         a, "deploy/run_swarm.py", "--swarm", name, "--shape", f"txt:{tmp_path / 'small.txt'}", "--method", "dc",
         "--steps", "100000", "--record", "--quiet", "--every", "1000", "--report", str(report_path),
-        "--listen", f"tcp/{A_IP}:{PORT}",
+        "--listen", f"tls/{A_IP}:{PORT}", *creds,
     )  # fmt: skip
-    router = start(b, "-m", "deploy.router", "--listen", f"tcp/127.0.0.1:{PORT}", "--connect", f"tcp/{A_IP}:{PORT}")
+    router = start(b, "-m", "deploy.router", "--listen", f"tls/127.0.0.1:{PORT}", "--connect", f"tls/{A_IP}:{PORT}",
+                   "--swarm", name, *creds)  # fmt: skip
     remote = {
         i: start(
-            b, "-m", "agent", "--connect", f"tcp/127.0.0.1:{PORT}", "--swarm", name, "--id", str(i), "--method", "dc"
+            b,
+            "-m",
+            "agent",
+            "--connect",
+            f"tls/127.0.0.1:{PORT}",
+            "--swarm",
+            name,
+            "--id",
+            str(i),
+            "--method",
+            "dc",
+            *creds,
         )  # fmt: skip
         for i in (100, 101, 102)
     }
