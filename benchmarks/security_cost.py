@@ -84,7 +84,7 @@ def router_cost(creds, link: str, size: int, puts: int = 20000, trips: int = 200
 
     base, tls = "sirl/bench", link == "tls"
     ep = f"{link}/127.0.0.1:{bus.free_port()}"
-    block = acl.policy("bench", size, per_agent=True) if size else None
+    block = acl.policy("bench", size) if size else None
     t0 = time.perf_counter()
     router = zenoh.open(bus.router_config([ep], tls=creds.identity("router") if tls else None, access=block))
     start_s = time.perf_counter() - t0

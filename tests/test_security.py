@@ -103,9 +103,7 @@ def probe(directory: str, foreign: str, max_agents: int) -> None:
 
     creds, results = Credentials(directory), {}
     ep = f"tls/127.0.0.1:{bus.free_port()}"
-    router = zenoh.open(
-        bus.router_config([ep], tls=creds.identity("router"), access=acl.policy(SWARM, max_agents, per_agent=True))
-    )
+    router = zenoh.open(bus.router_config([ep], tls=creds.identity("router"), access=acl.policy(SWARM, max_agents)))
     base = f"sirl/{SWARM}"
 
     def opens(config) -> bool:
@@ -225,7 +223,7 @@ def test_only_the_world_ticks_and_only_the_operator_controls(probed):
 
 
 def test_the_policy_covers_the_ids_it_is_made_for():
-    block = acl.policy("lab", 5, per_agent=True)
+    block = acl.policy("lab", 5)
     assert block["default_permission"] == "deny"
     agents = [s["id"] for s in block["subjects"] if s["id"].startswith("agent-")]
     assert agents == [f"agent-{i}" for i in range(5)]

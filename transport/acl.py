@@ -9,10 +9,10 @@ subject may not make is dropped there and reaches nobody. What each may do, on
 | subject | put | subscribe | query | queryable and reply | liveliness |
 |---|---|---|---|---|---|
 | `agent-<i>` | `intent/<i>`, `coord/*/*/<i>`, `grad/<i>`, `announce/<i>` | `tick`, `sense/<i>`, `coord/**`, `event/left`, `weights`, `ctl/stop` | `info`, `weights/latest` | `load/agent-<i>`, `proc/agent-<i>`, `ctl/kill/<i>` | token `alive/agent/<i>/*`; watch `alive/service/*` |
-| `world` | `tick`, `event/*` | `intent/**`, `announce/**`, `ctl/stop` | - | `info`, its load/proc | token `alive/service/world`; watch `alive/agent/**` |
+| `world` | `tick`, `event/*` | `intent/**`, `announce/**`, `ctl/stop` | - | `info`, `ctl/target`, its load/proc | token `alive/service/world`; watch `alive/agent/**` |
 | `pheromone_server` | `sense/*` | `tick`, `ctl/stop` | `info` | its load/proc | token `alive/service/pheromone_server` |
 | `virtual_agent` | `weights` | `tick`, `grad/**`, `event/**`, `ctl/stop` | `info` | `weights/latest`, its load/proc | token `alive/service/virtual_agent` |
-| `operator` | `ctl/stop` | `tick`, `event/**`, `ctl/stop` | `ctl/**`, `info`, `weights/latest`, `load/*`, `proc/*` | `ctl/add`, the taps' load/proc | watch and ask `alive/**` |
+| `operator` | `ctl/stop` | `tick`, `event/**`, `ctl/stop` | `ctl/**`, `info`, `weights/latest`, `load/*`, `proc/*` | `ctl/add`, `ctl/shape`, the taps' load/proc | watch and ask `alive/**` |
 | `observer` | - | `tick`, `event/**`, `ctl/stop` | `info`, `load/*`, `proc/*` | the taps' load/proc | watch and ask `alive/**` |
 | `router` | everything (the links between the routers of a swarm's hosts) | | | | |
 
@@ -22,15 +22,10 @@ some subject was allowed to send, to a subscription or query that subject was al
 The policy is static (zenoh reads it once, when the router starts), so it names every agent
 id a swarm may use: ids 0 .. max_agents-1 (run_swarm's and deploy.router's `--max-agents`).
 An agent with a larger id holds a valid certificate but may do nothing.
-
-Until the per-agent keys land (transport.wire.Keys.intent with an agent argument), agents put
-on the shared `intent`, `coord/<r>/<c>`, `grad` and `announce`: `per_agent=None` follows
-whichever layout transport.wire has.
 """
 
 from __future__ import annotations
 
-import inspect
 from typing import Any
 
 from transport import wire
@@ -50,11 +45,6 @@ MAX_AGENTS = 1024  # default bound on agent ids (docs: the policy's size against
 TAPS = ("tap-launcher", "tap-ctl", "tap-load", "tap-dashboard")  # observers' node names (their load/proc)
 
 
-def per_agent_keys() -> bool:
-    """Whether transport.wire gives each agent its own intent key (the per-agent layout)."""
-    return len(inspect.signature(wire.Keys.intent).parameters) > 1
-
-
 def _rule(rid: str, messages: list[str], keys: list[str], flows: tuple[str, ...] = ("ingress",)) -> dict:
     return {"id": rid, "permission": "allow", "flows": list(flows), "messages": messages, "key_exprs": keys}
 
@@ -64,13 +54,10 @@ def _own(base: str, names: list[str]) -> list[str]:
     return [f"{base}/{kind}/{n}" for n in names for kind in ("load", "proc")]
 
 
-def agent_rules(base: str, agent: int, per_agent: bool) -> list[dict]:
+def agent_rules(keys: wire.Keys, agent: int) -> list[dict]:
     """The rules only agent `agent` has: its own keys."""
-    a, name = str(agent), f"agent-{agent}"
-    if per_agent:
-        puts = [f"{base}/intent/{a}", f"{base}/coord/*/*/{a}", f"{base}/grad/{a}", f"{base}/announce/{a}"]
-    else:  # shared keys: the receivers' checks are all that tell agents apart there
-        puts = [f"{base}/intent", f"{base}/coord/*/*", f"{base}/grad", f"{base}/announce"]
+    base, a, name = keys.base, str(agent), f"agent-{agent}"
+    puts = [keys.intent(agent), keys.coord("*", "*", agent), keys.grad(agent), keys.announce(agent)]
     serve = [*_own(base, [name]), f"{base}/ctl/kill/{a}"]
     return [
         _rule(f"{name}/put", ["put"], puts),
@@ -80,10 +67,10 @@ def agent_rules(base: str, agent: int, per_agent: bool) -> list[dict]:
     ]
 
 
-def policy(swarm: str, max_agents: int = MAX_AGENTS, per_agent: bool | None = None) -> dict[str, Any]:
+def policy(swarm: str, max_agents: int = MAX_AGENTS) -> dict[str, Any]:
     """The `access_control` block of a router of `swarm` that admits agents 0..max_agents-1."""
-    base = f"{wire.ROOT}/{wire.check_swarm(swarm)}"
-    per_agent = per_agent_keys() if per_agent is None else per_agent
+    keys = wire.Keys(swarm)
+    base = keys.base
     watch = ["declare_liveliness_subscriber", "liveliness_query"]
     serve = ["declare_queryable", "reply"]
     sub = ["declare_subscriber"]
@@ -102,7 +89,7 @@ def policy(swarm: str, max_agents: int = MAX_AGENTS, per_agent: bool | None = No
         # world
         _rule("world/put", ["put"], [f"{base}/tick", f"{base}/event/*"]),
         _rule("world/sub", sub, [f"{base}/intent/**", f"{base}/announce/**", stop]),
-        _rule("world/serve", serve, [f"{base}/info", *_own(base, ["world"])]),
+        _rule("world/serve", serve, [keys.info(), keys.target(), *_own(base, ["world"])]),
         _rule("world/watch", watch, [f"{base}/alive/agent/**"]),
         _rule("world/token", ["liveliness_token"], [f"{base}/alive/service/world"]),
         # pheromone server
@@ -124,7 +111,7 @@ def policy(swarm: str, max_agents: int = MAX_AGENTS, per_agent: bool | None = No
         _rule("observer/watch", watch, [f"{base}/alive/**"]),
         _rule("operator/put", ["put"], [stop]),
         _rule("operator/query", ["query"], [f"{base}/ctl/**", f"{base}/weights/latest"]),
-        _rule("operator/serve", serve, [f"{base}/ctl/add"]),
+        _rule("operator/serve", serve, [keys.add(), keys.shape()]),  # the launcher's, with --connect
     ]
     agents = [f"agent-{i}" for i in range(max_agents)]
     subjects = [{"id": s, "cert_common_names": [s]} for s in ("router", *wire_roles(), *agents)]
@@ -150,7 +137,7 @@ def policy(swarm: str, max_agents: int = MAX_AGENTS, per_agent: bool | None = No
         },
     ]
     for i in range(max_agents):
-        own = agent_rules(base, i, per_agent)
+        own = agent_rules(keys, i)
         rules += own
         policies.append({"id": f"agent-{i}", "rules": [r["id"] for r in own], "subjects": [f"agent-{i}"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
