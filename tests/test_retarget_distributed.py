@@ -65,7 +65,7 @@ def test_a_live_change_equals_the_simulator(swarm, tmp_path):
     """swarmctl shape asks the launcher, which asks the world: the answer names the step the
     new target applies from, and the run equals the simulator's with that change."""
     seven = seven_file(tmp_path)
-    s = swarm(100000, "--record", "--seed", "3", "--insecure", every=5)  # ctl/shape: --insecure until the ACL has it
+    s = swarm(100000, "--record", "--seed", "3", every=5)  # with credentials: the policy lets ctl/shape, ctl/target
     s.wait_step(10)
     said = s.ctl("shape", seven)
     m = re.match(r"target (\S+) \(14 cells\) from step (\d+)", said)

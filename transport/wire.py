@@ -53,7 +53,7 @@ class Keys:
 
     # what an agent says is under its own id (the access-control policy lets each speak only
     # for itself: docs/security.md); the receivers subscribe to the wildcard
-    def coord(self, row: int, col: int, agent: int | str = "*") -> str:
+    def coord(self, row: int | str, col: int | str, agent: int | str = "*") -> str:
         """The priority of the agent on cell (row, col)."""
         return f"{self.base}/coord/{row}/{col}/{agent}"
 
