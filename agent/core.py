@@ -98,6 +98,15 @@ class AgentLogic:
         self.block = rules.around(occ, np.array([[self.pos]]))  # agent ids, (1, 1, 9)
         return True
 
+    def take_target(self, tick: wire.Tick) -> bool:
+        """A change of target (docs/retarget.md): from a tick that carries a labeled map other
+        than this agent's, that map is its labeled map; True when it changed."""
+        target = tick.labeled_map(self.labeled.shape)
+        if target is None or np.array_equal(target, self.labeled):
+            return False
+        self.labeled = target
+        return True
+
     def perceive(self, window: np.ndarray) -> View:
         """What the agent knows this step: attractor, neighbours, state (step.view.perceive).
         Draws use (seed, id, step), or in a training session (its seed, id, its t)."""
@@ -347,6 +356,7 @@ class AgentCore:
         k, logic = self.keys, self._logic()
         if not (self.sensing or self.view is not None or self.listening_for) and self.ticks:
             tick = self.ticks.popleft()
+            logic.take_target(tick)  # a change of target applies from its tick on
             placed = logic.on_tick(tick)
             self.absent = 0 if placed or tick.done else self.absent + 1
             if self.absent >= FORGOTTEN_AFTER and self.was_placed:
