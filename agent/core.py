@@ -61,6 +61,7 @@ class AgentLogic:
         self.tick: wire.Tick | None = None
         self.pos: tuple[int, int] | None = None
         self.block = np.empty(0)
+        self.occupied = np.zeros((1, *self.labeled.shape), dtype=bool)  # cells holding an agent, from the tick
         self.gone: set[int] = set()
         self.heard: dict[tuple[int, int], tuple[float, tuple[int, int] | None]] = {}  # (step, id) -> priority, cell
         self.where: dict[int, tuple[int, int]] = {}  # neighbour waited for -> the cell the tick places it on
@@ -96,6 +97,7 @@ class AgentLogic:
         index = rules.occupancy(*rules.one_run(pos), self.labeled.shape)
         occ = np.where(index != rules.EMPTY, ids[np.maximum(index, 0)], rules.EMPTY)
         self.block = rules.around(occ, np.array([[self.pos]]))  # agent ids, (1, 1, 9)
+        self.occupied = occ != rules.EMPTY  # (1, H, W): View.perceived takes its window
         return True
 
     def take_target(self, tick: wire.Tick) -> bool:
@@ -120,6 +122,7 @@ class AgentLogic:
             window=window[None, None],
             labeled=self.labeled,
             cfg=self.cfg,
+            occupied=self.occupied,
         )
 
     def decide(self, view: View, coordinated: bool) -> wire.Coord:

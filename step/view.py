@@ -46,6 +46,7 @@ class View:
     state: np.ndarray  # (R, N, 7) float32
     radius: int
     window: np.ndarray | None = None  # (R, N, side, side) candidate pheromone, as sensed
+    taken: np.ndarray | None = None  # (R, N, side, side) bool: the window's cells that hold an agent
 
     @classmethod
     def perceived(
@@ -60,14 +61,19 @@ class View:
         labeled,
         cfg: SirlConfig,
         alive=None,
+        occupied=None,
         occ=None,
         pheromone=None,
     ) -> View:
         """The view of agents that sense `block` (R, N, 9, rules.around) and `window`
         (R, N, side, side, candidate pheromone) at `pos` (R, N, 2) on the map `labeled`:
-        their labeled bit, then `perceive`. `alive` defaults to every agent; `occ` and
+        their labeled bit, then `perceive`. `occupied` (R, H, W) bool, the cells that hold
+        an agent in this step's positions (an agent process has them from the tick), gives
+        `taken`, each agent's window of it (cells off the grid read False; the agent's own
+        cell True); only `sirl-w` reads it. `alive` defaults to every agent; `occ` and
         `pheromone`, the whole world, only the in-process backend has."""
         alive = np.ones(np.shape(pos)[:2], dtype=bool) if alive is None else alive
+        taken = None if occupied is None else windows(occupied, pos, cfg.sensing.radius, fill=False)
         inside = rules.on_labeled(labeled, pos)
         target, has, nbrs, state = perceive(step, seeds, ids, pos, alive, block, inside, window, cfg)
         return cls(
@@ -87,6 +93,7 @@ class View:
             state=state,
             radius=cfg.sensing.radius,
             window=window,
+            taken=taken,
         )
 
     def uniform(self, stream: int) -> np.ndarray:
@@ -120,7 +127,8 @@ def perceive(step: int, seeds, ids, pos, alive, block, inside, window, cfg: Sirl
 
 def sense(step, seeds, ids, pos, alive, occ, labeled, pheromone, cfg: SirlConfig) -> View:
     """Every alive agent's view of this step, from the whole world (in-process backend)."""
-    window = windows(medium.candidates(pheromone, occ != rules.EMPTY), pos, cfg.sensing.radius)
+    occupied = occ != rules.EMPTY
+    window = windows(medium.candidates(pheromone, occupied), pos, cfg.sensing.radius)
     return View.perceived(
         step=step,
         seeds=seeds,
@@ -131,6 +139,7 @@ def sense(step, seeds, ids, pos, alive, occ, labeled, pheromone, cfg: SirlConfig
         labeled=labeled,
         cfg=cfg,
         alive=alive,
+        occupied=occupied,
         occ=occ,
         pheromone=pheromone,
     )
