@@ -111,6 +111,8 @@ class LearnedPolicy:
             action = np.argmax(rounded(logits), axis=-1)
             if self.variant.stigmergy:  # nothing to approach: the state says only (0, 0)
                 lost = ~view.has_attractor
+                if self.variant.window:  # unless its window gives it a path (to the lookout)
+                    lost &= ~window.features(view).guided()
                 action = np.where(lost & view.inside, rules.STOP, np.where(lost, random_actions(view), action))
         else:
             action = sample_actions(logits, view)

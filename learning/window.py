@@ -2,20 +2,26 @@
 its reward.
 
 Everything comes from the fields an agent process has (step.view.View.perceived): its cell,
-its 3x3 block of neighbours, its candidate window (the pheromone of the free cells around it,
-radius 12) and the labeled map. It never reads View.occ or View.pheromone (None in an agent
-process). With no diffusion a labeled cell always holds pheromone, so in the window a
-labeled cell with pheromone is free (a *vacancy*) and one without is taken.
+its 3x3 block of neighbours, the occupancy of its window of radius 12 (`View.taken`: which
+cells hold an agent; an agent process has every position from the tick) and the labeled
+map. It never reads View.occ or View.pheromone (None in an agent process). A labeled cell of
+the window that holds no agent is a *vacancy*; an unlabeled one that holds an agent, an
+agent *waiting* outside the shape.
 
 Two fields give the agent a direction:
-  - the path distance D from a cell to the nearest vacancy of the window, walking only
-    over cells the agent believes free (unlabeled cells, vacancies; taken labeled cells and
-    the occupied cells of its block are walls), computed for the agents outside the shape:
-    the detour round a stroke that the 7-number state cannot see;
-  - the depth of a labeled cell: its path distance, through labeled cells, to the unlabeled
-    region outside the shape (the one that reaches the grid's border). An agent inside the
-    shape that steps into a deeper neighbouring vacancy carries that vacancy one cell
-    toward the outside agents; never the other way round.
+  - outside the shape, the path distance D from a cell to a vacancy, walking over the cells
+    it believes free (the empty unlabeled cells and vacancies of the window, the unlabeled
+    cells beyond it), within the radius of the vacancies (in sight of them all the way).
+    The vacancies aimed at are those no other waiting agent of the window is nearer to
+    (Manhattan), the nearest of all where there are none; with no such path, a path through
+    the waiting agents (they move), then one assuming the labeled cells beyond the window
+    free; an agent that sees no vacancy walks to the *lookout*, the cells outside the shape
+    from which the window holds the whole shape;
+  - inside the shape, next to a vacancy: the path distance to the waiting agents of the
+    window (walking outside the shape and shifting through it both cost a cell). An agent
+    that steps into a vacancy farther from them than its own cell carries that vacancy one
+    cell toward them; where it sees none waiting, toward the outside by depth (path distance
+    through labeled cells to the unlabeled region that reaches the border).
 
 The reward pays the change of these potentials, so a step there and back earns nothing and
 costs two moves.
@@ -26,17 +32,20 @@ from __future__ import annotations
 from functools import lru_cache
 
 import numpy as np
+from scipy import ndimage
 
 from step import rules
 from step.config import SirlConfig
+from step.grid import windows
 from step.view import View
 
-FAR = 255  # path distance of a cell from which no vacancy of the window can be reached
+FAR = 255  # path distance of a cell from which no goal can be reached
 DEPTH_SCALE = 4.0  # depth of the own cell, in the input, over this many cells
 PATH_SCALE = 12.0  # path distance of the own cell, in the input, over this many cells
+CROWD_SCALE = 12.0  # vacancies and agents waiting outside in the window, in the input, over this many
 _FOUR = [(-1, 0), (0, 1), (1, 0), (0, -1)]  # Up, Right, Down, Left (step.rules)
 _CORNERS = [0, 2, 6, 8]  # diagonal cells of the 3x3 block
-SIZE = 7 + 5 * 4 + 4 + 4
+SIZE = 7 + 5 * 4 + 6 + 4 + 2
 
 
 @lru_cache(maxsize=32)
@@ -105,43 +114,44 @@ def path_distance(free: np.ndarray, source: np.ndarray, until: np.ndarray | None
     return dist
 
 
-def _map(labeled: np.ndarray, pos: np.ndarray, window: np.ndarray, block: np.ndarray):
-    """What B agents at `pos` (B, 2) believe of the whole grid: (free, vacancy, unknown), (B, H, W).
-    Vacancies are the labeled cells of their window with pheromone; free are the unlabeled
-    cells anywhere and those vacancies, less the occupied cells of the 3x3 block. A labeled
-    cell beyond the window, whose state the agent does not know, is `unknown`."""
+def _map(labeled: np.ndarray, pos: np.ndarray, taken: np.ndarray):
+    """What B agents at `pos` (B, 2) believe of the whole grid, from their window's occupancy
+    `taken` (B, side, side): (free, passable, vacancy, unknown, waiting), each (B, H, W).
+    Vacancies are the labeled cells of the window that hold no agent. `free` are the cells
+    of the window that hold no agent and are unlabeled or vacant, and the unlabeled cells
+    beyond it; `passable` ignores the agents on unlabeled cells (they move). A labeled cell
+    beyond the window, whose state the agent does not know, is `unknown`. `waiting` are the
+    unlabeled cells of the window that hold an agent (other than the agent itself)."""
     h, w = labeled.shape
-    side = window.shape[-1]
+    side = taken.shape[-1]
     radius = side // 2
     b = np.arange(len(pos))[:, None, None]
     span = np.arange(side)
     rows, cols = pos[:, 0, None, None] + span[None, :, None], pos[:, 1, None, None] + span[None, None, :]
-    seen = np.zeros((len(pos), h + 2 * radius, w + 2 * radius), dtype=bool)
-    seen[b, rows, cols] = window > 0
-    seen_any = np.zeros_like(seen)
-    seen_any[b, rows, cols] = True
-    vacancy = seen[:, radius : radius + h, radius : radius + w] & labeled
-    free = ~labeled | vacancy
-    free = np.broadcast_to(free, vacancy.shape).copy()
-    taken = (block != rules.EMPTY).reshape(-1, 3, 3)
-    taken[:, 1, 1] = False
-    pad = np.pad(free, ((0, 0), (1, 1), (1, 1)))
-    pad[
-        b, pos[:, 0, None, None] + np.arange(3)[None, :, None], pos[:, 1, None, None] + np.arange(3)[None, None, :]
-    ] &= ~taken
-    free = pad[:, 1:-1, 1:-1]
-    unknown = ~seen_any[:, radius : radius + h, radius : radius + w] & labeled
-    return free, vacancy, unknown
+    held = np.zeros((len(pos), h + 2 * radius, w + 2 * radius), dtype=bool)
+    held[b, rows, cols] = taken
+    seen = np.zeros_like(held)
+    seen[b, rows, cols] = True
+    held = held[:, radius : radius + h, radius : radius + w]
+    seen = seen[:, radius : radius + h, radius : radius + w]
+    held[np.arange(len(pos)), pos[:, 0], pos[:, 1]] = False  # its own cell
+    vacancy = seen & labeled & ~held
+    passable = ~labeled | vacancy
+    free = passable & ~held
+    unknown = ~seen & labeled
+    waiting = held & ~labeled
+    return free, passable, vacancy, unknown, waiting
 
 
 class Features:
     """The neighbourhood of every agent of a view, (R, N, ...), computed once per view."""
 
     def __init__(self, view: View):
-        if view.window is None:
-            raise ValueError("sirl-w needs the candidate window in the view (View.perceived)")
-        labeled, pos, window = view.labeled, view.pos, view.window
+        if view.taken is None:
+            raise ValueError("sirl-w needs the occupancy of the window in the view (View.perceived, occupied=)")
+        labeled, pos, taken = view.labeled, view.pos, view.taken
         h, w = labeled.shape
+        radius = taken.shape[-1] // 2
         depth = depth_map(labeled)
         four = np.array(_FOUR)
         cells = pos[..., None, :] + four  # (R, N, 4, 2)
@@ -154,26 +164,79 @@ class Features:
         self.depth = depth[pos[..., 0], pos[..., 1]].astype(np.float64)
         self.depth4 = np.where(self.lab4, depth[cr, cc], 0).astype(np.float64)
         self.inside = view.inside
-        # path distance of the own cell and the four neighbours (agents outside the shape)
+        # the crowd of the window: vacancies and agents waiting outside the shape
+        inner = taken.copy()
+        inner[..., radius, radius] = False
+        win_lab = _window_labels(labeled, pos, radius)
+        self.vacancies = (win_lab & ~taken).sum(axis=(-2, -1)).astype(np.float64)
+        self.waiting = (~win_lab & inner).sum(axis=(-2, -1)).astype(np.float64)
+        # outside the shape: path distance of the own cell and the four neighbours to a vacancy
         self.dist = np.full(pos.shape[:2], float(FAR))
         self.dist4 = np.full((*pos.shape[:2], 4), float(FAR))
-        self.hope = np.zeros(pos.shape[:2], dtype=bool)
+        self.claim = np.zeros(pos.shape[:2], dtype=bool)  # a vacancy it is the nearest waiting agent to
+        self.kind = np.zeros(
+            pos.shape[:2], dtype=np.int64
+        )  # 0 none, 1 a free path, 2 through agents, 3 hoped, 4 to the lookout
         r, a = np.nonzero(view.alive & ~view.inside)
         if r.size:
-            free, vacancy, unknown = _map(labeled, pos[r, a], window[r, a], view.block[r, a])
-            d = path_distance(free, vacancy, until=pos[r, a])
+            free, passable, vacancy, unknown, waiting = _map(labeled, pos[r, a], taken[r, a])
+            at = pos[r, a]
             b = np.arange(r.size)
-            # no path over cells known to be free: assume the labeled cells beyond the window free
-            stuck = (d[b, pos[r, a, 0], pos[r, a, 1]] == FAR) & vacancy.any(axis=(1, 2))
-            if stuck.any():
-                d[stuck] = path_distance(free[stuck] | unknown[stuck], vacancy[stuck], until=pos[r, a][stuck])
-            self.hope[r, a] = stuck
-            self.dist[r, a] = d[b, pos[r, a, 0], pos[r, a, 1]]
-            pad = np.pad(d, ((0, 0), (1, 1), (1, 1)), constant_values=FAR)
-            self.dist4[r, a] = np.stack(
-                [pad[b, pos[r, a, 0] + 1 + dr, pos[r, a, 1] + 1 + dc] for dr, dc in _FOUR], axis=-1
+            # the vacancies no other agent waiting in the window is nearer to (Manhattan)
+            theirs = _taxicab(~waiting)
+            mine = np.abs(np.arange(h)[None, :, None] - at[:, 0, None, None]) + np.abs(
+                np.arange(w)[None, None, :] - at[:, 1, None, None]
             )
+            claimed = vacancy & (mine <= theirs)
+            self.claim[r, a] = claimed.any(axis=(1, 2))
+            target = np.where(self.claim[r, a][:, None, None], claimed, vacancy)
+            side = (1, 2 * radius + 1, 2 * radius + 1)
+            # paths to vacancies keep within the radius of the vacancies (in sight of them all the
+            # way: a detour out of sight would be given up half way)
+            near = ndimage.maximum_filter(target, size=side, mode="constant")
+            d = path_distance(free & near, target, until=at)
+            kind = np.where(d[b, at[:, 0], at[:, 1]] < FAR, 1, 0)
+            everywhere = ndimage.maximum_filter(vacancy, size=side, mode="constant")
+            lookout = np.broadcast_to(_lookout(labeled, radius), free.shape)
+            always = np.ones(len(at), dtype=bool)
+            # no path to the vacancies it is the nearest to: one to any vacancy, round the agents
+            # of the window, then through them (they move), then assuming the labeled cells
+            # beyond the window free; else to where it would see the whole shape
+            for k, walk, goal in (
+                (1, free & everywhere, vacancy),
+                (2, passable & everywhere, vacancy),
+                (3, (passable | unknown) & everywhere, vacancy),
+                (4, free, lookout),
+                (4, passable, lookout),
+            ):
+                stuck = (kind == 0) & always
+                if stuck.any():
+                    d[stuck] = path_distance(walk[stuck], goal[stuck], until=at[stuck])
+                    kind[stuck] = np.where(d[stuck, at[stuck, 0], at[stuck, 1]] < FAR, k, 0)
+            self.kind[r, a] = kind
+            self.dist[r, a] = d[b, at[:, 0], at[:, 1]]
+            pad = np.pad(d, ((0, 0), (1, 1), (1, 1)), constant_values=FAR)
+            self.dist4[r, a] = np.stack([pad[b, at[:, 0] + 1 + dr, at[:, 1] + 1 + dc] for dr, dc in _FOUR], axis=-1)
+        # inside, next to a vacancy: the path distance to the agents waiting outside the shape,
+        # of the own cell and the four neighbours
+        self.demand = np.full(pos.shape[:2], float(FAR))
+        self.demand4 = np.full((*pos.shape[:2], 4), float(FAR))
+        r, a = np.nonzero(view.alive & view.inside & self.vac4.any(axis=-1))
+        if r.size:
+            at = pos[r, a]
+            b = np.arange(r.size)
+            # walking over the free cells outside the shape and shifting through it both cost a cell
+            free, _, _, _, waiting = _map(labeled, at, taken[r, a])
+            d = path_distance(free | labeled, waiting, until=at)
+            self.demand[r, a] = d[b, at[:, 0], at[:, 1]]
+            pad = np.pad(d, ((0, 0), (1, 1), (1, 1)), constant_values=FAR)
+            self.demand4[r, a] = np.stack([pad[b, at[:, 0] + 1 + dr, at[:, 1] + 1 + dc] for dr, dc in _FOUR], axis=-1)
         self.corners = view.block[..., _CORNERS] != rules.EMPTY
+
+    def guided(self) -> np.ndarray:
+        """(R, N) the agents outside the shape that have a path to follow (to a vacancy or to
+        the lookout); the others explore at random (learning.learned.LearnedPolicy)."""
+        return ~self.inside & (self.kind > 0)
 
     def progress4(self) -> np.ndarray:
         """+1 where a step that way shortens the path to a vacancy, -1 where it lengthens it."""
@@ -181,9 +244,14 @@ class Features:
         return np.where((here >= FAR) & (there >= FAR), 0.0, np.clip(here - np.minimum(there, here + 1), -1.0, 1.0))
 
     def deeper4(self) -> np.ndarray:
-        """For an agent inside: +1 where the neighbour is a vacancy deeper in the shape than
-        its own cell (stepping in carries the vacancy outward), -1 a shallower one."""
-        return np.where(self.inside[..., None] & self.vac4, np.clip(self.depth4 - self.depth[..., None], -1, 1), 0.0)
+        """For an agent inside: +1 where the neighbour is a vacancy from which a step in carries
+        it toward the agents waiting outside (farther from them than its own cell), -1 where
+        it carries it away; where it sees no agent waiting, the same by depth in the shape
+        (a vacancy deeper than its own cell: the step carries it outward)."""
+        seen = self.demand[..., None] < FAR
+        toward = np.clip(np.minimum(self.demand4, self.demand[..., None] + 1) - self.demand[..., None], -1, 1)
+        outward = np.clip(self.depth4 - self.depth[..., None], -1, 1)
+        return np.where(self.inside[..., None] & self.vac4, np.where(seen, toward, outward), 0.0)
 
     def array(self, state: np.ndarray) -> np.ndarray:
         reach = self.dist < FAR
@@ -194,13 +262,70 @@ class Features:
             self.wall4,
             self.progress4(),
             self.deeper4(),
-            (reach & ~self.hope)[..., None],
-            (reach & self.hope)[..., None],
+            (self.kind == 1)[..., None],
+            (self.kind == 2)[..., None],
+            (self.kind == 3)[..., None],
+            (self.kind == 4)[..., None],
             np.where(reach, np.minimum(self.dist, PATH_SCALE) / PATH_SCALE, 1.0)[..., None],
             np.minimum(self.depth, DEPTH_SCALE)[..., None] / DEPTH_SCALE,
             self.corners,
+            np.minimum(self.vacancies, CROWD_SCALE)[..., None] / CROWD_SCALE,
+            np.minimum(self.waiting, CROWD_SCALE)[..., None] / CROWD_SCALE,
         ]
         return np.concatenate([np.asarray(p, dtype=np.float32) for p in parts], axis=-1)
+
+
+def _taxicab(far: np.ndarray) -> np.ndarray:
+    """(B, H, W) Manhattan distance of every cell to the nearest False cell of its row b
+    (a large number where a row has none)."""
+    if not far.size:
+        return np.zeros(far.shape, dtype=np.int64)
+    plane = np.zeros((3, 3, 3), dtype=bool)
+    plane[1] = [[0, 1, 0], [1, 1, 1], [0, 1, 0]]
+    none = far.all(axis=(1, 2))
+    out = ndimage.distance_transform_cdt(far, metric=plane).astype(np.int64)
+    out[none] = 4 * FAR
+    return out
+
+
+@lru_cache(maxsize=32)
+def _lookout_cells(key: bytes, shape: tuple[int, int], radius: int) -> np.ndarray:
+    labeled = np.frombuffer(key, dtype=bool).reshape(shape)
+    rows, cols = np.nonzero(labeled)
+    r, c = np.arange(shape[0])[:, None], np.arange(shape[1])[None, :]
+    # the Chebyshev distance to the farthest corner of the shape's bounding box
+    reach = np.maximum(
+        np.maximum(np.abs(r - rows.min()), np.abs(r - rows.max())),
+        np.maximum(np.abs(c - cols.min()), np.abs(c - cols.max())),
+    )
+    outer = _outer(labeled)
+    out = outer & (reach <= max(radius, reach[outer].min()))
+    out.flags.writeable = False
+    return out
+
+
+def _outer(labeled: np.ndarray) -> np.ndarray:
+    """The unlabeled cells joined to the grid's border through unlabeled cells."""
+    outer = np.zeros(labeled.shape, dtype=bool)
+    outer[0], outer[-1], outer[:, 0], outer[:, -1] = ~labeled[0], ~labeled[-1], ~labeled[:, 0], ~labeled[:, -1]
+    while True:
+        grown = (outer | _spread(outer)) & ~labeled
+        if (grown == outer).all():
+            return outer
+        outer = grown
+
+
+def _lookout(labeled: np.ndarray, radius: int) -> np.ndarray:
+    """(H, W) the cells outside the shape, joined to the border, from which a window of
+    `radius` sees the whole shape (its bounding box; those that see the most of it where none
+    sees all): where an agent that sees no vacancy goes to look. A static map, cached."""
+    labeled = np.ascontiguousarray(labeled, dtype=bool)
+    return _lookout_cells(labeled.tobytes(), labeled.shape, radius)
+
+
+def _window_labels(labeled: np.ndarray, pos: np.ndarray, radius: int) -> np.ndarray:
+    """(R, N, side, side) bool: the labeled cells of every agent's window (off the grid False)."""
+    return windows(labeled[None], pos.reshape(1, -1, 2), radius, fill=False).reshape(*pos.shape[:2], 2 * radius + 1, -1)
 
 
 def features(view: View) -> Features:
@@ -219,9 +344,9 @@ def inputs(view: View) -> np.ndarray:
 def reward(view: View, pos: np.ndarray, now_in: np.ndarray, cfg: SirlConfig) -> np.ndarray:
     """Each agent's reward for the step from `view` to `pos`: si_weight times its share of
     N * dSI (+1 entering, -1 leaving), plus rho1 / radius (0.5) for each cell the step took
-    off its path to a vacancy (outside the shape) or, inside it, for each cell of depth the
-    vacancy it filled moved outward; minus move_cost for a move. Both are changes of a
-    potential, so a step and its way back earn nothing."""
+    off its path (outside the shape: `progress4`) or, inside it, for each cell the vacancy it
+    filled moved toward the agents waiting (`deeper4`); minus move_cost for a move. Both are
+    changes of a potential, so a step and its way back earn nothing."""
     f = features(view)
     moved = (pos != view.pos).any(axis=-1)
     step = pos - view.pos

@@ -77,8 +77,44 @@ def test_one_agent_view_gives_its_row_of_the_batched_input():
                 window=cand[r : r + 1, i : i + 1],
                 labeled=view.labeled,
                 cfg=cfg,
+                occupied=view.occ[r : r + 1] != rules.EMPTY,
             )
             np.testing.assert_array_equal(inputs(one, VARIANT)[0, 0], x[r, i])
+
+
+def test_the_window_occupancy_is_the_agents_in_the_window():
+    """View.taken: each agent's window of the cells that hold an agent, its own cell included;
+    cells off the grid hold none."""
+    view = swarm("1", seeds=(5,), steps=3).sense()
+    radius = view.radius
+    assert view.taken is not None and view.taken.shape == (1, view.pos.shape[1], 2 * radius + 1, 2 * radius + 1)
+    pos = view.pos[0]
+    for i in range(0, len(pos), 7):
+        near = (np.abs(pos - pos[i]) <= radius).all(axis=-1)
+        assert view.taken[0, i].sum() == near.sum()
+        assert view.taken[0, i, radius, radius]
+        for r, c in pos[near] - pos[i] + radius:
+            assert view.taken[0, i, r, c]
+
+
+def test_a_waiting_agent_heads_for_a_vacancy_no_other_is_nearer_to():
+    """Two vacancies, two agents outside: the first is the nearer to both (Manhattan) and
+    heads for the nearer of them; the second, nearest to none, for the nearest."""
+    shape = load_shape("txt:" + str(_small("......\n......\n.##...\n......\n")))
+    start = np.array([[[0, 0], [0, 5]]])
+    view = Simulator(shape, SirlConfig(), [0], start=start).sense()
+    f = window.features(view)
+    assert f.claim[0].tolist() == [True, False] and (f.kind[0] == 1).all()
+    assert f.dist[0].tolist() == [3.0, 5.0]  # (2, 1) from (0, 0); (2, 2) from (0, 5)
+
+
+def test_an_agent_that_sees_no_vacancy_goes_to_the_lookout():
+    view = swarm("1", seeds=(0,), steps=0).sense()
+    f = window.features(view)
+    lost = ~view.inside & (f.kind == 4)
+    assert lost.any() and (~view.has_attractor[lost]).all()
+    ahead = np.take_along_axis(f.dist4, f.progress4().argmax(axis=-1)[..., None], axis=-1)[..., 0]
+    assert (ahead[lost] == f.dist[lost] - 1).all()
 
 
 def test_a_step_and_its_way_back_earn_nothing():
@@ -97,12 +133,12 @@ def test_a_step_and_its_way_back_earn_nothing():
     assert total == pytest.approx(-2 * cfg.reward.move_cost)
 
 
-def _small():
+def _small(text: str = "......\n......\n...##.\n......\n"):
     import tempfile
     from pathlib import Path
 
     path = Path(tempfile.mkdtemp()) / "small.txt"
-    path.write_text("......\n......\n...##.\n......\n")
+    path.write_text(text)
     return path
 
 
