@@ -261,7 +261,9 @@ def spray(swarm_name: str, rows: int, cols: int) -> None:
     session = zenoh.open(bus.client_config(bus.read_endpoint(swarm_name)))
     try:
         subs = [keys.tick(), keys.event("left"), keys.event("joined"), keys.weights(), keys.stop()]
-        subs += [keys.sense(i) for i in range(20)] + [keys.intent(i) for i in range(20)] + [keys.grad(i) for i in (0, 7)]
+        subs += (
+            [keys.sense(i) for i in range(20)] + [keys.intent(i) for i in range(20)] + [keys.grad(i) for i in (0, 7)]
+        )
         subs += [keys.coord(r, c, 3) for r in range(rows) for c in range(cols)] + [keys.announce(2)]
         queries = [keys.info(), keys.weights_latest(), keys.add(), keys.kill(0), keys.kill(5)]
         for _ in range(3):
