@@ -129,6 +129,16 @@ class RunConfig(SwarmSpec):
         ge=1,
         description="with credentials: the agent ids the router admits, 0..N-1 (its policy is fixed when it starts)",
     )
+    remote: str = Field(
+        "",
+        pattern=r"^(\d+(,\d+)*)?$",
+        description="ids of the first agents started on other hosts, e.g. 15,16 (python -m agent --id 15 ...): "
+        "the launcher does not start them, the world waits for them as for the others",
+    )
+
+    @property
+    def remote_ids(self) -> set[int]:
+        return {int(i) for i in self.remote.split(",") if i}
 
 
 class Children:
@@ -481,7 +491,7 @@ class Launcher:
         )
         va = ["--method", cfg.method.lower()] + (["--checkpoint", str(prep.checkpoint)] if prep.checkpoint else [])
         self.children.start("virtual_agent", SERVICES["virtual_agent"], va)
-        for i in range(prep.agents):
+        for i in sorted(set(range(prep.agents)) - cfg.remote_ids):
             self.add_agent(i)
 
     def hand_over(self, report: dict) -> dict:

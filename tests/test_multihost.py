@@ -20,8 +20,9 @@ import time
 import uuid
 from pathlib import Path
 
+import numpy as np
 import pytest
-from test_distributed import SMALL
+from test_distributed import SMALL, frames_of, simulated
 
 from transport.credentials import Credentials
 
@@ -227,6 +228,33 @@ def test_a_cut_host_link_leaves_the_other_hosts_going(three_hosts, tmp_path):
     for i in (200, 201):  # back on the network, evicted agents leave by themselves
         assert remote[i].wait(30) == 0, remote[i].stderr.read()
     assert time.monotonic() - cut < 60
+
+
+def test_three_hosts_with_credentials_equal_one_host(three_hosts, tmp_path):
+    """Agents 15 and 16 on host B, 17 on host C, the rest with the launcher on host A, every link
+    mutual TLS under the policy: the run equals the simulator (one host, one process) step for step."""
+    (a, b, c), start, _ = three_hosts
+    shape = tmp_path / "small.txt"
+    shape.write_text(SMALL)
+    name, report_path = f"m{uuid.uuid4().hex[:6]}", tmp_path / "report.json"
+    creds = credentials(tmp_path, name, (15, 16, 17))
+    swarm = start(
+        a, "deploy/run_swarm.py", "--swarm", name, "--shape", f"txt:{shape}", "--method", "dc", "--seed", "0",
+        "--steps", "60", "--record", "--quiet", "--every", "20", "--report", str(report_path),
+        "--listen", f"tls/0.0.0.0:{PORT}", "--remote", "15,16,17", *creds,
+    )  # fmt: skip
+    for host, hub, ids in ((b, "10.78.0.1", (15, 16)), (c, "10.78.1.1", (17,))):
+        start(host, "-m", "deploy.router", "--listen", f"tls/127.0.0.1:{PORT}", "--connect", f"tls/{hub}:{PORT}",
+              "--swarm", name, *creds)  # fmt: skip
+        for i in ids:
+            start(host, "-m", "agent", "--connect", f"tls/127.0.0.1:{PORT}", "--swarm", name, "--id", str(i),
+                  "--method", "dc", *creds)  # fmt: skip
+    assert swarm.wait(240) == 0, swarm.stderr.read()
+    report = json.loads(report_path.read_text())
+    frames, traj = frames_of(report), simulated(f"txt:{shape}", 0, 60)
+    assert len(frames) == 61 and not [e for e in report["timeline"] if e["kind"] in ("missed", "left")]
+    for step, frame in enumerate(frames):
+        np.testing.assert_array_equal(frame, traj.frames[0, step], err_msg=f"step {step}")
 
 
 def router_of(supervisor: subprocess.Popen, besides: int = 0) -> int:
