@@ -8,7 +8,7 @@ import re
 
 import numpy as np
 import pytest
-from test_distributed import Swarm, frames_of
+from test_distributed import frames_of, swarm  # noqa: F401 - the fixture
 from test_retarget import SEVEN
 
 from sim.methods import make_policy
@@ -22,19 +22,6 @@ def seven_file(tmp_path) -> str:
     path = tmp_path / "seven.txt"
     path.write_text("\n".join("".join("#" if c else "." for c in row) for row in SEVEN.labeled))
     return f"txt:{path}"
-
-
-@pytest.fixture
-def swarm(tmp_path):
-    made = []
-
-    def start(steps, *extra, every=5):
-        made.append(Swarm(tmp_path, steps, *extra, every=every))
-        return made[-1]
-
-    yield start
-    for s in made:
-        s.kill_all()
 
 
 def simulated(shape: str, seed: int, steps: int, method: str, then: list[Change]):
@@ -52,7 +39,7 @@ def assert_same(report: dict, traj) -> None:
 
 
 @pytest.mark.parametrize("method", ["dc", "sirl"])
-def test_a_scheduled_change_equals_the_simulator(swarm, tmp_path, method):
+def test_a_scheduled_change_equals_the_simulator(swarm, tmp_path, method):  # noqa: F811
     seven = seven_file(tmp_path)
     s = swarm(40, "--record", "--seed", "2", "--method", method, "--then", f"{seven}@15")
     report = s.finish()
@@ -61,7 +48,7 @@ def test_a_scheduled_change_equals_the_simulator(swarm, tmp_path, method):
     assert report["final_target"][1] == ".#######.."
 
 
-def test_a_live_change_equals_the_simulator(swarm, tmp_path):
+def test_a_live_change_equals_the_simulator(swarm, tmp_path):  # noqa: F811
     """swarmctl shape asks the launcher, which asks the world: the answer names the step the
     new target applies from, and the run equals the simulator's with that change."""
     seven = seven_file(tmp_path)
@@ -81,7 +68,7 @@ def test_a_live_change_equals_the_simulator(swarm, tmp_path):
     assert any(e["kind"] == "retarget" and e["at"] == step for e in report["timeline"])
 
 
-def test_a_change_onto_another_grid_is_refused(swarm, tmp_path):
+def test_a_change_onto_another_grid_is_refused(swarm, tmp_path):  # noqa: F811
     s = swarm(100000, "--insecure", every=5)
     s.wait_step(3)
     import subprocess
