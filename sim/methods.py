@@ -113,9 +113,9 @@ METHODS: tuple[Method, ...] = (
     _learned("jl-o", "JL without stigmergy: own coordinates replace the attractor, Table II reward"),
     _learned(
         "sirl-w",
-        "SIRL that reads its window (not in the paper): path distance to the nearest vacancy round the "
-        "strokes, depth of neighbouring vacancies, labels of the cells around; a reward that pays no "
-        "back and forth (docs/learning.md)",
+        "SIRL that reads its window (not in the paper): which cells hold an agent, the path round them to "
+        "the nearest vacancy no other waiting agent is nearer to, depth of neighbouring vacancies, labels "
+        "of the cells around; a reward that pays no back and forth (docs/learning.md)",
         bundled="data/sirl-w.pt",
     ),
     Method(

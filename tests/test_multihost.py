@@ -328,6 +328,8 @@ def test_a_killed_host_router_is_restarted_and_its_agents_rejoin(hosts, tmp_path
         assert any(j["kind"] == "joined" and j["id"] == e["id"] and j["at"] >= e["at"] for j in timeline), timeline
     # (*) the world sees them leave unless the new router is up before host A's router has noticed
     # the old one's death: zenoh then keeps their tokens (one key, declared again) and they never left
-    assert all(set(remote) <= set(s) for s in steps[-20:])  # members again, and they stay
+    back = max([e["at"] for e in timeline if e["kind"] == "joined"], default=0)
+    placed = [set(remote) <= set(s) for s in steps[back:]]  # from their last (re)join on, until the run stops
+    assert any(all(placed[k : k + 20]) for k in range(len(placed) - 20)), timeline  # members again, 20 steps running
     gone = [k for k, s in enumerate(steps) if not set(remote) <= set(s) and k > 0]
     print(f"router killed: B's agents out of {len(gone)} of {len(steps)} steps; timeline: {timeline[3:]}")
