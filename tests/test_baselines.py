@@ -141,7 +141,7 @@ def test_oracle_reaches_si_one_on_a_paper_shape() -> None:
 
 
 def test_registry() -> None:
-    assert names() == ["cs", "dc", "oracle", "random", "irl", "irl-o", "jl", "jl-o", "sirl", "sirl-a", "sirl-w", "sirl-ws"]
+    assert names() == "cs dc oracle random irl irl-o jl jl-o sirl sirl-a sirl-w sirl-ws".split()
     assert isinstance(make_policy("DC"), DC) and isinstance(make_policy("oracle"), Oracle)
     assert make_policy("oracle") is not make_policy("oracle")
     with pytest.raises(MethodError, match="choose from cs, dc, oracle, random, irl"):
