@@ -10,6 +10,7 @@ import json
 import numpy as np
 import pytest
 from small import SMALL
+from test_harness import assert_same_run
 
 from deploy import evaluate
 from harness.swarm import Retargeter, build, formation
@@ -36,14 +37,6 @@ WIDE = Shape("wide", SMALL.labeled | SEVEN.labeled | np.eye(10, dtype=bool))  # 
 
 def simulated(method: str, seed: int, steps: int, then: list[Change]):
     return Simulator(SMALL, SirlConfig(), [seed]).run(make_policy(method), steps, record=True, then=then)
-
-
-def assert_same_run(rec, traj) -> None:
-    assert len(rec.frames) == traj.frames.shape[1]
-    for t, frame in enumerate(rec.frames):
-        np.testing.assert_array_equal(frame, traj.frames[0, t], err_msg=f"step {t}")
-    np.testing.assert_array_equal(rec.si, traj.si[0])
-    assert rec.moves == traj.moves[0]
 
 
 def test_si_counts_the_cells_of_the_target_or_the_agents_if_fewer():
