@@ -24,7 +24,6 @@ decides its next step only with the weights of the virtual agent's update that f
 from __future__ import annotations
 
 import logging
-import math
 from collections import deque
 
 import numpy as np
@@ -266,8 +265,7 @@ class AgentCore:
                 if len(self.windows) > 2:
                     del self.windows[min(self.windows)]
             case events.Received(key, wire.Coord() as c):
-                why = checks.speaker(k, key, c.id) or (None if math.isfinite(c.priority) else "a non-finite priority")
-                if why is not None:
+                if (why := checks.said(k, key, c.id, c.priority)) is not None:
                     return [events.Drop("coord", why, c.id)]
                 self._logic().hear(c, k.coord_cell(key))
             case events.Received(_, wire.Event() as ev) if ev.id == self.id:

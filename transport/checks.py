@@ -7,6 +7,8 @@ and reason, logged once in a while, and changes nothing.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from transport import wire
@@ -98,3 +100,8 @@ def window(w: wire.Window, side: int) -> str | None:
 def speaker(keys: wire.Keys, key: str, agent: int) -> str | None:
     """A per-agent message must be under its own id's key."""
     return None if keys.speaker(key) == agent else "an id on another agent's key"
+
+
+def said(keys: wire.Keys, key: str, agent: int, priority: float = 0.0) -> str | None:
+    """An agent's intent, priority or announcement: under its own key, with a finite priority."""
+    return speaker(keys, key, agent) or (None if math.isfinite(priority) else "a non-finite priority")

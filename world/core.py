@@ -23,7 +23,6 @@ without acting (wire.Session).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
@@ -323,10 +322,10 @@ class WorldCore:
             case events.Presence(key, alive):
                 out += self._presence(key, alive)
             case events.Received(key, wire.Intent() as intent):
-                if (why := self._refuse(key, intent.id, intent.priority)) is not None:
+                if (why := checks.said(self.keys, key, intent.id, intent.priority)) is not None:
                     return [events.Drop("intent", why, intent.id)]
                 world.intent(intent)
-            case events.Received(key, wire.Announce() as a) if (why := self._refuse(key, a.id)) is not None:
+            case events.Received(key, wire.Announce() as a) if (why := checks.said(self.keys, key, a.id)) is not None:
                 return [events.Drop("announce", why, a.id)]
             case events.Received(_, wire.Announce() as a) if self.resume and world.t < 0:
                 if not self.announced:  # the others have RESUME_S to be heard
@@ -384,10 +383,6 @@ class WorldCore:
         self.tokens.pop(agent, None)
         ev = self.world.leave(agent)
         return [] if ev is None else [events.Put(self.keys.event(ev.kind), ev)]
-
-    def _refuse(self, key: str, agent: int, priority: float = 0.0) -> str | None:
-        """Why an agent's message is refused: not under its own key, or not a finite priority."""
-        return checks.speaker(self.keys, key, agent) or (None if math.isfinite(priority) else "a non-finite priority")
 
     def _resume(self) -> list[events.Effect]:
         self.world.resume(self.announced, self.clock)
