@@ -2,7 +2,8 @@
 its page opened in headless Chromium (Debian's package, driven by Playwright for Python with
 the system browser). The page must show the swarm's agents and a rising SI, lose a killed
 agent from the grid and the process table within a second, show two added agents, stay up
-through garbage on the bus (counted as dropped), and show the launcher's report at the end.
+through garbage on the bus (counted as dropped), draw the new target after a live change of
+target (swarmctl shape), and show the launcher's report at the end.
 
 Without /usr/bin/chromium (scripts/setup.sh installs it where apt-get works) or the playwright
 package, the test is skipped with the reason (pytest -rs lists it).
@@ -16,8 +17,11 @@ import subprocess
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from test_distributed import PY, ROOT, Swarm
+from test_retarget import SEVEN
+from test_retarget_distributed import seven_file
 
 CHROMIUM = Path("/usr/bin/chromium")
 ARGS = [
@@ -49,6 +53,12 @@ COUNT_JS = """async ([n, rows]) => {  // ms from the click to n circles and n ag
     if (out.table === null && document.querySelectorAll(rows).length === n) out.table = t;
     await new Promise((r) => setTimeout(r, 5));
   }
+  return out;
+}"""
+SHAPE_JS = """() => {  // the grid cells drawn as the target shape's (the canvas, one pixel a cell)
+  const c = document.getElementById("medium"), d = c.getContext("2d").getImageData(0, 0, c.width, c.height).data;
+  const out = [];
+  for (let i = 0; i < d.length / 4; i++) if (d[4 * i] === 255 && d[4 * i + 1] === 233 && d[4 * i + 2] === 168) out.push(i);
   return out;
 }"""
 CLICK_CLOCK = "document.addEventListener('click', () => { window.clickedAt = performance.now(); }, true)"
@@ -166,6 +176,11 @@ def test_the_dashboard_in_a_browser(tmp_path):
             dropped = int(page.text_content("#dropped") or 0)
             print(f"garbage on the bus: the dashboard dropped {dropped} messages and went on")
             assert dropped > 0
+
+            seven = seven_file(tmp_path)  # a live change of target: the page draws the new shape
+            print(swarm.ctl("shape", seven).strip())
+            until(page, swarm, f"document.getElementById('shape').textContent === {json.dumps(seven)}", 10)
+            assert page.evaluate(SHAPE_JS) == np.flatnonzero(SEVEN.labeled).tolist()
 
             page.check("#show-pheromone")
             page.wait_for_timeout(500)

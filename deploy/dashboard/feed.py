@@ -37,6 +37,11 @@ LOAD_EVERY_S = 2.0  # load counters
 FROZEN_STEPS = 2  # an agent that missed its deadline this recently is drawn frozen
 
 
+def bits(labeled: np.ndarray) -> str:
+    """A labeled map as the page reads it: row by row, 1 for a cell of the shape."""
+    return "".join("1" if x else "0" for x in labeled.ravel())
+
+
 def agent_ticks(loads: list[wire.Load]) -> int:
     """The ticks the agents of `loads` received: the agent-steps their counters cover."""
     return sum(m.counters.get("tick", [0] * 5)[wire.RECV_MSGS] for m in loads if m.process.startswith("agent-"))
@@ -81,6 +86,7 @@ class Cursor:
     final: bool = False
     report: int = 0
     pheromone: bool = False  # the page asked for the map
+    target: int = 0  # the version of the target it draws
 
 
 class Feed:
@@ -94,6 +100,9 @@ class Feed:
         self.lock = threading.Lock()
         self.info: wire.Info | None = None
         self.medium: PheromoneMap | None = None
+        self.target: dict[str, str] = {}  # the shape's name and its labeled map as a string of 0 and 1
+        self.target_version = 0  # one more at every change of target the ticks carry
+        self.target_packed: bytes | None = None  # the last tick's `labeled`, as it came
         self.step, self.done = -1, False
         self.agents: list[list[int | str]] = []  # [id, row, col, code] of the last tick
         self.cells: dict[int, tuple[int, int]] = {}
@@ -160,6 +169,7 @@ class Feed:
         with self.lock:
             self.info = info
             self.medium = PheromoneMap(info.labeled_map(), info.sirl_config())
+            self.target = {"shape": info.shape, "labeled": bits(self.medium.labeled)}
         self.on_change()
 
     def take(self, tag: str, msg: Any) -> None:
@@ -187,6 +197,7 @@ class Feed:
         self.medium.apply(tick)  # raises on cells off the grid, before anything is kept
         ids, pos = tick.arrays()
         labeled = self.medium.labeled
+        retargeted = tick.labeled is not None and tick.labeled != self.target_packed
         agents = []
         for i, (r, c) in zip(ids.tolist(), pos.tolist()):
             before = self.cells.get(i)
@@ -200,6 +211,9 @@ class Feed:
         with self.lock:
             self.step, self.done, self.agents = tick.step, tick.done, agents
             self.cells = {i: (r, c) for i, r, c, _ in agents}
+            if retargeted:  # a change of target (docs/retarget.md): the pages draw the new shape
+                self.target_packed, self.target_version = tick.labeled, self.target_version + 1
+                self.target = {"shape": tick.target or "", "labeled": bits(labeled)}
             if self.first is None:
                 self.first = (tick.step, time.monotonic())
             if tick.si is not None:
@@ -288,16 +302,18 @@ class Feed:
         with self.lock:
             out: dict[str, Any] = {}
             if self.info is not None and not cur.hello:
-                info, cur.hello = self.info, True
+                info, cur.hello, cur.target = self.info, True, self.target_version
                 out["hello"] = {
-                    "shape": info.shape,
+                    "shape": self.target["shape"],
                     "rows": info.rows,
                     "cols": info.cols,
-                    "labeled": "".join("1" if x else "0" for x in info.labeled_map().ravel()),
+                    "labeled": self.target["labeled"],
                     "steps": info.steps,
                     "agents": info.agents,
                     "host": bus.HOST,
                 }
+            if self.target_version != cur.target:
+                out["target"], cur.target = self.target, self.target_version
             if self.step != cur.step:
                 cur.step = self.step
                 out |= {"step": self.step, "done": self.done, "agents": self.agents}

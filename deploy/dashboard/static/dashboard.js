@@ -37,6 +37,7 @@ function send(request) {
 function apply(f) {
   if (f.now !== undefined) page.clock = f.now - Date.now() / 1000;
   if (f.hello) hello(f.hello);
+  if (f.target) target(f.target);
   if (f.agents) grid(f);
   if (f.pheromone) medium(f.pheromone);
   if (f.series) series(f.series);
@@ -62,6 +63,14 @@ function hello(h) {
   cells(null);
   page.charts.si = chart($("si-chart"), "SI", [{label: "SI", stroke: "#2ca02c", width: 2}], [0, 1]);
   page.charts.moves = chart($("moves-chart"), "moves per step", [{label: "moves", stroke: "#1f77b4"}]);
+}
+
+// A change of target (swarmctl shape, run_swarm --then): the grid's background is the new shape.
+function target(t) {
+  page.hello.shape = t.shape;
+  page.hello.labeled = t.labeled;
+  $("shape").textContent = t.shape;
+  cells(null);  // the pheromone map, when shown, comes with the step
 }
 
 function chart(el, title, lines, range) {
