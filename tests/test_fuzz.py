@@ -13,7 +13,10 @@ is tested against a real router in tests/test_security.py.
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import msgpack
 import numpy as np
@@ -21,6 +24,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from test_faults import TINY, check
 
+from harness.simbus import SimBus
 from harness.swarm import build
 from step.config import SirlConfig
 from step.sessions import Kind, Phase
@@ -29,12 +33,34 @@ from virtual_agent.core import GradientLedger, VirtualAgentCore, WeightStore
 
 STEPS = 8
 RUN_S = 0.003  # the virtual seconds an undisturbed run of STEPS takes (3.5 ms): attacks fall within it
-SIDE = 9  # the candidate window of the default sensing radius
-H, W = TINY.labeled.shape
-AGENTS = TINY.agents
+SIDE = 2 * SirlConfig().sensing.radius + 1  # the candidate window of the default sensing radius
 
-ids = st.integers(0, AGENTS - 1)
 bad_floats = st.sampled_from([math.nan, math.inf, -math.inf])
+
+
+@dataclass(frozen=True)
+class Aim:
+    """What the forgeries are drawn for: the swarm's keys, its grid and agent ids, the steps
+    the messages claim (inclusive) and the side of the agents' windows. `stands(step, id)`, if
+    known, is the cell agent `id` stands on at `step`: a priority from there under its own key
+    is a lie only the access-control policy stops, so the forgeries never claim that cell.
+    tests/test_fuzz_processes.py draws the same forgeries for a swarm of real processes."""
+
+    keys: wire.Keys
+    grid: tuple[int, int]
+    agents: int
+    steps: tuple[int, int] = (0, STEPS)
+    side: int = SIDE
+    stands: Callable[[int, int], tuple[int, int]] | None = None
+
+    def ids(self) -> st.SearchStrategy[int]:
+        return st.integers(0, self.agents - 1)
+
+    def step(self) -> st.SearchStrategy[int]:
+        return st.integers(*self.steps)
+
+
+HARNESS = Aim(SimBus().keys, TINY.labeled.shape, TINY.agents)  # the harness's swarm (harness.swarm.build)
 
 
 def tensor(shape, fill: float = 0.0) -> wire.Tensor:
@@ -42,15 +68,16 @@ def tensor(shape, fill: float = 0.0) -> wire.Tensor:
 
 
 @st.composite
-def bad_tick(draw) -> tuple[str, wire.Message]:
-    n = draw(st.integers(2, AGENTS))
-    cells = [(r, c) for r in range(H) for c in range(W)]
+def bad_tick(draw, on: Aim = HARNESS) -> tuple[str, wire.Message]:
+    h, w = on.grid
+    n = draw(st.integers(2, on.agents))
+    cells = [(r, c) for r in range(h) for c in range(w)]
     pos = np.array(cells[:n])
     kind = draw(st.sampled_from(["off", "twice", "unsorted", "ahead", "si", "medium"]))
-    step, si, medium = draw(st.integers(0, STEPS)), None, None
+    step, si, medium = draw(on.step()), None, None
     agents = np.arange(n)
     if kind == "off":
-        pos[draw(st.integers(0, n - 1))] = draw(st.sampled_from([(H, 0), (0, W), (-1, 2), (500, 500)]))
+        pos[draw(st.integers(0, n - 1))] = draw(st.sampled_from([(h, 0), (0, w), (-1, 2), (500, 500)]))
     elif kind == "twice":
         pos[1] = pos[0]
     elif kind == "unsorted":
@@ -60,86 +87,99 @@ def bad_tick(draw) -> tuple[str, wire.Message]:
     elif kind == "si":
         si = draw(st.sampled_from([-0.5, 1.5, math.nan]))
     else:
-        medium = wire.array_bytes(np.full(draw(st.sampled_from([1, H * W])), -1.0), np.float64)
+        medium = wire.array_bytes(np.full(draw(st.sampled_from([1, h * w])), -1.0), np.float64)
     tick = wire.Tick(
         step=step, ids=wire.array_bytes(agents, wire.IDS), pos=wire.array_bytes(pos, wire.POS), si=si, pheromone=medium
     )
-    return "tick", tick
+    return on.keys.tick(), tick
 
 
 @st.composite
-def forged_intent(draw) -> tuple[str, wire.Message]:
-    me, other = draw(ids), draw(ids)
+def forged_intent(draw, on: Aim = HARNESS) -> tuple[str, wire.Message]:
+    me, other = draw(on.ids()), draw(on.ids())
     if me == other:  # its own key, with a priority that is not a number
-        return f"intent/{me}", wire.Intent(step=draw(st.integers(0, STEPS)), id=me, action=1, priority=draw(bad_floats))
-    return f"intent/{me}", wire.Intent(
-        step=draw(st.integers(0, STEPS)), id=other, action=draw(st.integers(0, 4)), priority=1e9
-    )
+        return on.keys.intent(me), wire.Intent(step=draw(on.step()), id=me, action=1, priority=draw(bad_floats))
+    return on.keys.intent(me), wire.Intent(step=draw(on.step()), id=other, action=draw(st.integers(0, 4)), priority=1e9)
 
 
 @st.composite
-def forged_coord(draw) -> tuple[str, wire.Message]:
-    me, r, c = draw(ids), draw(st.integers(0, H - 1)), draw(st.integers(0, W - 1))
+def forged_coord(draw, on: Aim = HARNESS) -> tuple[str, wire.Message]:
+    (h, w), me = on.grid, draw(on.ids())
+    r, c = draw(st.integers(0, h - 1)), draw(st.integers(0, w - 1))
     kind = draw(st.sampled_from(["other", "nan", "elsewhere"]))
-    step = draw(st.integers(0, STEPS))
+    step = draw(on.step())
     if kind == "other":
-        return f"coord/{r}/{c}/{(me + 1) % AGENTS}", wire.Coord(step=step, id=me, priority=1e9)
+        return on.keys.coord(r, c, (me + 1) % on.agents), wire.Coord(step=step, id=me, priority=1e9)
     if kind == "nan":
-        return f"coord/{r}/{c}/{me}", wire.Coord(step=step, id=me, priority=draw(bad_floats))
-    return f"coord/{r}/{c}/{me}", wire.Coord(step=step, id=me, priority=1e9)  # a cell it may not stand on
+        return on.keys.coord(r, c, me), wire.Coord(step=step, id=me, priority=draw(bad_floats))
+    if on.stands is not None and on.stands(step, me) == (r, c):
+        r = (r + 1) % h  # not the cell it stands on
+    return on.keys.coord(r, c, me), wire.Coord(step=step, id=me, priority=1e9)  # a cell it may not stand on
 
 
 @st.composite
-def bad_window(draw) -> tuple[str, wire.Message]:
-    me, side = draw(ids), draw(st.sampled_from([SIDE, 3]))
-    fill = draw(st.sampled_from([math.nan, math.inf, -1.0])) if side == SIDE else 1.0
+def bad_window(draw, on: Aim = HARNESS) -> tuple[str, wire.Message]:
+    me, side = draw(on.ids()), draw(st.sampled_from([on.side, 3]))
+    fill = draw(st.sampled_from([math.nan, math.inf, -1.0])) if side == on.side else 1.0
     data = np.full(side * side, fill, np.float32).tobytes()
-    return f"sense/{me}", wire.Window(step=draw(st.integers(0, STEPS)), id=me, side=side, data=data)
+    return on.keys.sense(me), wire.Window(step=draw(on.step()), id=me, side=side, data=data)
 
 
 @st.composite
-def bad_weights(draw) -> tuple[str, wire.Message]:
+def bad_weights(draw, on: Aim = HARNESS) -> tuple[str, wire.Message]:
     kind = draw(st.sampled_from(["empty", "unknown", "nan"]))
     params = {} if kind == "empty" else {"behavior.0.weight": tensor((2, 2), math.nan if kind == "nan" else 0.0)}
-    return "weights", wire.Weights(version=draw(st.integers(1, 10**6)), params=params)
+    return on.keys.weights(), wire.Weights(version=draw(st.integers(1, 10**6)), params=params)
 
 
 @st.composite
-def bad_grad(draw) -> tuple[str, wire.Message]:
-    me = draw(ids)
+def bad_grad(draw, on: Aim = HARNESS) -> tuple[str, wire.Message]:
+    me = draw(on.ids())
     kind = draw(st.sampled_from(["other", "nan", "idle-with-tensors"]))
     g = wire.Grad(
-        step=draw(st.integers(0, STEPS)),
+        step=draw(on.step()),
         id=me,
         version=0,
         acted=kind != "idle-with-tensors",
         params={"x": tensor((1,), math.nan)},
     )
-    return f"grad/{me if kind != 'other' else (me + 1) % AGENTS}", g
+    return on.keys.grad(me if kind != "other" else (me + 1) % on.agents), g
 
 
 @st.composite
-def forged_announce(draw) -> tuple[str, wire.Message]:
-    me = draw(ids)
-    return f"announce/{(me + 1) % AGENTS}", wire.Announce(id=me, step=3, row=0, col=0)
+def forged_announce(draw, on: Aim = HARNESS) -> tuple[str, wire.Message]:
+    me = draw(on.ids())
+    return on.keys.announce((me + 1) % on.agents), wire.Announce(id=me, step=3, row=0, col=0)
 
 
-garbage = st.tuples(
-    st.sampled_from(["tick", "intent/0", "coord/1/1/0", "sense/0", "weights", "grad/0", "announce/0", "event/left"]),
-    st.one_of(st.binary(max_size=64), st.just(msgpack.packb({"v": 1, "step": -4})), st.just(msgpack.packb([1, 2]))),
-)
-forgery = st.one_of(
-    bad_tick(), forged_intent(), forged_coord(), bad_window(), bad_weights(), bad_grad(), forged_announce()
-)
-attack = st.lists(st.tuples(st.floats(0.0, RUN_S), st.one_of(forgery, garbage)), min_size=1, max_size=25)
+def garbage(on: Aim = HARNESS) -> st.SearchStrategy[tuple[str, bytes]]:
+    """Bytes that are no message (not msgpack, not a map, not the schema) on every key class."""
+    k = on.keys
+    keys = [k.tick(), k.intent(0), k.coord(1, 1, 0), k.sense(0), k.weights(), k.grad(0), k.announce(0), k.event("left")]
+    return st.tuples(
+        st.sampled_from(keys),
+        st.one_of(st.binary(max_size=64), st.just(msgpack.packb({"v": 1, "step": -4})), st.just(msgpack.packb([1, 2]))),
+    )
+
+
+FORGERIES = (bad_tick, forged_intent, forged_coord, bad_window, bad_weights, bad_grad, forged_announce)
+
+
+def forgery(on: Aim = HARNESS) -> st.SearchStrategy[tuple[str, wire.Message]]:
+    """A well-formed message of any type that its receivers' checks must refuse."""
+    return st.one_of(*(make(on) for make in FORGERIES))
+
+
+attack = st.lists(st.tuples(st.floats(0.0, RUN_S), st.one_of(forgery(), garbage())), min_size=1, max_size=25)
 
 
 def run(method: str, seed: int, attacks=(), duplicate_token: float | None = None):
     swarm = build(TINY, method, seed, STEPS)
     bus = swarm.bus
-    for at, (suffix, msg) in attacks:
+    assert bus.keys.base == HARNESS.keys.base  # the keys the forgeries are drawn on
+    for at, (key, msg) in attacks:
         payload = msg if isinstance(msg, bytes) else wire.encode(msg)
-        bus.at(at, lambda suffix=suffix, payload=payload: bus.inject(f"{bus.keys.base}/{suffix}", payload))
+        bus.at(at, lambda key=key, payload=payload: bus.inject(key, payload))
     if duplicate_token is not None:  # a second token for member 2 (after its own: before, the ACL's case), then gone
         token = bus.keys.alive_agent(2, 99_999)
         bus.at(duplicate_token, lambda: bus._presence(token, True))
@@ -148,7 +188,10 @@ def run(method: str, seed: int, attacks=(), duplicate_token: float | None = None
     return rec, bus
 
 
-BASE = {method: run(method, 3)[0] for method in ("dc", "sirl")}
+@functools.cache
+def base(method: str):
+    """The undisturbed run (seed 3), made once, when first needed (not on import)."""
+    return run(method, 3)[0]
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -156,26 +199,26 @@ BASE = {method: run(method, 3)[0] for method in ("dc", "sirl")}
 def test_forged_and_garbage_messages_change_nothing(attacks, method, token):
     rec, bus = run(method, 3, attacks, token)
     check(rec.ticks, TINY.labeled)
-    base = BASE[method]
-    assert len(rec.frames) == len(base.frames)
-    for step, (got, want) in enumerate(zip(rec.frames, base.frames)):
+    want_run = base(method)
+    assert len(rec.frames) == len(want_run.frames)
+    for step, (got, want) in enumerate(zip(rec.frames, want_run.frames)):
         np.testing.assert_array_equal(got, want, err_msg=f"step {step}")
 
 
 def test_each_forgery_is_counted_by_receiver_sender_and_reason():
     attacks = [
-        (RUN_S / 2, ("tick", tick))
+        (RUN_S / 2, (HARNESS.keys.tick(), tick))
         for tick in (
             wire.Tick(step=900, ids=wire.array_bytes([0], wire.IDS), pos=wire.array_bytes([[0, 0]], wire.POS)),
             wire.Tick(step=1, ids=wire.array_bytes([0, 1], wire.IDS), pos=wire.array_bytes([[0, 0], [0, 0]], wire.POS)),
         )
-    ] + [(RUN_S / 2, ("intent/1", wire.Intent(step=1, id=2, action=1, priority=0.0)))]
+    ] + [(RUN_S / 2, (HARNESS.keys.intent(1), wire.Intent(step=1, id=2, action=1, priority=0.0)))]
     rec, bus = run("dc", 3, attacks, duplicate_token=RUN_S / 2)
     refused = {p.counters.process: dict(p.counters.refused) for p in bus.procs.values()}
     assert refused["pheromone_server"] == {"tick|world|a step too far ahead": 1, "tick|world|two agents on one cell": 1}
     assert refused["agent-0"]["tick|world|two agents on one cell"] == 1
     assert refused["world"] == {"intent|2|an id on another agent's key": 1, "alive|2|a second token for a member": 2}
-    assert [f.tolist() for f in rec.frames] == [f.tolist() for f in BASE["dc"].frames]
+    assert [f.tolist() for f in rec.frames] == [f.tolist() for f in base("dc").frames]
 
 
 def test_a_nan_gradient_is_refused_and_its_sender_named():
