@@ -627,6 +627,7 @@ class Launcher:
         loads = self.book.all()
         cpu = [c for p in children.agents().values() if (c := cpu_s(p.pid)) is not None]
         last = run.last
+        agents = [m for m in loads if m.process.startswith("agent-")]  # what the agents send and receive
         out = {
             "shape": self.prep.shape.name,
             "method": cfg.method,
@@ -641,6 +642,7 @@ class Launcher:
             "wall_s": time.monotonic() - self.started,
             "endpoint": self.endpoint,
             "message_load": load.per_agent_step(load.totals(loads), self.book.agent_steps, len(loads)),
+            "agent_load": load.per_agent_step(load.totals(agents), self.book.agent_steps, len(agents)),
             "refused": load.refused(loads),
             "memory": self.memory,
             "cpu_ms_per_agent_step": 1000 * sum(cpu) / max(run.agent_steps, 1),
