@@ -1,8 +1,9 @@
 """One swarm member's core: its side of the step protocol, free of any I/O (transport.events).
 
 Step t, as seen by an agent (docs/distributed.md):
-  1. `tick` t gives every placed agent's cell: the agent finds its own, its 3x3 block of
-     agent ids (rules.around) and its labeled bit (the shape comes from the world's `info`);
+  1. its own tick t (`tick/<id>`, wire.AgentTick) gives its cell, its 3x3 block of agent ids
+     (rules.around) and which cells of its sensing window hold an agent; its labeled bit
+     comes from the shape of the world's `info` (asked again after a change of target);
   2. with its candidate window of step t, which the pheromone server pushes to `sense/<id>`
      (it may arrive before the tick), step.view.perceive and policy.decide give its
      attractor, priority and action;
@@ -55,12 +56,13 @@ class AgentLogic:
         self.seed = info.seed
         self.ids = np.array([agent], dtype=np.int64)
         self.offsets = rules.NEIGHBOURHOODS[policy.neighbourhood]
+        self.changed = info.changed  # the step of the change of target its map is from
         self.start = tuple(random_start(self.labeled, info.agents, info.seed)[agent]) if agent < info.agents else None
         self.t = -1
-        self.tick: wire.Tick | None = None
+        self.tick: wire.AgentTick | None = None
         self.pos: tuple[int, int] | None = None
-        self.block = np.empty(0)
-        self.occupied = np.zeros((1, *self.labeled.shape), dtype=bool)  # cells holding an agent, from the tick
+        self.block: np.ndarray = np.empty(0)
+        self.taken = np.zeros((1, 1, 1, 1), dtype=bool)  # which cells of its window hold an agent, from the tick
         self.gone: set[int] = set()
         self.heard: dict[tuple[int, int], tuple[float, tuple[int, int] | None]] = {}  # (step, id) -> priority, cell
         self.where: dict[int, tuple[int, int]] = {}  # neighbour waited for -> the cell the tick places it on
@@ -82,31 +84,21 @@ class AgentLogic:
         r, c = cell
         return {(r + dr, c + dc) for dr, dc in self.offsets if 0 <= r + dr < h and 0 <= c + dc < w}
 
-    def on_tick(self, tick: wire.Tick) -> bool:
-        """Take a tick; True when this agent is placed on it and the run goes on."""
-        ids, pos = tick.arrays()
-        mine = np.flatnonzero(ids == self.id)
+    def on_tick(self, tick: wire.AgentTick) -> bool:
+        """Take its tick; True when this agent is placed on it and the run goes on."""
         self.t, self.tick = tick.step, tick
         self.heard = {k: p for k, p in self.heard.items() if k[0] >= tick.step}
-        if mine.size == 0 or tick.done:
+        if tick.cell is None or tick.done:
             self.pos = None
             return False
-        r, c = pos[mine[0]]
-        self.pos = (int(r), int(c))
-        index = rules.occupancy(*rules.one_run(pos), self.labeled.shape)
-        occ = np.where(index != rules.EMPTY, ids[np.maximum(index, 0)], rules.EMPTY)
-        self.block = rules.around(occ, np.array([[self.pos]]))  # agent ids, (1, 1, 9)
-        self.occupied = occ != rules.EMPTY  # (1, H, W): View.perceived takes its window
+        self.pos = tick.cell
+        self.block = tick.block_ids().reshape(1, 1, 9)
+        self.taken = tick.taken_map()[None, None]  # (1, 1, side, side): View.taken
         return True
 
-    def take_target(self, tick: wire.Tick) -> bool:
-        """A change of target (docs/retarget.md): from a tick that carries a labeled map other
-        than this agent's, that map is its labeled map; True when it changed."""
-        target = tick.labeled_map(self.labeled.shape)
-        if target is None or np.array_equal(target, self.labeled):
-            return False
-        self.labeled = target
-        return True
+    def take_target(self, info: wire.Info) -> None:
+        """A change of target (docs/retarget.md): the world's info names the map in force."""
+        self.labeled, self.changed = info.labeled_map(), info.changed
 
     def perceive(self, window: np.ndarray) -> View:
         """What the agent knows this step: attractor, neighbours, state (step.view.perceive).
@@ -121,7 +113,7 @@ class AgentLogic:
             window=window[None, None],
             labeled=self.labeled,
             cfg=self.cfg,
-            occupied=self.occupied,
+            taken=self.taken,
         )
 
     def decide(self, view: View, coordinated: bool) -> wire.Coord:
@@ -195,7 +187,8 @@ class AgentCore:
         self.logic: AgentLogic | None = None
         self.learner: Learner | None = None
         self.listening: set[tuple[int, int]] = set()  # coord cells subscribed
-        self.ticks: deque[wire.Tick] = deque()  # a tick waits until the step before it is done
+        self.ticks: deque[wire.AgentTick] = deque()  # a tick waits until the step before it is done
+        self.asking = False  # for the info of a change of target its next tick is decided on
         self.clock = checks.Clock()  # the newest step taken or queued
         self.windows: dict[int, np.ndarray] = {}  # step -> window, of this step or the next
         self.sensing = self.sense_late = False  # waiting for the window / it did not come
@@ -238,6 +231,11 @@ class AgentCore:
                 return [events.Ask(k.weights_latest(), wire.Empty(), wire.Weights)]
             case events.Answered(_, wire.Info() as info) if logic is None:
                 return self._joined(info)
+            case events.Answered(key, wire.Info() as info) if self.asking:
+                if info.changed is None or not self.ticks or info.changed < (self.ticks[0].changed or 0):
+                    return [events.ask_later(key)]  # not yet the world's info of that change
+                self.asking = False
+                self._logic().take_target(info)
             case events.Answered(key, wire.Weights() as w) if self.learner is None:
                 if (why := checks.params(w.params, self._shapes())) is not None:
                     return [events.Drop("weights", why, "virtual_agent"), events.ask_later(key)]
@@ -252,8 +250,11 @@ class AgentCore:
                 return self._announce()  # until the restarted world's first tick comes
             case events.Asked(key, _, query) if key == k.kill(self.id):
                 return [events.Answer(query, key, wire.Killed(id=self.id, pid=self.pid)), events.Exit()]
-            case events.Received(_, wire.Tick() as tick):
-                taken = checks.tick(tick, self._logic().labeled.shape) or self.clock.take(tick.step)
+            case events.Received(_, wire.AgentTick() as tick):
+                side = 2 * self._logic().cfg.sensing.radius + 1
+                taken = checks.agent_tick(tick, self.id, self._logic().labeled.shape, side) or self.clock.take(
+                    tick.step
+                )
                 if isinstance(taken, str):
                     return [events.Drop("tick", taken, "world")]
                 if taken:
@@ -324,7 +325,7 @@ class AgentCore:
         if self.learner is not None:
             out.append(events.Subscribe(k.weights(), wire.Weights))
         out += [
-            events.Subscribe(k.tick(), wire.Tick),
+            events.Subscribe(k.agent_tick(self.id), wire.AgentTick),
             events.Subscribe(k.sense(self.id), wire.Window),
             events.Subscribe(k.event("left"), wire.Event),
             events.Watch(k.alive_service("world")),
@@ -355,9 +356,12 @@ class AgentCore:
     def _next(self, out: list[events.Effect]) -> bool:
         """One move of the step protocol, appended to `out`; False when it must wait."""
         k, logic = self.keys, self._logic()
-        if not (self.sensing or self.view is not None or self.listening_for) and self.ticks:
+        if not (self.sensing or self.view is not None or self.listening_for or self.asking) and self.ticks:
+            if self.ticks[0].changed not in (None, logic.changed):  # a change of target applies from its tick on
+                self.asking = True
+                out.append(events.Ask(k.info(), wire.Empty(), wire.Info))
+                return False
             tick = self.ticks.popleft()
-            logic.take_target(tick)  # a change of target applies from its tick on
             placed = logic.on_tick(tick)
             self.absent = 0 if placed or tick.done else self.absent + 1
             if self.absent >= FORGOTTEN_AFTER and self.was_placed:

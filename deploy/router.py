@@ -129,6 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = bus.parse_config(RouterConfig, argv, "python -m deploy.router", __doc__.split("\n\n")[0])
     tls, access = security(cfg)  # refused here, before the router starts
     bus.set_title("router-supervisor")
+    bus.raise_open_files()  # a socket per client; its router child inherits the limit
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

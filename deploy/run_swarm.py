@@ -707,6 +707,7 @@ def write_report(cfg: RunConfig, report: dict) -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     bus.set_title("launcher")
+    bus.raise_open_files()  # its embedded router holds a socket per process
     argv = dashboard.with_port(sys.argv[1:] if argv is None else argv)  # a bare --dashboard takes the default port
     cfg = bus.parse_config(RunConfig, argv, "deploy/run_swarm.py", __doc__.split("\n\n")[0])
     console = Console(stderr=cfg.quiet)

@@ -62,9 +62,7 @@ class PheromoneMap:
     def window(self, agent: int) -> wire.Window | None:
         """An agent's window of the current step; None for an agent not in its tick."""
         w = self.windows.get(agent)
-        if w is None:
-            return None
-        return wire.Window(step=self.step, id=agent, side=w.shape[-1], data=wire.array_bytes(w, np.float32))
+        return None if w is None else wire.Window.of(self.step, agent, w)
 
 
 class PheromoneCore:

@@ -28,8 +28,30 @@ def _mix(x: np.ndarray) -> np.ndarray:
     return x ^ (x >> np.uint64(31))
 
 
+_MASK = (1 << 64) - 1
+
+
+def _mix_one(x: int) -> int:
+    """_mix of one 64-bit value in Python ints (modulo 2**64, as uint64 arithmetic)."""
+    x ^= x >> 30
+    x = (x * 0xBF58476D1CE4E5B9) & _MASK
+    x ^= x >> 27
+    x = (x * 0x94D049BB133111EB) & _MASK
+    return x ^ (x >> 31)
+
+
 def uniform(seed, agent, step, stream: int) -> np.ndarray:
-    """Uniform floats in [0, 1), broadcast over the shapes of seed, agent and step."""
+    """Uniform floats in [0, 1), broadcast over the shapes of seed, agent and step. One draw
+    (an agent process: R = N = 1) takes the same arithmetic in Python ints, bit for bit, at a
+    fraction of the cost of numpy's calls on 1-element arrays."""
+    seed, agent, step = np.asarray(seed), np.asarray(agent), np.asarray(step)
+    if seed.size == agent.size == step.size == 1:
+        g = 0x9E3779B97F4A7C15
+        one = _mix_one((int(seed.flat[0]) + g * stream) & _MASK)
+        one = _mix_one(one ^ ((int(agent.flat[0]) + g) & _MASK))
+        one = _mix_one(one ^ ((int(step.flat[0]) * g) & _MASK))
+        shape = np.broadcast_shapes(seed.shape, agent.shape, step.shape)
+        return np.full(shape, (one >> 11) * (1.0 / (1 << 53)))
     with np.errstate(over="ignore"):
         h = _mix(np.asarray(seed, dtype=np.uint64) + _GOLDEN * np.uint64(stream))
         h = _mix(h ^ (np.asarray(agent, dtype=np.uint64) + _GOLDEN))

@@ -62,6 +62,7 @@ class View:
         cfg: SirlConfig,
         alive=None,
         occupied=None,
+        taken=None,
         occ=None,
         pheromone=None,
     ) -> View:
@@ -70,10 +71,12 @@ class View:
         their labeled bit, then `perceive`. `occupied` (R, H, W) bool, the cells that hold
         an agent in this step's positions (an agent process has them from the tick), gives
         `taken`, each agent's window of it (cells off the grid read False; the agent's own
-        cell True); only `sirl-w` reads it. `alive` defaults to every agent; `occ` and
+        cell True); only `sirl-w` reads it. An agent process, which has its window's occupancy
+        from its tick, gives `taken` instead. `alive` defaults to every agent; `occ` and
         `pheromone`, the whole world, only the in-process backend has."""
         alive = np.ones(np.shape(pos)[:2], dtype=bool) if alive is None else alive
-        taken = None if occupied is None else windows(occupied, pos, cfg.sensing.radius, fill=False)
+        if taken is None and occupied is not None:
+            taken = windows(occupied, pos, cfg.sensing.radius, fill=False)
         inside = rules.on_labeled(labeled, pos)
         target, has, nbrs, state = perceive(step, seeds, ids, pos, alive, block, inside, window, cfg)
         return cls(

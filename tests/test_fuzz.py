@@ -95,6 +95,38 @@ def bad_tick(draw, on: Aim = HARNESS) -> tuple[str, wire.Message]:
 
 
 @st.composite
+def bad_agent_tick(draw, on: Aim = HARNESS) -> tuple[str, wire.Message]:
+    """An agent's own tick (tick/<id>) that makes no sense to it."""
+    (h, w), me = on.grid, draw(on.ids())
+    kind = draw(st.sampled_from(["other", "off", "block", "side", "si", "ahead"]))
+    step, cell, side, si = draw(on.step()), (0, 0), on.side, None
+    block = np.full(9, -1)
+    block[4] = me
+    if kind == "other":
+        block[4] = (me + 1) % on.agents
+    elif kind == "off":
+        cell = draw(st.sampled_from([(h, 0), (0, w), (-1, 2), (500, 500)]))
+    elif kind == "block":
+        block[0] = me  # twice in its own block
+    elif kind == "side":
+        side = 3
+    elif kind == "si":
+        si = draw(st.sampled_from([-0.5, 1.5, math.nan]))
+    else:
+        step = 1000 + 7 * draw(st.integers(0, 100))
+    msg = wire.AgentTick(
+        step=step,
+        id=(me + 1) % on.agents if kind == "other" else me,
+        cell=cell,
+        block=wire.array_bytes(block, wire.IDS),
+        side=side,
+        taken=bytes(wire.packed_size(side, side)),
+        si=si,
+    )
+    return on.keys.agent_tick(me), msg
+
+
+@st.composite
 def forged_intent(draw, on: Aim = HARNESS) -> tuple[str, wire.Message]:
     me, other = draw(on.ids()), draw(on.ids())
     if me == other:  # its own key, with a priority that is not a number
@@ -121,8 +153,7 @@ def forged_coord(draw, on: Aim = HARNESS) -> tuple[str, wire.Message]:
 def bad_window(draw, on: Aim = HARNESS) -> tuple[str, wire.Message]:
     me, side = draw(on.ids()), draw(st.sampled_from([on.side, 3]))
     fill = draw(st.sampled_from([math.nan, math.inf, -1.0])) if side == on.side else 1.0
-    data = np.full(side * side, fill, np.float32).tobytes()
-    return on.keys.sense(me), wire.Window(step=draw(on.step()), id=me, side=side, data=data)
+    return on.keys.sense(me), wire.Window.of(draw(on.step()), me, np.full((side, side), fill, np.float32))
 
 
 @st.composite
@@ -162,7 +193,7 @@ def garbage(on: Aim = HARNESS) -> st.SearchStrategy[tuple[str, bytes]]:
     )
 
 
-FORGERIES = (bad_tick, forged_intent, forged_coord, bad_window, bad_weights, bad_grad, forged_announce)
+FORGERIES = (bad_tick, bad_agent_tick, forged_intent, forged_coord, bad_window, bad_weights, bad_grad, forged_announce)
 
 
 def forgery(on: Aim = HARNESS) -> st.SearchStrategy[tuple[str, wire.Message]]:
@@ -206,17 +237,22 @@ def test_forged_and_garbage_messages_change_nothing(attacks, method, token):
 
 
 def test_each_forgery_is_counted_by_receiver_sender_and_reason():
+    taken = bytes(wire.packed_size(SIDE, SIDE))
+    forged_block = wire.AgentTick(step=1, id=0, cell=(0, 0), block=bytes(36), side=SIDE, taken=taken)  # nine agent 0s
     attacks = [
         (RUN_S / 2, (HARNESS.keys.tick(), tick))
         for tick in (
             wire.Tick(step=900, ids=wire.array_bytes([0], wire.IDS), pos=wire.array_bytes([[0, 0]], wire.POS)),
             wire.Tick(step=1, ids=wire.array_bytes([0, 1], wire.IDS), pos=wire.array_bytes([[0, 0], [0, 0]], wire.POS)),
         )
-    ] + [(RUN_S / 2, (HARNESS.keys.intent(1), wire.Intent(step=1, id=2, action=1, priority=0.0)))]
+    ] + [
+        (RUN_S / 2, (HARNESS.keys.intent(1), wire.Intent(step=1, id=2, action=1, priority=0.0))),
+        (RUN_S / 2, (HARNESS.keys.agent_tick(0), forged_block)),
+    ]
     rec, bus = run("dc", 3, attacks, duplicate_token=RUN_S / 2)
     refused = {p.counters.process: dict(p.counters.refused) for p in bus.procs.values()}
     assert refused["pheromone_server"] == {"tick|world|a step too far ahead": 1, "tick|world|two agents on one cell": 1}
-    assert refused["agent-0"]["tick|world|two agents on one cell"] == 1
+    assert refused["agent-0"] == {"tick|world|a block that does not hold it once at its centre": 1}
     assert refused["world"] == {"intent|2|an id on another agent's key": 1, "alive|2|a second token for a member": 2}
     assert [f.tolist() for f in rec.frames] == [f.tolist() for f in base("dc").frames]
 

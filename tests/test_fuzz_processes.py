@@ -160,7 +160,6 @@ def expected(items: list, tokens: list[tuple[int, int]]) -> tuple[Counter, set, 
     exact: Counter = Counter()
     maybe: set = set()
     least: Counter = Counter()
-    agents = [f"agent-{i}" for i in range(AGENTS)]
     grid = SMALL_MAP.shape
     for at, key, msg in items:
         match msg:
@@ -170,8 +169,13 @@ def expected(items: list, tokens: list[tuple[int, int]]) -> tuple[Counter, set, 
             case wire.Tick():
                 refused = checks.tick(msg, grid) or checks.Clock(last=at).take(msg.step)
                 assert isinstance(refused, str), msg
-                for p in [*agents, "pheromone_server"]:
-                    exact[(p, "tick", "world", refused)] += 1
+                exact[("pheromone_server", "tick", "world", refused)] += 1
+            case wire.AgentTick():
+                me = DRAWN.speaker(key)
+                assert me is not None, key
+                refused = checks.agent_tick(msg, me, grid, SIDE) or checks.Clock(last=at).take(msg.step)
+                assert isinstance(refused, str), msg
+                exact[(f"agent-{me}", "tick", "world", refused)] += 1
             case wire.Intent():
                 exact[("world", "intent", str(msg.id), checks.said(DRAWN, key, msg.id, msg.priority))] += 1
             case wire.Announce():

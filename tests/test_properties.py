@@ -198,3 +198,18 @@ def test_per_agent_draws_are_each_agents_own(seeds, agents, step, stream) -> Non
     for r, seed in enumerate(seeds):
         for n, agent in enumerate(ids):
             assert u[r, n] == float(rng.uniform(seed, agent, step, stream))
+
+
+@SETTINGS
+@given(
+    seed=st.integers(0, 2**64 - 1),
+    agent=st.integers(0, 2**31),
+    step=st.integers(0, 2**40),
+    stream=st.sampled_from([rng.ATTRACTOR, rng.ACTION, rng.START, rng.CENTRAL]),
+)
+def test_one_draw_is_the_vectorised_draw_bit_for_bit(seed, agent, step, stream):
+    """An agent process draws alone (Python ints), the simulator for all agents at once (numpy
+    uint64): the same numbers, or the backends would part."""
+    alone = rng.per_agent(np.array([seed], np.uint64), np.array([agent]), step, stream)
+    batch = rng.per_agent(np.array([seed, 1], np.uint64), np.array([agent, 0]), step, stream)[:1, :1]
+    assert alone.shape == (1, 1) and alone.tobytes() == batch.tobytes()

@@ -144,7 +144,7 @@ def probe(directory: str, foreign: str, max_agents: int) -> None:
     w = session["world"]
     subs = [w.declare_subscriber(f"{base}/{k}", hear("world")) for k in ("intent/*", "announce/*")]
     subs.append(session["agent-4"].declare_subscriber(f"{base}/coord/1/1/*", hear("coord")))
-    subs.append(session["agent-4"].declare_subscriber(f"{base}/tick", hear("agent-4")))
+    subs += [session["agent-4"].declare_subscriber(f"{base}/{k}", hear("agent-4")) for k in ("tick", "tick/4")]
     subs.append(session["agent-4"].declare_subscriber(f"{base}/sense/4", hear("agent-4")))
     subs.append(
         w.liveliness().declare_subscriber(
@@ -161,7 +161,8 @@ def probe(directory: str, foreign: str, max_agents: int) -> None:
         a3.put(f"{base}/{key}", b"agent-3")
     session["agent-9"].put(f"{base}/intent/9", b"agent-9")  # a valid certificate, an id the policy does not admit
     for who in ("observer", "agent-3", "world"):
-        session[who].put(f"{base}/tick", who.encode())
+        session[who].put(f"{base}/tick/4", who.encode())
+    w.put(f"{base}/tick", b"world")  # the whole swarm's: not for an agent
     a3.put(f"{base}/sense/4", b"agent-3")
     tokens = [a3.liveliness().declare_token(f"{base}/alive/agent/{i}/{os.getpid()}") for i in (3, 4)]
     time.sleep(0.8)
@@ -217,7 +218,7 @@ def test_each_agent_speaks_only_for_itself(probed):
 
 def test_only_the_world_ticks_and_only_the_operator_controls(probed):
     agent4 = probed["heard"]["agent-4"]
-    assert agent4 == ["tick world"]  # neither the observer's tick nor agent 3's, nor its sense/4
+    assert agent4 == ["tick/4 world"]  # neither the observer's tick nor agent 3's, nor its sense/4, nor the swarm's
     assert probed["kill_4_asked_by"] == {"agent-3": [], "observer": [], "operator": ["agent-4"]}
     assert probed["info_answered_by"] == ["world"]  # agent 3's queryable on info was refused
 

@@ -149,9 +149,18 @@ def test_newcomer_stays_put_on_its_first_step():
     inf = info()
     a = AgentLogic(40, inf, DC())
     assert a.start is None
-    tick = wire.Tick(step=5, ids=wire.array_bytes([40], wire.IDS), pos=wire.array_bytes([[8, 8]], wire.POS))
-    assert a.on_tick(tick)
     side = 2 * SirlConfig().sensing.radius + 1
+    block, taken = np.full(9, rules.EMPTY), np.zeros((side, side), bool)
+    block[4], taken[side // 2, side // 2] = 40, True
+    tick = wire.AgentTick(
+        step=5,
+        id=40,
+        cell=(8, 8),
+        block=wire.array_bytes(block, wire.IDS),
+        side=side,
+        taken=np.packbits(taken).tobytes(),
+    )
+    assert a.on_tick(tick)
     a.decide(a.perceive(np.ones((side, side), np.float32)), coordinated=False)
     assert a.intent().action == rules.STOP and not a.missing()
 

@@ -8,8 +8,8 @@ subject may not make is dropped there and reaches nobody. What each may do, on
 
 | subject | put | subscribe | query | queryable and reply | liveliness |
 |---|---|---|---|---|---|
-| `agent-<i>` | `intent/<i>`, `coord/*/*/<i>`, `grad/<i>`, `announce/<i>` | `tick`, `sense/<i>`, `coord/**`, `event/left`, `weights`, `ctl/stop` | `info`, `weights/latest` | `load/agent-<i>`, `proc/agent-<i>`, `ctl/kill/<i>` | token `alive/agent/<i>/*`; watch `alive/service/*` |
-| `world` | `tick`, `event/*` | `intent/**`, `announce/**`, `ctl/stop` | - | `info`, `ctl/target`, its load/proc | token `alive/service/world`; watch `alive/agent/**` |
+| `agent-<i>` | `intent/<i>`, `coord/*/*/<i>`, `grad/<i>`, `announce/<i>` | `tick/<i>`, `sense/<i>`, `coord/**`, `event/left`, `weights`, `ctl/stop` | `info`, `weights/latest` | `load/agent-<i>`, `proc/agent-<i>`, `ctl/kill/<i>` | token `alive/agent/<i>/*`; watch `alive/service/*` |
+| `world` | `tick`, `tick/*`, `event/*` | `intent/**`, `announce/**`, `ctl/stop` | - | `info`, `ctl/target`, its load/proc | token `alive/service/world`; watch `alive/agent/**` |
 | `pheromone_server` | `sense/*` | `tick`, `ctl/stop` | `info` | its load/proc | token `alive/service/pheromone_server` |
 | `virtual_agent` | `weights` | `tick`, `grad/**`, `event/**`, `ctl/stop` | `info` | `weights/latest`, its load/proc | token `alive/service/virtual_agent` |
 | `operator` | `ctl/stop` | `tick`, `event/**`, `ctl/stop` | `ctl/**`, `info`, `weights/latest`, `load/*`, `proc/*` | `ctl/add`, `ctl/shape`, the taps' load/proc | watch and ask `alive/**` |
@@ -61,7 +61,7 @@ def agent_rules(keys: wire.Keys, agent: int) -> list[dict]:
     serve = [*_own(base, [name]), f"{base}/ctl/kill/{a}"]
     return [
         _rule(f"{name}/put", ["put"], puts),
-        _rule(f"{name}/sub", ["declare_subscriber"], [f"{base}/sense/{a}"]),
+        _rule(f"{name}/sub", ["declare_subscriber"], [keys.agent_tick(agent), keys.sense(agent)]),
         _rule(f"{name}/serve", ["declare_queryable", "reply"], serve),
         _rule(f"{name}/token", ["liveliness_token"], [f"{base}/alive/agent/{a}/*"]),
     ]
@@ -82,12 +82,12 @@ def policy(swarm: str, max_agents: int = MAX_AGENTS) -> dict[str, Any]:
         _rule(
             "agents/sub",
             sub,
-            [f"{base}/tick", f"{base}/coord/**", f"{base}/event/left", f"{base}/weights", stop],
+            [f"{base}/coord/**", f"{base}/event/left", f"{base}/weights", stop],
         ),
         _rule("agents/query", ["query"], [f"{base}/info", f"{base}/weights/latest"]),
         _rule("agents/watch", watch, [f"{base}/alive/service/*"]),
         # world
-        _rule("world/put", ["put"], [f"{base}/tick", f"{base}/event/*"]),
+        _rule("world/put", ["put"], [f"{base}/tick", f"{base}/tick/*", f"{base}/event/*"]),
         _rule("world/sub", sub, [f"{base}/intent/**", f"{base}/announce/**", stop]),
         _rule("world/serve", serve, [keys.info(), keys.target(), *_own(base, ["world"])]),
         _rule("world/watch", watch, [f"{base}/alive/agent/**"]),

@@ -4,10 +4,12 @@ a sans-I/O service core (transport.events) on a node, and the thin command-line 
 service shares.
 
 Each process is a zenoh *client* of one router (peer mode builds a full TCP mesh that does
-not scale to a swarm). All zenoh callbacks only put into one queue, the node's inbox; the
-process's main thread decodes (transport.wire), hands the events to its core and carries out
-what the core returns, so the counters and the core's state have one writer. Every node
-answers load queries and obeys `ctl/stop`.
+not scale to a swarm). Every zenoh callback hands its sample to the node's `deliver`: by
+default a queue, the inbox, that an observer's main thread reads (`recv`). A service core runs
+under `drive`, which takes the samples in the callback thread itself: one thread at a time
+decodes (transport.wire), hands the events to the core and carries out what it returns, so the
+counters and the core's state have one writer, and a message costs no second thread's
+wake-up (docs/scaling.md). Every node answers load queries and obeys `ctl/stop`.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import logging
 import os
 import queue
 import re
+import resource
 import select
 import signal
 import socket
@@ -43,6 +46,7 @@ BLOCK = zenoh.CongestionControl.BLOCK
 CONNECT_TIMEOUT_S = 10.0  # how long a command line waits for its router by default
 HOST = socket.gethostname()
 Tag = str | tuple[str, str]  # what an inbox item is for: a name, or drive's (kind, key)
+Item = tuple[Any, Any, Any, Any, Any]  # (tag, model, key class, payload, query) as a callback hands it over
 
 
 class BusConfig(BaseModel):
@@ -156,12 +160,21 @@ def connect(endpoint: str, timeout: float | None = None, tls: credentials.Identi
     raise ConnectError(f"cannot connect to {endpoint}: {zenoh_reason(out)}")
 
 
+MAX_SESSIONS = 20_000  # clients one router admits (zenoh's default, 1000, is below a large swarm's)
 STALLED_LINK_S = 1.0  # a client that reads nothing for this long (a blocked observer) is cut off
 
 
 # a lost router is tried again after 0.1 s, then every 0.2, 0.4, ... 1 s (zenoh's default: 1 s
 # up to 4 s), so that the clients of a restarted router are back within about a second
 RETRY = {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}
+
+
+def raise_open_files() -> None:
+    """Lift this process's limit of open files to its hard limit: a router holds a socket for
+    every process of its swarm, and the usual soft limit (1024) is below a large swarm's size."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft != hard:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))
 
 
 def tls_config(me: credentials.Identity, listen: bool = False) -> dict:
@@ -201,7 +214,8 @@ def router_config(
         "listen": {"endpoints": list(listen)},
         "connect": {"endpoints": list(connect), "timeout_ms": -1, "retry": RETRY},
         "scouting": {"multicast": {"enabled": False}},
-        "transport": {"shared_memory": {"enabled": False}, "link": link},  # shared memory off as for clients
+        # shared memory off as for clients; a session per process, and zenoh's default of 1000 is a swarm's size
+        "transport": {"shared_memory": {"enabled": False}, "link": link, "unicast": {"max_sessions": MAX_SESSIONS}},
     }
     if access is not None:
         config["access_control"] = access
@@ -345,6 +359,7 @@ class Node:
         self.name, self.keys = name, wire.Keys(swarm)
         self.counters = wire.Counters(name)
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.deliver: Callable[[Item], None] = self.inbox.put  # where callbacks hand their samples (drive's own)
         self.started = time.time()
         self._own = session is None
         if session is None:
@@ -375,30 +390,29 @@ class Node:
             query.reply(self.keys.proc(self.name), wire.encode(me))
 
     def listen(self, key: str, tag: Tag, model: type[wire.Message], keyed: bool = False) -> zenoh.Subscriber:
-        """Messages on `key` arrive in the inbox as (tag, message); `keyed`: as ((tag, the
-        key each was published on), message), for a receiver that checks who speaks."""
-        cls, put = wire.key_class(key), self.inbox.put
+        """Messages on `key` arrive as (tag, message); `keyed`: as ((tag, the key each was
+        published on), message), for a receiver that checks who speaks."""
+        cls = wire.key_class(key)
 
         def on_sample(s: zenoh.Sample) -> None:
-            put(((tag, str(s.key_expr)) if keyed else tag, model, cls, s.payload.to_bytes(), None))
+            self.deliver(((tag, str(s.key_expr)) if keyed else tag, model, cls, s.payload.to_bytes(), None))
 
         return self.session.declare_subscriber(key, zenoh.handlers.Callback(on_sample, indirect=False))
 
     def serve(self, key: str, tag: Tag, model: type[wire.Message]) -> zenoh.Queryable:
-        """Queries on `key` arrive in the inbox as (query, message); answer with `reply`."""
-        cls, put = wire.key_class(key), self.inbox.put
+        """Queries on `key` arrive as (query, message); answer with `reply`."""
+        cls = wire.key_class(key)
 
         def on_query(q: zenoh.Query) -> None:
-            put((tag, model, cls, q.payload.to_bytes() if q.payload is not None else b"", q))
+            self.deliver((tag, model, cls, q.payload.to_bytes() if q.payload is not None else b"", q))
 
         return self.session.declare_queryable(key, zenoh.handlers.Callback(on_query, indirect=False))
 
     def watch(self, key: str, tag: Tag) -> zenoh.Subscriber:
-        """Liveliness changes of tokens matching `key`: (appeared, key) in the inbox."""
-        put = self.inbox.put
+        """Liveliness changes of tokens matching `key`: (appeared, key)."""
 
         def on_change(s: zenoh.Sample) -> None:
-            put((tag, None, None, (s.kind == zenoh.SampleKind.PUT, str(s.key_expr)), None))
+            self.deliver((tag, None, None, (s.kind == zenoh.SampleKind.PUT, str(s.key_expr)), None))
 
         return self.session.liveliness().declare_subscriber(
             key, zenoh.handlers.Callback(on_change, indirect=False), history=True
@@ -412,19 +426,27 @@ class Node:
         or None when `timeout` seconds pass. Bad payloads are dropped and counted here."""
         while True:
             try:
-                tag, model, cls, raw, query = self.inbox.get(timeout=timeout)
+                item = self.inbox.get(timeout=timeout)
             except queue.Empty:
                 return None
-            if model is None:
-                return tag, raw
-            msg = wire.decode(model, raw, cls, self.counters)
-            if msg is None:
-                if query is not None:
-                    query.drop()
-                continue
-            if tag == "stop":
-                raise Stopped
-            return tag, (msg if query is None else (query, msg))
+            if (out := self.decode(item)) is not None:
+                return out
+
+    def decode(self, item: Item):
+        """A delivered sample as (tag, message), (tag, (query, message)) for a query, (tag,
+        (appeared, key)) for liveliness; None for a bad payload (dropped and counted);
+        Stopped for a stop message."""
+        tag, model, cls, raw, query = item
+        if model is None:
+            return tag, raw
+        msg = wire.decode(model, raw, cls, self.counters)
+        if msg is None:
+            if query is not None:
+                query.drop()
+            return None
+        if tag == "stop":
+            raise Stopped
+        return tag, (msg if query is None else (query, msg))
 
     def put(self, key: str, msg: wire.Message) -> None:
         payload = wire.encode(msg)
@@ -502,15 +524,30 @@ def _event(item: tuple[Any, Any]) -> events.Event:
 def drive(node: Node, core: Core, state: Path | None = None) -> None:
     """Run `core` on `node` until it exits or a stop message comes: zenoh callbacks become
     events, effects become declarations and puts, timers run on the monotonic clock.
-    An `Ask` blocks for at most ASK_TIMEOUT_S (a get with no queryable returns at once);
-    `Save` writes into the directory `state`, if given."""
+
+    The core runs in whichever zenoh callback thread brings a sample (the first to take the
+    lock handles every event waiting, the others return at once), so a message wakes one
+    thread, not two. The calling thread only fires timers and runs `Ask`s, a query that blocks
+    for at most ASK_TIMEOUT_S (a get with no queryable returns at once; in a callback thread
+    it would wait on the very thread that brings its reply). `Save` writes into the directory
+    `state`, if given. An exception in the core ends the drive, raised in the calling thread."""
+    lock = threading.Lock()  # held by the one thread running the core
+    waiting: deque[Item | events.Event] = deque()  # samples and events the core has not had yet
+    wake = threading.Condition()  # guards timers, asks and ended; wakes the calling thread
     timers: dict[str, float] = {}
+    asks: deque[events.Ask] = deque()
+    ended: list[BaseException | None] = []  # [None] once the core exits, [exc] once something ends the drive
     subs: dict[str, zenoh.Subscriber] = {}
     tokens: list[zenoh.LivelinessToken] = []
-    pending: deque[events.Event] = deque()
 
-    def execute(effects: list[events.Effect]) -> bool:
-        """Carry out `effects` in order; False once the core exits."""
+    def end(why: BaseException | None) -> None:
+        with wake:
+            if not ended:
+                ended.append(why)
+            wake.notify()
+
+    def execute(effects: list[events.Effect]) -> None:
+        """Carry out `effects` in order, until the core exits."""
         for e in effects:
             match e:
                 case events.Put(key, msg):
@@ -527,13 +564,18 @@ def drive(node: Node, core: Core, state: Path | None = None) -> None:
                     tokens.append(node.token(key))
                 case events.Answer(query, key, msg):
                     node.reply(query, key, msg)
-                case events.Ask(key, msg, model):
-                    replies = node.get(key, msg, model, timeout=ASK_TIMEOUT_S)
-                    pending.append(events.Answered(key, replies[0] if replies else None))
+                case events.Ask():
+                    with wake:
+                        asks.append(e)
+                        wake.notify()
                 case events.Arm(timer, seconds):
-                    timers[timer] = time.monotonic() + seconds
+                    with wake:
+                        timers[timer] = time.monotonic() + seconds
+                        if timers[timer] <= min(timers.values()):
+                            wake.notify()  # sooner than the calling thread sleeps
                 case events.Disarm(timer):
-                    timers.pop(timer, None)
+                    with wake:
+                        timers.pop(timer, None)
                 case events.Drop(cls, why, sender):
                     node.counters.dropped(cls, why, sender)
                 case events.Save(name, data) if state is not None:
@@ -541,27 +583,66 @@ def drive(node: Node, core: Core, state: Path | None = None) -> None:
                     (state / f"{name}.tmp").write_bytes(data)
                     (state / f"{name}.tmp").replace(state / name)  # never a half-written file
                 case events.Exit():
-                    return False
-        return True
+                    end(None)
+                    return
 
+    def handle(item: Item | events.Event) -> None:
+        if isinstance(item, tuple):
+            decoded = node.decode(item)  # raises Stopped
+            if decoded is None:
+                return
+            item = _event(decoded)
+        execute(core.handle(item))
+
+    def pump() -> None:
+        """Hand the core every event waiting, unless another thread is doing so (it will take
+        this one too: it looks again after it lets go of the lock)."""
+        while waiting and not ended:
+            if not lock.acquire(blocking=False):
+                return
+            try:
+                while waiting and not ended:
+                    handle(waiting.popleft())
+            except BaseException as exc:  # noqa: BLE001 - ends the drive in the calling thread
+                end(exc)
+            finally:
+                lock.release()
+
+    def deliver(item: Item) -> None:
+        waiting.append(item)
+        pump()
+
+    node.deliver = deliver
     try:
-        running = execute(core.start())
-        while running:
-            if pending:
-                running = execute(core.handle(pending.popleft()))
-                continue
-            now = time.monotonic()
-            due = min(timers, key=timers.__getitem__, default=None)
-            if due is not None and timers[due] <= now:
-                del timers[due]
-                running = execute(core.handle(events.Fired(due)))
-                continue
-            item = node.recv(None if due is None else timers[due] - now)
-            if item is not None:
-                running = execute(core.handle(_event(item)))
+        with lock:
+            execute(core.start())
+        pump()
+        while True:
+            with wake:
+                while not ended and not asks:
+                    due = min(timers, key=timers.__getitem__, default=None)
+                    if due is not None and timers[due] <= time.monotonic():
+                        del timers[due]
+                        break
+                    wake.wait(None if due is None else timers[due] - time.monotonic())
+                else:
+                    due = None
+                if ended:
+                    break
+                ask = asks.popleft() if due is None else None
+            if ask is not None:
+                replies = node.get(ask.key, ask.msg, ask.model, timeout=ASK_TIMEOUT_S)
+                waiting.append(events.Answered(ask.key, replies[0] if replies else None))
+            elif due is not None:
+                waiting.append(events.Fired(due))
+            pump()
+        if ended[0] is not None:
+            raise ended[0]
     finally:
-        for token in tokens:
-            token.undeclare()
+        node.deliver = node.inbox.put
+        with lock:  # a callback thread may still be running the core
+            for token in tokens:
+                token.undeclare()
 
 
 def parse_config(model: type[C], argv: list[str] | None, prog: str, doc: str) -> C:

@@ -44,6 +44,25 @@ def tick(t: wire.Tick, shape: tuple[int, int]) -> str | None:
     return None
 
 
+def agent_tick(t: wire.AgentTick, agent: int, shape: tuple[int, int], side: int) -> str | None:
+    """An agent's own tick: for it, its cell on the grid at the centre of its block, block ids
+    of agents, a window of its sensing side, an SI in [0, 1]."""
+    if t.id != agent:
+        return "another agent's tick"
+    if t.si is not None and not 0.0 <= t.si <= 1.0:
+        return "SI outside [0, 1]"
+    if t.cell is None:
+        return None
+    (r, c), block = t.cell, t.block_ids()
+    if not (0 <= r < shape[0] and 0 <= c < shape[1]):
+        return "a cell off the grid"
+    if t.side != side:
+        return "a window of the wrong side"
+    if block[4] != agent or block.min() < -1 or len(set(block[block >= 0].tolist())) != int((block >= 0).sum()):
+        return "a block that does not hold it once at its centre"
+    return None
+
+
 def target(t: wire.Target, shape: tuple[int, int]) -> str | None:
     """A change of target: a labeled map of the swarm's grid (the schema checked its size
     against its own rows and cols) with at least one labeled cell."""

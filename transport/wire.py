@@ -47,6 +47,10 @@ class Keys:
     def tick(self) -> str:
         return f"{self.base}/tick"
 
+    def agent_tick(self, agent: int | str) -> str:
+        """Each agent's own view of a tick (AgentTick), from the world."""
+        return f"{self.base}/tick/{agent}"
+
     def sense(self, agent: int | str) -> str:
         """An agent's pheromone window, pushed by the pheromone server after each tick."""
         return f"{self.base}/sense/{agent}"
@@ -170,9 +174,11 @@ def _sized(data: bytes, dtype, count: int, what: str) -> None:
 
 class Info(Message):
     """The swarm's description, served by the world to every late joiner (agents and the
-    pheromone server read the shape, seed and config from it)."""
+    pheromone server read the shape, seed and config from it). v2: `changed`, the step of the
+    change of target its shape is from (None: the run's first shape), which agents ask for
+    when their tick names a newer one."""
 
-    v: Literal[1] = 1
+    v: Literal[2] = 2
     shape: str
     rows: int = Field(gt=0, le=4096)
     cols: int = Field(gt=0, le=4096)
@@ -181,6 +187,7 @@ class Info(Message):
     agents: int = Field(ge=0)  # initial swarm size: ids 0..agents-1 start at random_start
     steps: int = Field(ge=1)
     config: dict  # step.config.SirlConfig.model_dump()
+    changed: int | None = Field(None, ge=0)
 
     @model_validator(mode="after")
     def _check(self):
@@ -284,22 +291,78 @@ class Tick(Message):
 
 
 class Window(Message):
-    """An agent's candidate pheromone window (medium.candidates) of one step, float32
-    row-major. v2: pushed to `sense/<id>` (v1 answered a query)."""
+    """An agent's candidate pheromone window (medium.candidates) of one step, row-major.
+    v2: pushed to `sense/<id>` (v1 answered a query). v3: compact, as the cells that hold a
+    candidate (`mask`, np.packbits of side x side) and their float32 values in order: most of
+    a window is zeros (docs/scaling.md), and the values stay exact."""
 
-    v: Literal[2] = 2
+    v: Literal[3] = 3
     step: int = Field(ge=0)
     id: int = Field(ge=0)
     side: int = Field(ge=1, le=25)
-    data: bytes
+    mask: bytes
+    values: bytes
 
     @model_validator(mode="after")
     def _check(self):
-        _sized(self.data, np.float32, self.side * self.side, "window")
+        _sized(self.mask, np.uint8, packed_size(self.side, self.side), "window mask")
+        _sized(self.values, np.float32, int(self._mask().sum()), "window values")
         return self
 
+    @classmethod
+    def of(cls, step: int, agent: int, window: np.ndarray) -> Window:
+        held = window != 0
+        return cls(
+            step=step,
+            id=agent,
+            side=window.shape[-1],
+            mask=np.packbits(held).tobytes(),
+            values=array_bytes(window[held], np.float32),
+        )
+
+    def _mask(self) -> np.ndarray:
+        return unpack_map(self.mask, (self.side, self.side))
+
     def array(self) -> np.ndarray:
-        return np.frombuffer(self.data, np.float32).reshape(self.side, self.side)
+        out = np.zeros((self.side, self.side), np.float32)
+        out[self._mask()] = np.frombuffer(self.values, np.float32)
+        return out
+
+
+class AgentTick(Message):
+    """Step `step` as one agent needs it, on `tick/<id>`: what its own sensing gives it in the
+    world's `tick`, not the swarm's every cell (docs/scaling.md). Placed: its cell, the ids of
+    its 3x3 block (rules.around, EMPTY -1) and which cells of its sensing window hold an agent
+    (`taken`, np.packbits of side x side, its own cell included, cells off the grid not). Not
+    placed (an agent waiting for a cell, or evicted): no cell. `changed`: the step of the
+    change of target in force (docs/retarget.md), None before any; an agent whose map is
+    older asks the world's `info` for the new one."""
+
+    v: Literal[1] = 1
+    step: int = Field(ge=0)
+    id: int = Field(ge=0)
+    cell: tuple[int, int] | None = None
+    block: bytes = b""  # int32 (9,), row-major around the cell
+    side: int = Field(1, ge=1, le=25)
+    taken: bytes = b""
+    si: float | None = None
+    moves: int = Field(0, ge=0)
+    done: bool = False
+    session: Session | None = None
+    changed: int | None = Field(None, ge=0)
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.cell is not None:
+            _sized(self.block, IDS, 9, "block")
+            _sized(self.taken, np.uint8, packed_size(self.side, self.side), "taken")
+        return self
+
+    def block_ids(self) -> np.ndarray:
+        return np.frombuffer(self.block, IDS).astype(np.int64)
+
+    def taken_map(self) -> np.ndarray:
+        return unpack_map(self.taken, (self.side, self.side))
 
 
 class Coord(Message):

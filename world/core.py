@@ -2,8 +2,10 @@
 I/O (transport.events); world.process runs it on a zenoh node, harness.simbus on a simulated bus.
 
 Protocol of step t (docs/distributed.md): the world publishes `tick` t with the cells of all
-placed agents (also the result of step t - 1); each agent answers with one `intent` of step
-t; when the intents of every agent of the tick that is still alive are in, the world resolves
+placed agents (also the result of step t - 1), for the services and observers, and to each
+member its own part of it on `tick/<id>` (wire.AgentTick: its cell, block and window
+occupancy; what it needs does not grow with the swarm); each agent answers with one `intent`
+of step t; when the intents of every agent of the tick that is still alive are in, the world resolves
 all moves at once (step.rules.resolve_moves over arrays ordered by agent id), computes SI
 and publishes tick t + 1. It never waits on an agent whose liveliness token is gone: that
 agent is removed at once, its cell freed and a `left` event published.
@@ -23,7 +25,7 @@ without acting (wire.Session).
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,6 +33,7 @@ import numpy as np
 from learning.training import round_draw
 from sim.samples import Samples
 from step import rng, rules
+from step.grid import windows
 from step.retarget import Change
 from step.sessions import Kind, Phase
 from step.view import random_start
@@ -260,6 +263,40 @@ class World:
         self.moves.append(int(moved.sum()))
         self.si.append(self._si())
 
+    def agent_ticks(self, tick: wire.Tick, radius: int, members: Iterable[int]) -> list[wire.AgentTick]:
+        """Each member's own part of `tick`: a placed agent its cell, 3x3 block of ids and the
+        occupancy of its sensing window of `radius` (what the agent process used to compute from
+        the whole tick); a member with no cell (waiting, or evicted) only the step."""
+        ids, cells = self._arrays()
+        side = 2 * radius + 1
+        common = {
+            "step": tick.step,
+            "side": side,
+            "si": tick.si,
+            "moves": tick.moves,
+            "done": tick.done,
+            "session": tick.session,
+            "changed": self.applied if self.target is not None else None,
+        }
+        out = []
+        if len(ids):
+            pos, alive = rules.one_run(cells)
+            index = rules.occupancy(pos, alive, self.labeled.shape)
+            block = rules.around(np.where(index != rules.EMPTY, ids[np.maximum(index, 0)], rules.EMPTY), pos)[0]
+            taken = np.packbits(windows(index != rules.EMPTY, pos, radius, fill=False)[0].reshape(len(ids), -1), axis=1)
+            for i, agent in enumerate(ids.tolist()):
+                out.append(
+                    wire.AgentTick(
+                        id=agent,
+                        cell=(int(cells[i, 0]), int(cells[i, 1])),
+                        block=wire.array_bytes(block[i], wire.IDS),
+                        taken=taken[i].tobytes(),
+                        **common,
+                    )
+                )
+        out += [wire.AgentTick(id=agent, **common) for agent in sorted(set(members) - set(self.pos))]
+        return out
+
     def _arrays(self) -> tuple[np.ndarray, np.ndarray]:
         """Ids (ascending) and their cells (n, 2): the order of ticks and of move arbitration."""
         ids = np.array(sorted(self.pos), dtype=np.int64)
@@ -289,6 +326,7 @@ class WorldCore:
         the start cells; `target` (what it saved: the last live change of target) is applied
         again from its step."""
         self.world, self.info, self.keys = world, info, keys
+        self.radius = info.sirl_config().sensing.radius
         self.start_timeout, self.step_deadline, self.resume = start_timeout, step_deadline, resume
         self.clock = int(clock) if clock is not None and clock.strip().isdigit() else -1
         self.announced: dict[int, tuple[int, tuple[int, int]]] = {}  # agent -> (step, cell)
@@ -393,10 +431,14 @@ class WorldCore:
         out: list[events.Effect] = []
         while True:
             tick, evs = self.world.next_tick()
-            if tick.target is not None and tick.labeled != self.info.labeled:  # a late joiner's info: the new target
-                self.info = self.info.model_copy(update={"shape": tick.target, "labeled": tick.labeled})
+            if tick.target is not None and self.info.changed != self.world.applied:  # joiners' info: the new target
+                update = {"shape": tick.target, "labeled": tick.labeled, "changed": self.world.applied}
+                self.info = self.info.model_copy(update=update)
             out += [events.Put(self.keys.event(ev.kind), ev) for ev in evs]
-            out += [events.Put(self.keys.tick(), tick), events.Save("clock", str(tick.step).encode())]
+            out.append(events.Put(self.keys.tick(), tick))
+            mine = self.world.agent_ticks(tick, self.radius, self.tokens)
+            out += [events.Put(self.keys.agent_tick(t.id), t) for t in mine]
+            out.append(events.Save("clock", str(tick.step).encode()))
             if self.world.acting:
                 return [*out, events.Arm("deadline", self.step_deadline)]
             if not self.world.running:
