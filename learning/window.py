@@ -42,6 +42,7 @@ from step.view import View
 FAR = 255  # path distance of a cell from which no goal can be reached
 DEPTH_SCALE = 4.0  # depth of the own cell, in the input, over this many cells
 PATH_SCALE = 12.0  # path distance of the own cell, in the input, over this many cells
+LOSS = 0.5  # what a move that gains no cell of potential costs beyond the move cost, in cells (`gain`)
 CROWD_SCALE = 12.0  # vacancies and agents waiting outside in the window, in the input, over this many
 _FOUR = [(-1, 0), (0, 1), (1, 0), (0, -1)]  # Up, Right, Down, Left (step.rules)
 _CORNERS = [0, 2, 6, 8]  # diagonal cells of the 3x3 block
@@ -217,20 +218,13 @@ class Features:
             self.dist[r, a] = d[b, at[:, 0], at[:, 1]]
             pad = np.pad(d, ((0, 0), (1, 1), (1, 1)), constant_values=FAR)
             self.dist4[r, a] = np.stack([pad[b, at[:, 0] + 1 + dr, at[:, 1] + 1 + dc] for dr, dc in _FOUR], axis=-1)
-        # inside, next to a vacancy: the path distance to the agents waiting outside the shape,
-        # of the own cell and the four neighbours
-        self.demand = np.full(pos.shape[:2], float(FAR))
-        self.demand4 = np.full((*pos.shape[:2], 4), float(FAR))
+        # inside, next to a vacancy: the potential of the own cell and the four neighbours
+        self.sink = np.full(pos.shape[:2], float(FAR))
+        self.sink4 = np.full((*pos.shape[:2], 4), float(FAR))
         r, a = np.nonzero(view.alive & view.inside & self.vac4.any(axis=-1))
         if r.size:
-            at = pos[r, a]
-            b = np.arange(r.size)
-            # walking over the free cells outside the shape and shifting through it both cost a cell
-            free, _, _, _, waiting = _map(labeled, at, taken[r, a])
-            d = path_distance(free | labeled, waiting, until=at)
-            self.demand[r, a] = d[b, at[:, 0], at[:, 1]]
-            pad = np.pad(d, ((0, 0), (1, 1), (1, 1)), constant_values=FAR)
-            self.demand4[r, a] = np.stack([pad[b, at[:, 0] + 1 + dr, at[:, 1] + 1 + dc] for dr, dc in _FOUR], axis=-1)
+            five = _sink(taken[r, a] & ~win_lab[r, a], depth, pos[r, a], radius)
+            self.sink[r, a], self.sink4[r, a] = five[:, 0], five[:, 1:]
         self.corners = view.block[..., _CORNERS] != rules.EMPTY
 
     def guided(self) -> np.ndarray:
@@ -244,14 +238,13 @@ class Features:
         return np.where((here >= FAR) & (there >= FAR), 0.0, np.clip(here - np.minimum(there, here + 1), -1.0, 1.0))
 
     def deeper4(self) -> np.ndarray:
-        """For an agent inside: +1 where the neighbour is a vacancy from which a step in carries
-        it toward the agents waiting outside (farther from them than its own cell), -1 where
-        it carries it away; where it sees no agent waiting, the same by depth in the shape
-        (a vacancy deeper than its own cell: the step carries it outward)."""
-        seen = self.demand[..., None] < FAR
-        toward = np.clip(np.minimum(self.demand4, self.demand[..., None] + 1) - self.demand[..., None], -1, 1)
-        outward = np.clip(self.depth4 - self.depth[..., None], -1, 1)
-        return np.where(self.inside[..., None] & self.vac4, np.where(seen, toward, outward), 0.0)
+        """For an agent inside: +1 where the neighbour is a vacancy of higher potential
+        (`_sink`) than its own cell, so that a step in carries the vacancy down toward the
+        agents waiting outside (or, where none is near, outward), -1 where it carries it up.
+        The potential of a cell is the same whichever neighbour reads it, so a vacancy cannot
+        be passed back and forth while the agents outside stay put."""
+        up = np.clip(self.sink4 - self.sink[..., None], -1, 1)
+        return np.where(self.inside[..., None] & self.vac4, up, 0.0)
 
     def array(self, state: np.ndarray) -> np.ndarray:
         reach = self.dist < FAR
@@ -273,6 +266,28 @@ class Features:
             np.minimum(self.waiting, CROWD_SCALE)[..., None] / CROWD_SCALE,
         ]
         return np.concatenate([np.asarray(p, dtype=np.float32) for p in parts], axis=-1)
+
+
+def _sink(waiting: np.ndarray, depth: np.ndarray, pos: np.ndarray, radius: int) -> np.ndarray:
+    """(B, 5) the potential of the own cell and its four neighbours (Up, Right, Down, Left) for
+    B agents at `pos`, from the agents waiting outside the shape in their windows `waiting`
+    (B, side, side): the Manhattan distance from the cell to the nearest of them within
+    Chebyshev distance radius - 1 of the cell, and where there is none, 2 * radius plus the
+    cell's depth. Counting only those within radius - 1 of the cell (which every neighbour's
+    window holds) makes a cell's potential the same for every agent next to it; the window's
+    edge would otherwise shift it between neighbours."""
+    h, w = depth.shape
+    span = np.arange(2 * radius + 1) - radius
+    out = np.empty((len(pos), 5))
+    for k, (dr, dc) in enumerate([(0, 0), *_FOUR]):
+        rr, cc = span[:, None] - dr, span[None, :] - dc
+        near = waiting & (np.maximum(np.abs(rr), np.abs(cc)) < radius)
+        dist = np.where(near, np.abs(rr) + np.abs(cc), FAR).min(axis=(1, 2)).astype(np.float64)
+        r, c = pos[:, 0] + dr, pos[:, 1] + dc
+        on = (r >= 0) & (r < h) & (c >= 0) & (c < w)
+        deep = np.where(on, depth[np.clip(r, 0, h - 1), np.clip(c, 0, w - 1)], FAR)
+        out[:, k] = np.where(dist < FAR, dist, 2 * radius + deep)
+    return out
 
 
 def _taxicab(far: np.ndarray) -> np.ndarray:
@@ -346,7 +361,8 @@ def reward(view: View, pos: np.ndarray, now_in: np.ndarray, cfg: SirlConfig) -> 
     N * dSI (+1 entering, -1 leaving), plus rho1 / radius (0.5) for each cell the step took
     off its path (outside the shape: `progress4`) or, inside it, for each cell the vacancy it
     filled moved toward the agents waiting (`deeper4`); minus move_cost for a move. Both are
-    changes of a potential, so a step and its way back earn nothing."""
+    changes of a potential, and a move that gains nothing costs LOSS more and one that loses
+    a cell counts twice (`gain`), so a step and its way back cost more than their two moves."""
     f = features(view)
     moved = (pos != view.pos).any(axis=-1)
     step = pos - view.pos
@@ -355,7 +371,16 @@ def reward(view: View, pos: np.ndarray, now_in: np.ndarray, cfg: SirlConfig) -> 
         direction = np.where((step[..., 0] == dr) & (step[..., 1] == dc), k, direction)
     take = lambda a: np.take_along_axis(a, direction[..., None], axis=-1)[..., 0]
     scale = cfg.reward.rho1 / view.radius
-    outside = np.where(moved & ~view.inside, take(f.progress4()), 0.0)
-    inside = np.where(moved & view.inside & now_in, take(f.deeper4()), 0.0)
+    outside = np.where(moved & ~view.inside, gain(take(f.progress4())), 0.0)
+    inside = np.where(moved & view.inside & now_in, gain(take(f.deeper4())), 0.0)
     share = rules.si_share(view.inside, now_in)
     return scale * (outside + inside) + cfg.reward.si_weight * share - cfg.reward.move_cost * moved
+
+
+def gain(delta: np.ndarray) -> np.ndarray:
+    """What a move's change of potential (+1, 0, -1 cells) is worth, in cells: the cell it
+    gains, or, where it gains none, LOSS less twice the cell it loses. Moves that wander
+    (an inside agent shifting a vacancy sideways, two agents passing one back and forth) were
+    most of sirl-w's moves beyond the Oracle's; a plain potential priced them at the move
+    cost alone."""
+    return np.where(delta > 0, delta, 2 * delta - LOSS)

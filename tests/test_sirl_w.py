@@ -117,20 +117,40 @@ def test_an_agent_that_sees_no_vacancy_goes_to_the_lookout():
     assert (ahead[lost] == f.dist[lost] - 1).all()
 
 
-def test_a_step_and_its_way_back_earn_nothing():
-    """An agent outside the shape steps toward a vacancy and back: the two rewards add up to
-    two move costs."""
+def test_a_cells_potential_is_the_same_for_every_agent_next_to_it():
+    """Inside, the potential a vacancy is carried down (Features.sink) is a cell's, not the
+    reader's: every agent that reads it for a cell (its own or a neighbour) reads the same, so
+    two agents cannot pass a vacancy back and forth while the agents outside stay put."""
+    view = swarm("8", seeds=(3, 4), steps=12).sense()
+    f = window.features(view)
+    h, w = view.labeled.shape
+    seen: dict[tuple[int, int, int], set[float]] = {}
+    for r, i in zip(*np.nonzero(view.inside & f.vac4.any(axis=-1))):
+        pos = view.pos[r, i]
+        for (dr, dc), value in zip([(0, 0), *window._FOUR], [f.sink[r, i], *f.sink4[r, i]]):
+            cell = (int(r), int(pos[0] + dr), int(pos[1] + dc))
+            if 0 <= cell[1] < h and 0 <= cell[2] < w:
+                seen.setdefault(cell, set()).add(float(value))
+    assert len(seen) > 50 and all(len(v) == 1 for v in seen.values())
+
+
+def test_a_step_and_its_way_back_cost_more_than_two_moves():
+    """An agent outside the shape steps toward a vacancy and back: the first step earns its
+    cell less the move cost, the way back costs two cells and LOSS more, so the two together
+    cost more than their two moves."""
     cfg = SirlConfig()
     shape = load_shape("txt:" + str(_small()))
     start = np.array([[[0, 0], [2, 3]]])  # one agent outside, far from the single vacancy, one inside
     sim = Simulator(shape, cfg, [0], start=start)
-    total = 0.0
+    got = []
     for action in (rules.RIGHT, rules.LEFT):
         view = sim.sense()
         out = sim.advance(view, np.zeros((1, 2)), np.array([[action, rules.STOP]]), "none")
         assert out.moved[0, 0]
-        total += float(window.reward(view, out.pos, out.now_in, cfg)[0, 0])
-    assert total == pytest.approx(-2 * cfg.reward.move_cost)
+        got.append(float(window.reward(view, out.pos, out.now_in, cfg)[0, 0]))
+    cell, cost = cfg.reward.rho1 / cfg.sensing.radius, cfg.reward.move_cost
+    assert got == pytest.approx([cell - cost, -(2 + window.LOSS) * cell - cost])
+    assert sum(got) < -2 * cost
 
 
 def _small(text: str = "......\n......\n...##.\n......\n"):
