@@ -1,12 +1,25 @@
-"""Benchmark of the distributed backend on the paper's shapes 1, 4 and 0 (65, 119, 179 agents).
+"""The distributed runtime's speed and scale, in one command (docs/scaling.md).
 
-For each shape it runs deploy/run_swarm.py (--method, default dc; embedded router on 127.0.0.1) and reports
-steps per second, PSS per agent process (/proc/<pid>/smaps_rollup, sampled mid-run), messages
-and bytes per agent per step by key class, CPU ms per agent per step, and the latency from a
-SIGKILL of an agent to the world's `left` event (its cell freed), over a few agents killed
-mid-run by a probe process.
+Every run is deploy/run_swarm.py (embedded router on 127.0.0.1, credentials as by default)
+of a source tree: this one, and with --baseline DIR the same runs of another checkout
+(`git worktree add /tmp/base <commit>`), so that each figure comes with its ratio against a
+baseline measured in the same invocation, on the same machine. For each run it prints
+steps per second, the time from launch to step 1, CPU ms per agent-step counting every
+process (agents, world, pheromone server, virtual agent, and the launcher with its router),
+PSS per agent process and in all, and what the agent processes receive and send per
+agent-step, in messages and bytes by key class. Missed deadlines (the world's `missed`
+events) and the agents' timeouts (their log lines) are counted, and with --check the
+positions of every step are compared with the in-process simulator's.
 
-  .venv/bin/python benchmarks/swarm_bench.py [--steps 100] [--shapes 1 4 0] [--kills 3] [--method dc] [--json out/swarm_bench.json]
+Three parts, each optional:
+  --shapes/--methods  before and after: each shape with each method (default 1, 4, 0: 65,
+                      119, 179 agents; sirl and dc);
+  --flat              the per-agent load at other sizes (SPEC or SPEC:AGENTS, e.g. 6@2:500
+                      4@3:1000): it should not grow with the swarm;
+  --largest           one large run with --check (e.g. 4@3:1000).
+
+  .venv/bin/python benchmarks/swarm_bench.py [--baseline DIR] [--shapes 1 4 0] [--methods sirl dc] [--steps 100]
+      [--flat 1 0 6@2:500 4@3:1000] [--flat-steps 30] [--largest 4@3:1000] [--largest-steps 50] [--json FILE]
 """
 
 from __future__ import annotations
@@ -14,9 +27,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import platform
 import re
 import signal
-import statistics
 import subprocess
 import sys
 import threading
@@ -24,169 +37,194 @@ import time
 import uuid
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+JOINING = ("info", "weights")  # asked once by each agent as it joins (a formation run sends weights only then)
+TIMEOUTS = ("no priority from", "no pheromone window", "no weights update")  # an agent that waited out a timeout
 
-def probe(swarm: str, kills: int) -> None:
-    """Kill `kills` agents one by one and time each SIGKILL -> `left` event; prints JSON."""
-    import queue
 
-    import zenoh
-
-    from transport import bus, wire
-
-    keys = wire.Keys(swarm)
-    session = zenoh.open(bus.client_config(bus.read_endpoint(swarm)))
-    left: queue.SimpleQueue = queue.SimpleQueue()
-    counters = wire.Counters("tap-bench")
-    sub = session.declare_subscriber(
-        keys.event("left"),
-        zenoh.handlers.Callback(lambda s: left.put((time.perf_counter(), s.payload.to_bytes())), indirect=False),
+def machine() -> str:
+    mem = next(
+        line.split()[1] for line in Path("/proc/meminfo").read_text().splitlines() if line.startswith("MemTotal")
     )
-    latencies = []
-    try:
-        agents = sorted(
-            w
-            for r in session.liveliness().get(keys.alive_agents(), timeout=3.0)
-            if r.ok is not None and (w := keys.agent_of_token(r.ok.key_expr)) is not None
-        )
-        for agent, pid in agents[-kills:]:
-            t0 = time.perf_counter()
-            os.kill(pid, signal.SIGKILL)
-            while True:
-                t, raw = left.get(timeout=10.0)
-                ev = wire.decode(wire.Event, raw, "event", counters)
-                if ev is not None and ev.kind == "left" and ev.id == agent:
-                    latencies.append((t - t0) * 1000)
-                    break
-            time.sleep(0.5)
-    finally:
-        sub.undeclare()
-        session.close()
-    print(json.dumps({"kill_to_freed_ms": latencies}))
+    return f"{platform.node()}: {os.cpu_count()} CPUs, {int(mem) / 2**20:.1f} GiB, Python {platform.python_version()}"
 
 
-def bench_shape(shape: str, steps: int, kills: int, out: Path, method: str) -> dict:
+def run(tree: Path, spec: str, method: str, steps: int, out: Path, check: bool = False) -> dict:
+    """One run_swarm of `tree`; its figures (docs/scaling.md)."""
+    shape, _, agents = spec.partition(":")
     name = f"bench{uuid.uuid4().hex[:6]}"
-    report = out / f"swarm_bench_{method}_{shape}.json"
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            str(ROOT / "deploy/run_swarm.py"),
-            "--swarm",
-            name,
-            "--shape",
-            shape,
-            "--steps",
-            str(steps),
-            "--quiet",
-            "--every",
-            "5",
-            "--report",
-            str(report),
-            "--method",
-            method,
-        ],
-        cwd=ROOT,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
-    )
-    step = [-1]
+    report = out / f"{name}.json"
+    cmd = [sys.executable, str(tree / "deploy/run_swarm.py"), "--swarm", name, "--shape", shape, "--steps", str(steps)]
+    cmd += ["--quiet", "--every", "1", "--report", str(report), "--method", method, "--seed", "0"]
+    cmd += ["--agents", agents] if agents else []
+    cmd += ["--record"] if check else []
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    launched = time.monotonic()
+    proc = subprocess.Popen(cmd, cwd=tree, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    first, timeouts, tail = [None], [0], []
 
-    def read():
+    def read() -> None:
+        assert proc.stderr is not None
         for line in proc.stderr:
-            if m := re.match(r"step (\d+)/", line):
-                step[0] = int(m.group(1))
+            if first[0] is None and re.match(r"step [1-9]\d*/", line):
+                first[0] = time.monotonic() - launched
+            timeouts[0] += any(t in line for t in TIMEOUTS)
+            tail[:] = [*tail[-20:], line]
 
-    threading.Thread(target=read, daemon=True).start()
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
     try:
-        while step[0] < min(steps // 4, 20):
-            if proc.poll() is not None:
-                raise RuntimeError(f"run_swarm on shape {shape} exited with {proc.returncode}")
-            time.sleep(0.1)
-        lat = {"kill_to_freed_ms": []}
-        if kills:
-            res = subprocess.run(
-                [sys.executable, __file__, "--probe", name, "--kills", str(kills)],
-                cwd=ROOT,
-                capture_output=True,
-                text=True,
-                timeout=120,
-            )
-            lat = json.loads(res.stdout.strip().splitlines()[-1]) if res.returncode == 0 else lat
-        if proc.wait(timeout=1200) != 0:
-            raise RuntimeError(f"run_swarm on shape {shape} failed")
+        code = proc.wait(timeout=3600)
     finally:
         if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+            proc.send_signal(signal.SIGTERM)  # as Ctrl-C; a background job ignores SIGINT
+            proc.wait(timeout=60)
+    reader.join(timeout=5)
+    if code != 0 or not report.exists():
+        raise RuntimeError(f"{' '.join(cmd)}: exit {code}\n{''.join(tail)}")
     r = json.loads(report.read_text())
-    ml = r["message_load"]
-    return {
+    report.unlink()
+    mine = r["agent_load"]
+    n = max(mine["agent_steps"], 1)
+    mem = r["memory"]
+    pss = mem.get("agent_pss_mb") or {}
+    steady = {c: v for c, v in mine["by_key_class"].items() if c not in JOINING}  # what every step brings
+    row = {
+        "tree": str(tree),
         "shape": shape,
         "method": method,
         "agents": r["agents"],
         "steps": r["steps"],
         "steps_per_s": r["steps_per_s"],
-        "final_si": r["final_si"],
-        "agent_pss_mb": r["memory"].get("agent_pss_mb"),
-        "service_pss_mb": r["memory"].get("service_pss_mb"),
-        "cpu_ms_per_agent_step": r["cpu_ms_per_agent_step"],
+        "start_s": first[0],
+        "cpu_ms_per_agent_step": 1000 * sum(v for v in r["cpu_s"].values() if v is not None) / n,
         "cpu_s": r["cpu_s"],
-        "messages_per_agent_step": ml["messages_per_agent_step"],
-        "bytes_per_agent_step": ml["bytes_per_agent_step"],
-        "received_messages_per_agent_step": ml["received_messages_per_agent_step"],
+        "agent_pss_mb": pss.get("mean"),
+        "total_pss_mb": (pss.get("mean") or 0) * r["agents"] + sum((mem.get("service_pss_mb") or {}).values()),
+        "received_messages": mine["received_messages_per_agent_step"],
+        "received_bytes": mine["received_bytes_per_agent_step"],
+        "step_received_messages": sum(v["received_messages"] for v in steady.values()),
+        "step_received_bytes": sum(v["received_bytes"] for v in steady.values()),
+        "sent_messages": mine["messages_per_agent_step"],
+        "sent_bytes": mine["bytes_per_agent_step"],
         "by_key_class": {
-            k: {
-                "messages": round(v["messages"], 3),
-                "bytes": round(v["bytes"], 1),
-                "received_messages": round(v["received_messages"], 3),
-            }
-            for k, v in ml["by_key_class"].items()
+            cls: {k: round(v[k], 3) for k in ("received_messages", "received_bytes", "messages", "bytes")}
+            for cls, v in mine["by_key_class"].items()
         },
-        "kill_to_freed_ms": lat["kill_to_freed_ms"],
-        "wall_s": r["wall_s"],
+        "missed": sum(e.get("kind") == "missed" for e in r["timeline"]),
+        "timeouts": timeouts[0],
+        "final_si": r["final_si"],
     }
+    if check:
+        row["equal_to_simulator"] = equal_to_simulator(r, shape, method, steps)
+    return row
+
+
+def equal_to_simulator(report: dict, shape: str, method: str, steps: int) -> bool:
+    """Every step's positions as the in-process simulator's (seed 0, the report's agents)."""
+    from sim.methods import make_policy
+    from sim.simulator import Simulator
+    from step.config import SirlConfig
+    from step.shapes import load_shape
+    from step.view import random_start
+
+    grid = load_shape(shape)
+    sim = Simulator(grid, SirlConfig(), [0], start=random_start(grid.labeled, report["agents"], 0)[None])
+    traj = sim.run(make_policy(method), steps, record=True)
+    frames = [np.array([p[1:] for p in step]).reshape(-1, 2) for step in report["positions"]]
+    return len(frames) == steps + 1 and all(np.array_equal(f, traj.frames[0, t]) for t, f in enumerate(frames))
+
+
+def line(row: dict, base: dict | None = None) -> str:
+    def f(key: str, fmt: str) -> str:
+        v = row[key]
+        text = "-" if v is None else format(v, fmt)
+        if base is not None and v and base.get(key):
+            text += f" ({v / base[key]:.2f}x)"
+        return text
+
+    return (
+        f"{row['shape']:>7} {row['method']:>4} {row['agents']:5d} agents: {f('steps_per_s', '.2f')} steps/s, "
+        f"step 1 after {f('start_s', '.1f')} s, CPU {f('cpu_ms_per_agent_step', '.2f')} ms/agent-step, "
+        f"PSS {f('agent_pss_mb', '.1f')} MB/agent ({f('total_pss_mb', '.0f')} MB in all), "
+        f"received {f('received_messages', '.2f')} msgs {f('received_bytes', '.0f')} B "
+        f"(each step: {f('step_received_messages', '.2f')} msgs {f('step_received_bytes', '.0f')} B), "
+        f"sent {f('sent_messages', '.2f')} msgs {f('sent_bytes', '.0f')} B per agent-step; "
+        f"missed {row['missed']}, timeouts {row['timeouts']}"
+        + (f", equal to the simulator: {row['equal_to_simulator']}" if "equal_to_simulator" in row else "")
+    )
+
+
+def classes(row: dict) -> str:
+    return "\n".join(
+        f"      {cls:8s} received {v['received_messages']:6.3f} msgs {v['received_bytes']:7.1f} B, "
+        f"sent {v['messages']:6.3f} msgs {v['bytes']:7.1f} B"
+        for cls, v in row["by_key_class"].items()
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--baseline", type=Path, help="a checkout to run the same shapes with, for the ratios")
+    ap.add_argument("--shapes", nargs="*", default=["1", "4", "0"])
+    ap.add_argument("--methods", nargs="+", default=["sirl", "dc"])
     ap.add_argument("--steps", type=int, default=100)
-    ap.add_argument("--shapes", nargs="+", default=["1", "4", "0"])
-    ap.add_argument("--kills", type=int, default=3, help="agents SIGKILLed mid-run per shape, to time the freeing")
-    ap.add_argument("--method", default="dc", help="any method one agent can run (deploy/run_swarm.py)")
-    ap.add_argument("--json", default="out/swarm_bench.json")
-    ap.add_argument("--probe", help=argparse.SUPPRESS)
+    ap.add_argument("--flat", nargs="*", default=[], help="SPEC or SPEC:AGENTS (method: the first of --methods)")
+    ap.add_argument("--flat-steps", type=int, default=30)
+    ap.add_argument("--largest", help="SPEC or SPEC:AGENTS, run with --check")
+    ap.add_argument("--largest-steps", type=int, default=50)
+    ap.add_argument("--json", type=Path, default=Path("out/swarm_bench.json"))
     args = ap.parse_args(argv)
-    if args.probe:
-        probe(args.probe, args.kills)
-        return 0
-    out = Path(args.json).parent
-    out.mkdir(parents=True, exist_ok=True)
-    rows = []
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    out: dict = {
+        "machine": machine(),
+        "command": " ".join([sys.executable, *sys.argv]),
+        "load_at_start": os.getloadavg(),
+    }
+    print(out["machine"], f"load {os.getloadavg()[0]:.1f}", flush=True)
+    tag = lambda tree: "baseline" if tree == args.baseline else "this tree"  # noqa: E731
+    trees = [t for t in (args.baseline, ROOT) if t is not None]
+    out["compare"] = []
+    if args.shapes:
+        print(f"\n== before and after ({args.steps} steps; ratios: this tree / baseline)", flush=True)
     for shape in args.shapes:
-        row = bench_shape(shape, args.steps, args.kills, out, args.method)
-        rows.append(row)
-        lat = row["kill_to_freed_ms"]
-        pss = row["agent_pss_mb"] or {}
+        for method in args.methods:
+            rows = {tag(t): run(t, shape, method, args.steps, args.json.parent) for t in trees}
+            out["compare"].append(rows)
+            for name, row in rows.items():
+                print(f"  {name:9s} " + line(row, rows.get("baseline") if name == "this tree" else None), flush=True)
+                print(classes(row), flush=True)
+    out["flat"] = []
+    if args.flat:
+        print(f"\n== per-agent load by swarm size ({args.flat_steps} steps, {args.methods[0]}; ratio to the first)")
+    for spec in args.flat:
+        row = run(ROOT, spec, args.methods[0], args.flat_steps, args.json.parent)
+        out["flat"].append(row)
+        first = out["flat"][0]
+        msgs, nbytes = row["step_received_messages"], row["step_received_bytes"]
         print(
-            f"shape {shape}: {row['agents']} agents, {row['steps_per_s']:.2f} steps/s, "
-            f"PSS/agent {pss.get('mean', float('nan')):.1f} MB (max {pss.get('max', float('nan')):.1f}), "
-            f"{row['messages_per_agent_step']:.2f} msgs and {row['bytes_per_agent_step']:.0f} B sent per agent-step "
-            f"({row['received_messages_per_agent_step']:.2f} delivered), "
-            f"CPU {row['cpu_ms_per_agent_step']:.2f} ms per agent-step, "
-            f"kill->freed {statistics.median(lat) if lat else float('nan'):.1f} ms median of {len(lat)}",
+            f"  {row['shape']:>7} {row['agents']:5d} agents: each step received {msgs:.2f} msgs "
+            f"({msgs / first['step_received_messages']:.2f}x), {nbytes:.0f} B "
+            f"({nbytes / first['step_received_bytes']:.2f}x) per agent-step (with joining: "
+            f"{row['received_messages']:.2f} msgs, {row['received_bytes']:.0f} B); {row['steps_per_s']:.2f} steps/s, "
+            f"step 1 after {row['start_s']:.1f} s, CPU {row['cpu_ms_per_agent_step']:.2f} ms/agent-step, "
+            f"missed {row['missed']}, timeouts {row['timeouts']}",
             flush=True,
         )
-        for cls, v in row["by_key_class"].items():
-            print(
-                f"    {cls:8s} {v['messages']:6.3f} msgs {v['bytes']:7.1f} B  {v['received_messages']:6.3f} delivered"
-            )
-    Path(args.json).write_text(json.dumps({"load_average_at_end": os.getloadavg(), "rows": rows}, indent=1))
-    print(f"wrote {args.json}")
+        print(classes(row), flush=True)
+    if args.largest:
+        print(f"\n== the largest swarm ({args.largest_steps} steps, {args.methods[0]})", flush=True)
+        row = run(ROOT, args.largest, args.methods[0], args.largest_steps, args.json.parent, check=True)
+        out["largest"] = row
+        print("  " + line(row), flush=True)
+        print(classes(row), flush=True)
+    out["load_at_end"] = os.getloadavg()
+    args.json.write_text(json.dumps(out, indent=1))
+    print(f"\nload average at the end {os.getloadavg()[0]:.1f}; wrote {args.json}")
     return 0
 
 

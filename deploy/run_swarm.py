@@ -47,6 +47,7 @@ from rich.console import Console  # noqa: E402
 from rich.live import Live  # noqa: E402
 from rich.text import Text  # noqa: E402
 
+from agent import core as agent_core  # noqa: E402
 from deploy import dashboard, load, supervise  # noqa: E402
 from learning.checkpoint import CheckpointError, check_fits, restore  # noqa: E402
 from sim import methods  # noqa: E402
@@ -56,6 +57,7 @@ from step import retarget  # noqa: E402
 from step.config import ConfigError, NetConfig, SirlConfig  # noqa: E402
 from step.shapes import Shape, ShapeError, load_shape  # noqa: E402
 from transport import acl, bus, checks, cli, credentials, wire  # noqa: E402
+from world import core as world_core  # noqa: E402
 from world.process import SwarmSpec, WorldConfig, load_plan, swarm_size  # noqa: E402
 
 PRELOAD = [
@@ -78,6 +80,22 @@ GRACE_S = 3.0
 CHILD_CONNECT_TIMEOUT_S = 60.0  # a forked child's router is known to be up: only a swamped machine makes it wait
 SUPERVISE_S = 0.5  # how often the launcher looks for children that ended
 SETTLE_S = 5.0  # training with a restarted virtual agent: how long its last version may take
+
+
+STEP_CPU_S = 0.005  # CPU one agent-step costs every process together, measured on 2 cores (docs/scaling.md)
+
+
+def paced(agents: int) -> tuple[float, float, float]:
+    """The world's step deadline and the agents' coordination and sense timeouts for a swarm of
+    `agents` on this host: a step costs agents x STEP_CPU_S of CPU, spread over its cores, and
+    a deadline that healthy agents miss detects no fault. Up to about 150 agents per core these
+    are the defaults; beyond, they grow with the swarm (a frozen member then costs more)."""
+    step = agents * STEP_CPU_S / (os.cpu_count() or 1)
+    return (
+        max(world_core.DEADLINE_S, 4 * step),
+        max(agent_core.COORD_TIMEOUT_S, 2 * step),
+        max(agent_core.SENSE_TIMEOUT_S, 2 * step),
+    )
 
 
 class RunError(RuntimeError):
@@ -482,7 +500,7 @@ class Launcher:
         world += ["--mnist-dir", cfg.mnist_dir] if cfg.mnist_dir else []
         world += ["--config", cfg.config] if cfg.config else []
         world += ["--then", cfg.then] if cfg.then else []
-        world += ["--state-dir", str(self.state / "world")]
+        world += ["--state-dir", str(self.state / "world"), "--step-deadline", f"{paced(prep.agents)[0]:g}"]
         if cfg.train:
             world += ["--train", cfg.method.lower(), "--rounds", str(cfg.rounds), "--samples", str(prep.samples)]
         self.children.start("world", SERVICES["world"], world)
@@ -503,7 +521,9 @@ class Launcher:
     def add_agent(self, agent: int) -> None:
         if self.prep.creds is not None:
             self.prep.creds.agent(agent)  # its certificate, minted before it starts
-        self.children.start(f"agent-{agent}", AGENT, ["--id", str(agent), "--method", self.cfg.method])
+        _, coord, sense = paced(self.prep.agents)
+        pace = ["--coord-timeout", f"{coord:g}", "--sense-timeout", f"{sense:g}"]
+        self.children.start(f"agent-{agent}", AGENT, ["--id", str(agent), "--method", self.cfg.method, *pace])
 
     def follow(self) -> None:
         """Until the world's last tick: ticks, add requests, the display."""
