@@ -63,8 +63,10 @@ class AgentLogic:
         self.pos: tuple[int, int] | None = None
         self.block: np.ndarray = np.empty(0)
         self.taken = np.zeros((1, 1, 1, 1), dtype=bool)  # which cells of its window hold an agent, from the tick
-        self.gone: set[int] = set()
-        self.heard: dict[tuple[int, int], tuple[float, tuple[int, int] | None]] = {}  # (step, id) -> priority, cell
+        self.gone: dict[int, int] = {}  # neighbour that left -> the step of its `left`
+        # (step, id, cell it was published from) -> priority: one from the wrong cell never
+        # hides the sender's own (docs/security.md)
+        self.heard: dict[tuple[int, int, tuple[int, int] | None], float] = {}
         self.where: dict[int, tuple[int, int]] = {}  # neighbour waited for -> the cell the tick places it on
         self.priority, self.action, self.won, self.coordinated = 0.0, rules.STOP, False, False
 
@@ -93,6 +95,9 @@ class AgentLogic:
             return False
         self.pos = tick.cell
         self.block = tick.block_ids().reshape(1, 1, 9)
+        back = set(self.block.ravel().tolist()) & {i for i, step in self.gone.items() if step < tick.step}
+        for agent in back:  # placed again since it left (a member whose router came back)
+            del self.gone[agent]
         self.taken = tick.taken_map()[None, None]  # (1, 1, side, side): View.taken
         return True
 
@@ -132,19 +137,19 @@ class AgentLogic:
     def hear(self, msg: wire.Coord, cell: tuple[int, int] | None) -> None:
         """A priority published on `cell`'s key, of this step or the next (kept until then)."""
         if self.t <= msg.step <= self.t + 1:
-            self.heard[(msg.step, msg.id)] = (msg.priority, cell)
+            self.heard.setdefault((msg.step, msg.id, cell), msg.priority)
 
     def _heard(self, agent: int) -> bool:
         """Its priority of this step came, from the cell the tick places it on."""
-        said = self.heard.get((self.t, agent))
-        return said is not None and said[1] == self.where[agent]
+        return (self.t, agent, self.where[agent]) in self.heard
 
     def misplaced(self) -> list[int]:
         """Neighbours whose priority came from another cell than theirs (refused, not heard)."""
-        return [i for i in self.where if (self.t, i) in self.heard and not self._heard(i)]
+        wrong = {i for t, i, cell in self.heard if t == self.t and i in self.where and cell != self.where[i]}
+        return sorted(wrong)
 
-    def forget(self, agent: int) -> None:
-        self.gone.add(agent)
+    def forget(self, agent: int, step: int) -> None:
+        self.gone[agent] = step
 
     def missing(self) -> list[int]:
         return [i for i in self.where if not self._heard(i) and i not in self.gone]
@@ -152,7 +157,7 @@ class AgentLogic:
     def intent(self) -> wire.Intent:
         """Conflict avoidance over the priorities heard (a silent neighbour counts as absent)."""
         heard = [i for i in self.where if self._heard(i)]
-        their_p = np.array([self.heard[(self.t, i)][0] for i in heard], dtype=np.float64)
+        their_p = np.array([self.heard[(self.t, i, self.where[i])] for i in heard], dtype=np.float64)
         self.won = self.coordinated and bool(
             rules.outranks(
                 self.priority, self.id, their_p, np.array(heard, dtype=np.int64), np.ones(len(heard), dtype=bool)
@@ -275,7 +280,7 @@ class AgentCore:
                 log.warning("agent %d: evicted at step %d (deadlines missed): leaving", self.id, ev.step)
                 return [events.Exit()]
             case events.Received(_, wire.Event() as ev):
-                self._logic().forget(ev.id)
+                self._logic().forget(ev.id, ev.step)
             case events.Received(_, wire.Weights() as w) if w.version > self.nets.version:
                 if (why := checks.params(w.params, self._shapes())) is not None:
                     return [events.Drop("weights", why, "virtual_agent")]

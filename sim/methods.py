@@ -114,8 +114,9 @@ METHODS: tuple[Method, ...] = (
     _learned(
         "sirl-w",
         "SIRL that reads its window (not in the paper): which cells hold an agent, the path round them to "
-        "the nearest vacancy no other waiting agent is nearer to, depth of neighbouring vacancies, labels "
-        "of the cells around; a reward that pays no back and forth (docs/learning.md)",
+        "the nearest vacancy no other waiting agent is nearer to, each neighbouring cell's potential (how "
+        "near a waiting agent is to it), labels of the cells around; a reward that pays no back and forth "
+        "(docs/learning.md)",
         bundled="data/sirl-w.pt",
     ),
     Method(

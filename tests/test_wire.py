@@ -150,19 +150,37 @@ def test_newcomer_stays_put_on_its_first_step():
     a = AgentLogic(40, inf, DC())
     assert a.start is None
     side = 2 * SirlConfig().sensing.radius + 1
-    block, taken = np.full(9, rules.EMPTY), np.zeros((side, side), bool)
-    block[4], taken[side // 2, side // 2] = 40, True
-    tick = wire.AgentTick(
-        step=5,
-        id=40,
-        cell=(8, 8),
-        block=wire.array_bytes(block, wire.IDS),
-        side=side,
-        taken=np.packbits(taken).tobytes(),
-    )
-    assert a.on_tick(tick)
+    assert a.on_tick(agent_tick(5, 40, (8, 8)))
     a.decide(a.perceive(np.ones((side, side), np.float32)), coordinated=False)
     assert a.intent().action == rules.STOP and not a.missing()
+
+
+def agent_tick(step: int, me: int, cell: tuple[int, int], left: int | None = None) -> wire.AgentTick:
+    """Agent `me`'s own tick on `cell`, with agent `left` (if any) on the cell to its left."""
+    side = 2 * SirlConfig().sensing.radius + 1
+    block, taken = np.full(9, rules.EMPTY), np.zeros((side, side), bool)
+    block[4], taken[side // 2, side // 2] = me, True
+    if left is not None:
+        block[3], taken[side // 2, side // 2 - 1] = left, True
+    ids = wire.array_bytes(block, wire.IDS)
+    return wire.AgentTick(step=step, id=me, cell=cell, block=ids, side=side, taken=np.packbits(taken).tobytes())
+
+
+def test_a_priority_from_the_wrong_cell_hides_nothing_and_a_member_back_is_waited_for():
+    """A neighbour's priority from its own cell counts, whatever comes after it from another
+    one; a neighbour that left and is placed again is waited for again."""
+    a = AgentLogic(1, info(), DC())
+    side = 2 * SirlConfig().sensing.radius + 1
+    a.on_tick(agent_tick(3, 1, (5, 5), left=2))
+    a.decide(a.perceive(np.ones((side, side), np.float32)), coordinated=True)
+    a.hear(wire.Coord(step=3, id=2, priority=0.5), (5, 4))
+    a.hear(wire.Coord(step=3, id=2, priority=9.0), (0, 0))  # after it, from a cell it does not stand on
+    assert a.missing() == [] and a.misplaced() == [2]
+    a.forget(2, 3)  # it left during step 3
+    a.on_tick(agent_tick(4, 1, (5, 5)))
+    a.on_tick(agent_tick(6, 1, (5, 5), left=2))  # back on a cell next to it
+    a.decide(a.perceive(np.ones((side, side), np.float32)), coordinated=True)
+    assert a.missing() == [2]
 
 
 def test_weight_store_versions_and_checkpoints(tmp_path):

@@ -451,7 +451,7 @@ class Node:
     def put(self, key: str, msg: wire.Message) -> None:
         payload = wire.encode(msg)
         self.counters.sent(wire.key_class(key), len(payload))
-        self.session.put(key, payload, congestion_control=BLOCK, express=True)
+        self.session.put(key, payload, congestion_control=BLOCK, express=False)
 
     def reply(self, query: zenoh.Query, key: str, msg: wire.Message) -> None:
         payload = wire.encode(msg)
