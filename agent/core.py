@@ -362,7 +362,8 @@ class AgentCore:
         """One move of the step protocol, appended to `out`; False when it must wait."""
         k, logic = self.keys, self._logic()
         if not (self.sensing or self.view is not None or self.listening_for or self.asking) and self.ticks:
-            if self.ticks[0].changed not in (None, logic.changed):  # a change of target applies from its tick on
+            changed = self.ticks[0].changed  # a change of target applies from its tick on
+            if changed is not None and (logic.changed is None or changed > logic.changed):
                 self.asking = True
                 out.append(events.Ask(k.info(), wire.Empty(), wire.Info))
                 return False
