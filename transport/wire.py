@@ -211,8 +211,7 @@ class Info(Message):
         return SirlConfig.model_validate(self.config)
 
     def labeled_map(self) -> np.ndarray:
-        bits = np.unpackbits(np.frombuffer(self.labeled, np.uint8))[: self.rows * self.cols]
-        return bits.reshape(self.rows, self.cols).astype(bool)
+        return unpack_map(self.labeled, (self.rows, self.cols))
 
 
 POS = np.int16
