@@ -248,9 +248,11 @@ class AgentCore:
                 self.nets.brain.sync_targets()  # the target nets start as the weights served, as in process
                 self.learner = Learner(self.nets.brain, self.nets.variant, self._logic().cfg)
                 return self._member()
-            case events.Presence(_, True) if logic is not None and logic.pos is not None and logic.t >= 0:
-                self.announcing = logic.t  # the world came back (a restart): where this agent stands
-                return self._announce()
+            case events.Presence(_, True):  # the world came back (its restart, or this agent's router's)
+                self.clock.reopen()
+                if logic is not None and logic.pos is not None and logic.t >= 0:
+                    self.announcing = logic.t  # where this agent stands, for a restarted world
+                    return self._announce()
             case events.Fired("announce") if self.announcing is not None and self.clock.last <= self.announcing:
                 return self._announce()  # until the restarted world's first tick comes
             case events.Asked(key, _, query) if key == k.kill(self.id):

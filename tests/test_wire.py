@@ -9,14 +9,14 @@ import pytest
 import torch
 from small import SMALL_MAP as SMALL
 
-from agent.core import AgentLogic
+from agent.core import AgentCore, AgentLogic
 from deploy.load import difference, per_agent_step, totals
 from learning.handset import DC
 from pheromone_server.core import PheromoneMap
 from step import rules
 from step.config import SirlConfig
 from step.shapes import Shape
-from transport import wire
+from transport import events, wire
 from virtual_agent.core import GradientLedger, WeightStore
 from world.core import World
 
@@ -225,3 +225,20 @@ def test_federal_takes_owed_gradients_only_and_updates_when_all_are_in(tmp_path)
     for k, v in store.va.params.items():  # the mean over the agent that acted: lr * 1 on policy
         expect = before[k] - store.cfg.train.lr if k in ones else before[k]
         torch.testing.assert_close(v, expect)
+
+
+def test_an_agent_back_from_a_cut_believes_the_first_tick_after_the_world_s_token():
+    """A tick far ahead is refused until the next one follows it, unless the world's token has
+    just come back (the agent's router restarted): then the first is taken, no deadline lost."""
+    keys = wire.Keys("s")
+    core = AgentCore(1, "dc", 1, keys)
+    core.handle(events.Answered(keys.info(), info(steps=1000)))
+
+    def refused(step: int) -> bool:
+        return any(isinstance(e, events.Drop) for e in core.handle(events.Received("", agent_tick(step, 1, (5, 5)))))
+
+    assert not refused(0) and refused(50) and not refused(51)  # the second one follows the first
+    assert refused(100)
+    core.handle(events.Presence(keys.alive_service("world"), True))
+    assert not refused(200) and core.clock.last == 200
+    assert refused(300)  # once only

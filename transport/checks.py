@@ -83,13 +83,20 @@ class Clock:
 
     def __init__(self, ahead: int = MAX_AHEAD, last: int = -1):
         self.ahead, self.last, self.candidate = ahead, last, -1
+        self.reopened = False
+
+    def reopen(self) -> None:
+        """Take the next new step however far ahead: the sender's liveliness token came back
+        (this receiver's router was restarted, or the sender was), which only the sender can
+        declare (docs/security.md), so its next tick need not wait for a second one."""
+        self.reopened = True
 
     def take(self, step: int) -> bool | str:
         """True: a new step, now the last; False: old, ignore it; a string: refused, why."""
         if step <= self.last:
             return False
-        if step <= self.last + self.ahead or step == self.candidate + 1:
-            self.last, self.candidate = step, -1
+        if step <= self.last + self.ahead or step == self.candidate + 1 or self.reopened:
+            self.last, self.candidate, self.reopened = step, -1, False
             return True
         self.candidate = step
         return "a step too far ahead"
