@@ -17,8 +17,8 @@ that endpoint where deploy.swarmctl and deploy.load find it. Every link is mutua
 swarm's credentials (made on first use in --credentials, default ~/.sirl/<swarm>; an agent's
 certificate is minted as it is started) under the swarm's access-control policy
 (transport.acl, agent ids below --max-agents); --insecure (loopback only) runs plain tcp. Agents and services are forked
-from a forkserver that imported torch and zenoh but never opened a session (copy-on-write
-memory); each opens its own session after the fork.
+from a forkserver that imported torch, zenoh and this module but never opened a session
+(copy-on-write memory); each opens its own session after the fork.
 """
 
 from __future__ import annotations
@@ -69,6 +69,7 @@ PRELOAD = [
     "world.process",
     "pheromone_server.process",
     "virtual_agent.process",
+    "deploy.forkserver_main",  # last: see there
 ]
 SERVICES = {
     "world": "world.process:main",
