@@ -65,14 +65,15 @@ def run(tree: Path, spec: str, method: str, steps: int, out: Path, check: bool =
     env = dict(os.environ, PYTHONPATH=str(tree))
     launched = time.monotonic()
     proc = subprocess.Popen(cmd, cwd=tree, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    first, timeouts, tail = [None], [0], []
+    first, timeouts, tail = [None], [], []
 
     def read() -> None:
         assert proc.stderr is not None
         for line in proc.stderr:
             if first[0] is None and re.match(r"step [1-9]\d*/", line):
                 first[0] = time.monotonic() - launched
-            timeouts[0] += any(t in line for t in TIMEOUTS)
+            if any(t in line for t in TIMEOUTS):
+                timeouts.append(line.strip())
             tail[:] = [*tail[-20:], line]
 
     reader = threading.Thread(target=read, daemon=True)
@@ -116,7 +117,8 @@ def run(tree: Path, spec: str, method: str, steps: int, out: Path, check: bool =
             for cls, v in mine["by_key_class"].items()
         },
         "missed": sum(e.get("kind") == "missed" for e in r["timeline"]),
-        "timeouts": timeouts[0],
+        "timeouts": len(timeouts),
+        "timeout_lines": timeouts[:5],  # the first, for where and when
         "final_si": r["final_si"],
     }
     if check:
@@ -160,10 +162,14 @@ def line(row: dict, base: dict | None = None) -> str:
 
 
 def classes(row: dict) -> str:
+    """The load by key class, then the first timeouts the agents logged."""
     return "\n".join(
-        f"      {cls:8s} received {v['received_messages']:6.3f} msgs {v['received_bytes']:7.1f} B, "
-        f"sent {v['messages']:6.3f} msgs {v['bytes']:7.1f} B"
-        for cls, v in row["by_key_class"].items()
+        [
+            f"      {cls:8s} received {v['received_messages']:6.3f} msgs {v['received_bytes']:7.1f} B, "
+            f"sent {v['messages']:6.3f} msgs {v['bytes']:7.1f} B"
+            for cls, v in row["by_key_class"].items()
+        ]
+        + [f"      timeout: {t}" for t in row["timeout_lines"]]
     )
 
 
