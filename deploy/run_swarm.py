@@ -83,13 +83,13 @@ SUPERVISE_S = 0.5  # how often the launcher looks for children that ended
 SETTLE_S = 5.0  # training with a restarted virtual agent: how long its last version may take
 
 
-STEP_CPU_S = 0.005  # CPU one agent-step costs every process together, measured on 2 cores (docs/scaling.md)
+STEP_CPU_S = 0.007  # CPU one agent-step costs every process together, measured on 2 cores at 1,000 agents (docs/scaling.md)
 
 
 def paced(agents: int) -> tuple[float, float, float]:
     """The world's step deadline and the agents' coordination and sense timeouts for a swarm of
     `agents` on this host: a step costs agents x STEP_CPU_S of CPU, spread over its cores, and
-    a deadline that healthy agents miss detects no fault. Up to about 150 agents per core these
+    a deadline that healthy agents miss detects no fault. Up to about 50 agents per core these
     are the defaults; beyond, they grow with the swarm (a frozen member then costs more)."""
     step = agents * STEP_CPU_S / (os.cpu_count() or 1)
     return (
