@@ -36,17 +36,11 @@ class Book:
     `agent_steps`: the agent-steps seen when the latest answers were taken."""
 
     def __init__(self, every_s: float = 5.0):
-        self.every_s, self.agent_steps = every_s, 0
-        self.taken: float | None = None
+        self.every_s, self.taken, self.agent_steps = every_s, -float("inf"), 0
         self.latest: dict[str, wire.Load] = {}
 
     def due(self) -> bool:
-        """Every `every_s` from the first time it is asked (the run's first tick), not at once:
-        at that tick every agent is busy with its first step, and a query that wakes all of
-        them then delays the step (docs/scaling.md)."""
-        now = time.monotonic()
-        self.taken = now if self.taken is None else self.taken
-        return now - self.taken >= self.every_s
+        return time.monotonic() - self.taken >= self.every_s
 
     def update(self, loads: list[wire.Load], agent_steps: int) -> None:
         self.latest.update({m.process: m for m in loads})
