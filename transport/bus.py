@@ -18,6 +18,7 @@ import gc
 import importlib
 import json
 import logging
+import math
 import os
 import queue
 import re
@@ -535,6 +536,7 @@ def drive(node: Node, core: Core, state: Path | None = None) -> None:
     waiting: deque[Item | events.Event] = deque()  # samples and events the core has not had yet
     wake = threading.Condition()  # guards timers, asks and ended; wakes the calling thread
     timers: dict[str, float] = {}
+    asleep = [-math.inf]  # until when the calling thread sleeps (-inf: awake, it looks at the timers again)
     asks: deque[events.Ask] = deque()
     ended: list[BaseException | None] = []  # [None] once the core exits, [exc] once something ends the drive
     subs: dict[str, zenoh.Subscriber] = {}
@@ -571,8 +573,8 @@ def drive(node: Node, core: Core, state: Path | None = None) -> None:
                 case events.Arm(timer, seconds):
                     with wake:
                         timers[timer] = time.monotonic() + seconds
-                        if timers[timer] <= min(timers.values()):
-                            wake.notify()  # sooner than the calling thread sleeps
+                        if timers[timer] < asleep[0]:
+                            wake.notify()  # sooner than the calling thread wakes: else no wake-up
                 case events.Disarm(timer):
                     with wake:
                         timers.pop(timer, None)
@@ -624,7 +626,9 @@ def drive(node: Node, core: Core, state: Path | None = None) -> None:
                     if due is not None and timers[due] <= time.monotonic():
                         del timers[due]
                         break
+                    asleep[0] = math.inf if due is None else timers[due]
                     wake.wait(None if due is None else timers[due] - time.monotonic())
+                    asleep[0] = -math.inf
                 else:
                     due = None
                 if ended:
