@@ -61,6 +61,7 @@ def run(tree: Path, spec: str, method: str, steps: int, out: Path, check: bool =
     cmd = [sys.executable, str(tree / "deploy/run_swarm.py"), "--swarm", name, "--shape", shape, "--steps", str(steps)]
     cmd += ["--quiet", "--every", "1", "--report", str(report), "--method", method, "--seed", "0"]
     cmd += ["--agents", agents] if agents else []
+    cmd += ["--max-agents", agents] if agents and int(agents) > 1024 else []  # the policy's ids (transport.acl)
     cmd += ["--record"] if check else []
     env = dict(os.environ, PYTHONPATH=str(tree))
     launched = time.monotonic()
