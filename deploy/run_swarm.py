@@ -83,7 +83,7 @@ SUPERVISE_S = 0.5  # how often the launcher looks for children that ended
 SETTLE_S = 5.0  # training with a restarted virtual agent: how long its last version may take
 
 
-STEP_CPU_S = 0.007  # CPU one agent-step costs every process together, measured on 2 cores at 1,000 agents (docs/scaling.md)
+STEP_CPU_S = 0.007  # CPU of one agent-step, every process together, at 1,000 agents on 2 cores (docs/scaling.md)
 
 
 def paced(agents: int) -> tuple[float, float, float]:

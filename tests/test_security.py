@@ -134,7 +134,7 @@ def probe(directory: str, foreign: str, max_agents: int) -> None:
     session = {s: bus.connect(ep, 5, creds.identity(s)) for s in ("world", "agent-3", "agent-4", "agent-9", "observer")}
     results["open_s"] = (time.monotonic() - t0) / len(session)
     session["operator"] = bus.connect(ep, 5, creds.identity("operator"))
-    heard: dict[str, list[str]] = {"world": [], "agent-4": [], "coord": [], "tokens": []}
+    heard: dict[str, list[str]] = {"world": [], "agent-4": [], "coord": [], "tokens": [], "services": []}
 
     def hear(who):
         return lambda s: heard[who].append(
@@ -152,6 +152,11 @@ def probe(directory: str, foreign: str, max_agents: int) -> None:
         )
     )
     a4 = session["agent-4"]
+    subs.append(  # an agent watches the services' tokens: the world's, back, reopens its step window
+        a4.liveliness().declare_subscriber(
+            f"{base}/alive/service/*", lambda s: heard["services"].append(str(s.key_expr).removeprefix(base + "/"))
+        )
+    )
     kill4 = a4.declare_queryable(f"{base}/ctl/kill/4", lambda q: q.reply(f"{base}/ctl/kill/4", b"agent-4"))
     info = w.declare_queryable(f"{base}/info", lambda q: q.reply(f"{base}/info", b"world"))
     a3 = session["agent-3"]
@@ -165,7 +170,11 @@ def probe(directory: str, foreign: str, max_agents: int) -> None:
     w.put(f"{base}/tick", b"world")  # the whole swarm's: not for an agent
     a3.put(f"{base}/sense/4", b"agent-3")
     tokens = [a3.liveliness().declare_token(f"{base}/alive/agent/{i}/{os.getpid()}") for i in (3, 4)]
+    tokens.append(a3.liveliness().declare_token(f"{base}/alive/service/world"))
     time.sleep(0.8)
+    results["service_tokens_before_the_world"] = list(heard["services"])
+    tokens.append(w.liveliness().declare_token(f"{base}/alive/service/world"))
+    time.sleep(0.5)
     results["heard"] = heard
     replies = lambda who, key: sorted(  # noqa: E731
         r.ok.payload.to_bytes().decode() for r in session[who].get(f"{base}/{key}", timeout=1.0) if r.ok is not None
@@ -214,6 +223,8 @@ def test_each_agent_speaks_only_for_itself(probed):
     assert probed["heard"]["coord"] == ["coord/1/1/3 agent-3"]  # its neighbour hears it, not as agent 4
     assert "intent/9 agent-9" not in world  # beyond --max-agents: nothing
     assert [t.split("/")[2] for t in probed["heard"]["tokens"]] == ["3"]  # no token for agent 4
+    assert probed["service_tokens_before_the_world"] == []  # agent 3 cannot pass for the world
+    assert probed["heard"]["services"] == ["alive/service/world"]  # the world's own token is seen
 
 
 def test_only_the_world_ticks_and_only_the_operator_controls(probed):
