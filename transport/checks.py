@@ -86,9 +86,10 @@ class Clock:
         self.reopened = False
 
     def reopen(self) -> None:
-        """Take the next new step however far ahead: the sender's liveliness token came back
-        (this receiver's router was restarted, or the sender was), which only the sender can
-        declare (docs/security.md), so its next tick need not wait for a second one."""
+        """Take the next new step however far ahead: the sender's liveliness token appeared
+        (the receiver joined) or came back (the receiver's router was restarted, or the sender
+        was), which only the sender can declare (docs/security.md), so its next tick need not
+        wait for a second one."""
         self.reopened = True
 
     def take(self, step: int) -> bool | str:
