@@ -73,6 +73,16 @@ def test_lost_priorities_change_the_run_but_not_the_invariants():
     assert any(not np.array_equal(f, traj.frames[0, t]) for t, f in enumerate(rec.frames))
 
 
+def test_the_first_tick_waits_for_a_late_pheromone_server():
+    """Every agent has joined long before the pheromone server is up: the world's first tick
+    waits for the server's token (its subscription to the ticks is in place by then), so step 0
+    has its windows and the run equals the simulator."""
+    swarm = build(SMALL, "dc", 4, 20)
+    swarm.bus.kill("pheromone_server")  # as it starts: it comes up 2 s later
+    swarm.bus.at(2.0, lambda: swarm.bus.add("pheromone_server", swarm.services["pheromone_server"](False)))
+    assert_same_run(swarm.run(), simulated(SMALL, "dc", 4, 20))
+
+
 def test_a_dead_agent_leaves_and_a_joiner_takes_part():
     swarm = build(SMALL, "dc", 0, 60)
     bus = swarm.bus
