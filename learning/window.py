@@ -17,14 +17,15 @@ Two fields give the agent a direction:
     the waiting agents (they move), then one assuming the labeled cells beyond the window
     free; an agent that sees no vacancy walks to the *lookout*, the cells outside the shape
     from which the window holds the whole shape;
-  - inside the shape, next to a vacancy: the path distance to the waiting agents of the
-    window (walking outside the shape and shifting through it both cost a cell). An agent
-    that steps into a vacancy farther from them than its own cell carries that vacancy one
-    cell toward them; where it sees none waiting, toward the outside by depth (path distance
-    through labeled cells to the unlabeled region that reaches the border).
+  - inside the shape, next to a vacancy: a potential of each cell, the same for every agent
+    next to it (`_sink`): the Manhattan distance to the nearest agent waiting outside within
+    radius - 1 of the cell, else 2 * radius plus the cell's depth (path distance through
+    labeled cells to the unlabeled region that reaches the border). An agent that steps into
+    a vacancy of higher potential than its own cell carries that vacancy one cell down toward
+    the waiting agents, or outward where none is near.
 
-The reward pays the change of these potentials, so a step there and back earns nothing and
-costs two moves.
+The reward pays the change of these potentials, and a move that gains nothing costs more
+(`gain`), so a step there and back costs more than its two moves.
 """
 
 from __future__ import annotations
@@ -163,7 +164,6 @@ class Features:
         self.wall4 = ~on
         self.vac4 = self.lab4 & ~self.occ4
         self.depth = depth[pos[..., 0], pos[..., 1]].astype(np.float64)
-        self.depth4 = np.where(self.lab4, depth[cr, cc], 0).astype(np.float64)
         self.inside = view.inside
         # the crowd of the window: vacancies and agents waiting outside the shape
         inner = taken.copy()
