@@ -57,7 +57,7 @@ def run(tree: Path, spec: str, method: str, steps: int, out: Path, check: bool =
     """One run_swarm of `tree`; its figures (docs/scaling.md)."""
     shape, _, agents = spec.partition(":")
     name = f"bench{uuid.uuid4().hex[:6]}"
-    report = out / f"{name}.json"
+    report = (out / f"{name}.json").resolve()  # the run's cwd is its tree
     cmd = [sys.executable, str(tree / "deploy/run_swarm.py"), "--swarm", name, "--shape", shape, "--steps", str(steps)]
     cmd += ["--quiet", "--every", "1", "--report", str(report), "--method", method, "--seed", "0"]
     cmd += ["--agents", agents] if agents else []
