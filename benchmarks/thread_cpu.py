@@ -6,7 +6,7 @@ and context switches, summed by role (agent, world, launcher with its router, ..
 thread (zenoh's rx, tx, app, acc and net runtimes, the Python main thread), and per
 agent-step from the steps the run made in the window (its report's steps per second).
 
-  .venv/bin/python benchmarks/thread_cpu.py [--shape 1] [--method sirl] [--steps 250] [--warmup 9] [--window 10]
+  .venv/bin/python benchmarks/thread_cpu.py [--shape 1] [--agents N] [--method sirl] [--steps 250] [--warmup 9] [--window 10]
 """
 
 from __future__ import annotations
@@ -60,6 +60,7 @@ def snapshot() -> tuple[Counter, Counter, Counter, Counter]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--shape", default="1")
+    ap.add_argument("--agents", type=int, help="fewer or more agents than the shape's cells (run_swarm --agents)")
     ap.add_argument("--method", default="sirl")
     ap.add_argument("--steps", type=int, default=250)
     ap.add_argument("--warmup", type=float, default=9.0)
@@ -68,6 +69,7 @@ def main() -> int:
     swarm = f"threads{uuid.uuid4().hex[:6]}"
     cmd = [sys.executable, str(ROOT / "deploy/run_swarm.py"), "--swarm", swarm, "--shape", args.shape]
     cmd += ["--method", args.method, "--steps", str(args.steps), "--seed", "0", "--quiet", "--every", "1"]
+    cmd += ["--agents", str(args.agents)] if args.agents else []
     print(machine(), "|", " ".join(cmd))
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     assert proc.stderr is not None
