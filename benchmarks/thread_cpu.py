@@ -4,7 +4,7 @@ Starts deploy/run_swarm.py, waits `--warmup` seconds (past the start-up), then r
 `sirl-*` process's threads from /proc twice, `--window` seconds apart: user and system CPU
 and context switches, summed by role (agent, world, launcher with its router, ...) and by
 thread (zenoh's rx, tx, app, acc and net runtimes, the Python main thread), and per
-agent-step from the steps the run made in the window (its report's steps per second).
+agent-step over the steps the launcher's progress lines counted in the window.
 
   .venv/bin/python benchmarks/thread_cpu.py [--shape 1] [--agents N] [--method sirl] [--steps 250] [--warmup 9] [--window 10]
 """
@@ -85,18 +85,19 @@ def main() -> int:
         print(f"error: the run ended before {args.warmup + args.window:g} s; give it more --steps", file=sys.stderr)
         return 1
     (t0, k0, (u0, s0, c0, _)), (t1, k1, (u1, s1, c1, procs)) = marks
+    system, switches = s1 - s0, c1 - c0
+    cpu = (u1 - u0) + system
     agents = procs["agent"]
     agent_steps = max((k1 - k0) * agents, 1)
-    total = sum((u1 - u0).values()) + sum((s1 - s0).values())
+    total = sum(cpu.values())
     print(f"{k1 - k0} steps in {t1 - t0:.1f} s, {agents} agents: {total / HZ:.2f} s of CPU,", end=" ")
     print(f"{total / HZ * 1000 / agent_steps:.2f} ms per agent-step")
     print(f"{'role':18s} {'thread':8s} {'CPU s':>7s} {'of it system':>12s} {'ms/agent-step':>14s} {'switches':>9s}")
-    for key in sorted(u1, key=lambda k: -((u1 - u0)[k] + (s1 - s0)[k])):
-        cpu, sys_ = (u1 - u0)[key] + (s1 - s0)[key], (s1 - s0)[key]
-        if cpu == 0 and (c1 - c0)[key] < 100:
+    for key in sorted(set(cpu) | set(switches), key=lambda k: -cpu[k]):
+        if cpu[key] == 0 and switches[key] < 100:
             continue
-        ms = cpu / HZ * 1000 / agent_steps
-        print(f"{key[0]:18s} {key[1]:8s} {cpu / HZ:7.2f} {sys_ / HZ:12.2f} {ms:14.3f} {(c1 - c0)[key]:9d}")
+        ms = cpu[key] / HZ * 1000 / agent_steps
+        print(f"{key[0]:18s} {key[1]:8s} {cpu[key] / HZ:7.2f} {system[key] / HZ:12.2f} {ms:14.3f} {switches[key]:9d}")
     return 0
 
 
