@@ -17,7 +17,7 @@ import torch
 
 from learning import window
 from learning.handset import random_actions
-from learning.nets import Brain
+from learning.nets import Brain, OneRow
 from step import rng, rules
 from step import state as local
 from step.config import Neighbourhood
@@ -29,9 +29,9 @@ from step.view import View
 DECIMALS = 6
 
 
-def rounded(t: torch.Tensor) -> np.ndarray:
-    """A net output as float64 numpy, rounded to DECIMALS (how every one is compared)."""
-    return t.double().numpy().round(DECIMALS)
+def rounded(a: np.ndarray) -> np.ndarray:
+    """A net output as float64, rounded to DECIMALS (how every one is compared)."""
+    return a.astype(np.float64).round(DECIMALS)
 
 
 @dataclass(frozen=True)
@@ -79,9 +79,9 @@ def inputs(view: View, variant: Variant) -> np.ndarray:
     return stacked.reshape(*own.shape[:2], -1).astype(np.float32)
 
 
-def sample_actions(logits: torch.Tensor, view: View) -> np.ndarray:
+def sample_actions(logits: np.ndarray, view: View) -> np.ndarray:
     """Draw actions from softmax(logits) with the counter-based generator (seed, id, step)."""
-    probs = rounded(torch.softmax(logits.double(), dim=-1))
+    probs = rounded(torch.softmax(torch.from_numpy(logits).double(), dim=-1).numpy())
     cum = np.cumsum(probs, axis=-1)
     u = view.uniform(rng.ACTION) * cum[..., -1]
     return np.minimum((cum < u[..., None]).sum(axis=-1), probs.shape[-1] - 1)
@@ -93,11 +93,13 @@ class LearnedPolicy:
     has no direction in its state, and a greedy net would repeat one fixed action for as
     long as it sees nothing: outside the shape it explores at random instead, as DC's agents
     do; inside it stays, since there is no vacancy near it to fill and a move would make one
-    or leave the shape."""
+    or leave the shape. `one_row`: the view is one agent's (an agent process), and the
+    forward pass runs in numpy (learning.nets.OneRow)."""
 
-    def __init__(self, brain: Brain, variant: Variant, greedy: bool = True):
+    def __init__(self, brain: Brain, variant: Variant, greedy: bool = True, one_row: bool = False):
         self.brain, self.variant, self.greedy = brain, variant, greedy
         self.neighbourhood = variant.neighbourhood
+        self.one_row = OneRow(brain) if one_row else None
 
     def load_parameters(self, params: dict[str, torch.Tensor], version: int) -> None:
         """Take the virtual agent's weights (an agent process, on every broadcast)."""
@@ -105,8 +107,7 @@ class LearnedPolicy:
         self.version = version
 
     def decide(self, view: View) -> tuple[np.ndarray, np.ndarray]:
-        x = torch.from_numpy(inputs(view, self.variant))
-        priority, logits = self.brain.priority_and_logits(x)
+        priority, logits = self.forward(inputs(view, self.variant))
         if self.greedy:
             action = np.argmax(rounded(logits), axis=-1)
             if self.variant.stigmergy:  # nothing to approach: the state says only (0, 0)
@@ -118,3 +119,10 @@ class LearnedPolicy:
             action = sample_actions(logits, view)
         published = rounded(priority) if self.variant.evaluation else np.zeros(action.shape)
         return published, action
+
+    def forward(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(priority, logits) of the nets on inputs x, as float32 numpy."""
+        if self.one_row is not None:
+            return self.one_row(x)
+        priority, logits = self.brain.priority_and_logits(torch.from_numpy(x))
+        return priority.numpy(), logits.numpy()

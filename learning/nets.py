@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -56,3 +57,43 @@ class Brain(nn.Module):
     @torch.no_grad()
     def priority_and_logits(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return self.v_e(state).squeeze(-1), self.policy(state)
+
+
+class OneRow:
+    """The Evaluation and Behavior modules' forward pass in numpy, for the one agent of an
+    agent process: on a (1, 7) input torch's dispatch costs several times the arithmetic
+    (about 100 us a step against 20 us). It reads the brain's weights again whenever torch's
+    version counter says one changed (a load, an optimiser step), so it never lags them.
+    Equal to the torch pass up to float32 rounding, as a one-row torch pass already is to the
+    simulator's batched one: decisions compare outputs rounded to learning.learned.DECIMALS."""
+
+    def __init__(self, brain: Brain):
+        self.nets = (brain.v_e, brain.policy)
+        self.params = [p for net in self.nets for p in net.parameters()]
+        self.versions: list[tuple[int, int]] = []
+        self.layers: list[list[tuple[np.ndarray, np.ndarray]]] = []
+
+    def _current(self) -> list[list[tuple[np.ndarray, np.ndarray]]]:
+        versions = [(id(p), p._version) for p in self.params]
+        if versions != self.versions:
+            self.layers = [
+                [
+                    (m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy())
+                    for m in net
+                    if isinstance(m, nn.Linear)
+                ]
+                for net in self.nets
+            ]
+            self.versions = versions
+        return self.layers
+
+    def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(priority (...,), logits (..., ACTIONS)) as float32, from x (..., inputs): mlp's
+        layers, tanh between every two."""
+        out = []
+        for layers in self._current():
+            h = x
+            for w, b in layers[:-1]:
+                h = np.tanh(h @ w + b)
+            out.append(h @ layers[-1][0] + layers[-1][1])
+        return out[0][..., 0], out[1]

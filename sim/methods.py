@@ -89,7 +89,7 @@ class Method:
                 f"(python -m deploy.evaluate)"
             )
         if self.variant is not None:  # learned (__post_init__: exactly the learned ones have a variant)
-            return LearnedPolicy(Brain(self.variant.input_size, net), self.variant)
+            return LearnedPolicy(Brain(self.variant.input_size, net), self.variant, one_row=True)
         assert self.make is not None
         return self.make()
 

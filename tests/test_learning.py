@@ -10,7 +10,7 @@ from learning import checkpoint
 from learning.federal import FederalAverager, WeightAverage
 from learning.handset import random_actions
 from learning.learned import VARIANTS, LearnedPolicy, inputs
-from learning.nets import Brain
+from learning.nets import Brain, OneRow
 from sim import samples as sample_set
 from sim.methods import MethodError, make_policy
 from sim.simulator import Simulator
@@ -221,6 +221,21 @@ def test_learned_policy_is_deterministic_and_inputs_have_the_variant_size(tmp_pa
         assert np.array_equal(runs[0].frames, runs[1].frames), name
         view = Simulator(shape, SirlConfig(), [3]).sense()
         assert inputs(view, variant).shape == (1, 9, variant.input_size)
+
+
+@pytest.mark.parametrize("inputs_size", [7, 63])
+def test_one_row_forward_equals_the_nets_and_follows_their_updates(inputs_size):
+    torch.manual_seed(1)
+    brain = Brain(inputs_size, NetConfig(hidden=16, layers=3))
+    one = OneRow(brain)
+    x = torch.randn(1, 40, inputs_size)
+    for _ in range(2):  # the second time after an update the forward pass must see
+        priority, logits = brain.priority_and_logits(x)
+        p, lg = one(x.numpy())
+        assert p.shape == priority.shape and lg.shape == logits.shape and p.dtype == np.float32
+        np.testing.assert_allclose(p, priority.numpy(), rtol=0, atol=1e-5)
+        np.testing.assert_allclose(lg, logits.numpy(), rtol=0, atol=1e-5)
+        brain.load_trainable({k: v + 0.5 for k, v in brain.trainable().items()})
 
 
 def test_greedy_agent_without_attractor_stays_inside_and_explores_outside():
