@@ -269,7 +269,7 @@ class AgentCore:
             case events.Received(_, wire.Window() as w) if w.id == self.id and w.step >= self._logic().t:
                 if (why := checks.window(w, 2 * self._logic().cfg.sensing.radius + 1)) is not None:
                     return [events.Drop("sense", why, "pheromone_server")]
-                self.windows[w.step] = w.array()
+                self.windows[w.step] = w.dense
                 if len(self.windows) > 2:
                     del self.windows[min(self.windows)]
             case events.Received(key, wire.Coord() as c):

@@ -114,7 +114,8 @@ class LearnedPolicy:
                 lost = ~view.has_attractor
                 if self.variant.window:  # unless its window gives it a path (to the lookout)
                     lost &= ~window.features(view).guided()
-                action = np.where(lost & view.inside, rules.STOP, np.where(lost, random_actions(view), action))
+                if lost.any():  # (the draw only where it is used)
+                    action = np.where(lost & view.inside, rules.STOP, np.where(lost, random_actions(view), action))
         else:
             action = sample_actions(logits, view)
         published = rounded(priority) if self.variant.evaluation else np.zeros(action.shape)

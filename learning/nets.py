@@ -70,12 +70,12 @@ class OneRow:
     def __init__(self, brain: Brain):
         self.nets = (brain.v_e, brain.policy)
         self.params = [p for net in self.nets for p in net.parameters()]
-        self.versions: list[tuple[int, int]] = []
+        self.version = -1  # the sum of the parameters' version counters the layers were read at
         self.layers: list[list[tuple[np.ndarray, np.ndarray]]] = []
 
     def _current(self) -> list[list[tuple[np.ndarray, np.ndarray]]]:
-        versions = [(id(p), p._version) for p in self.params]
-        if versions != self.versions:
+        version = sum(p._version for p in self.params)  # counters only grow: any change shows
+        if version != self.version:
             self.layers = [
                 [
                     (m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy())
@@ -84,7 +84,7 @@ class OneRow:
                 ]
                 for net in self.nets
             ]
-            self.versions = versions
+            self.version = version
         return self.layers
 
     def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

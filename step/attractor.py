@@ -53,8 +53,8 @@ def choose(window: np.ndarray, u: np.ndarray, cfg: SensingConfig) -> np.ndarray:
     total = row_cum[..., -1]
     x = (u * total).astype(window.dtype)
     row = _last_positive_clip(_count_below(row_cum, x), row_w)
-    cells = np.take_along_axis(window, row[..., None, None], axis=-2)[..., 0, :] * kernel[row]
-    before = np.where(row > 0, np.take_along_axis(row_cum, np.maximum(row - 1, 0)[..., None], -1)[..., 0], 0)
+    cells = _pick(window, row) * kernel[row]
+    before = np.where(row > 0, _pick(row_cum, np.maximum(row - 1, 0)), 0)
     col = _last_positive_clip(_count_below(np.cumsum(cells, axis=-1), x - before), cells)
     pick = row * side + col
     valid = total > 0
@@ -67,6 +67,14 @@ def choose(window: np.ndarray, u: np.ndarray, cfg: SensingConfig) -> np.ndarray:
             pick[where] = _choose_log(flat[where], u[where], cfg)
             valid[where] = True
     return np.where(valid, pick, NONE)
+
+
+def _pick(a: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """a[..., index, ...]: entry `index[p]` of the axis after the leading ones, at each
+    leading position p (a's shape is index's, then that axis, then the rest). One fancy index
+    over the flattened positions: np.take_along_axis builds its index arrays in Python."""
+    flat = a.reshape(index.size, *a.shape[index.ndim :])
+    return flat[np.arange(index.size), index.ravel()].reshape(*index.shape, *a.shape[index.ndim + 1 :])
 
 
 def _count_below(cum: np.ndarray, x: np.ndarray) -> np.ndarray:

@@ -142,7 +142,7 @@ def test_medium_parks_nothing_and_rejects_bad_ticks():
     assert m.apply(good) and not m.apply(good)
     assert m.window(5) is None
     side = 2 * SirlConfig().sensing.radius + 1
-    assert m.window(0).array().shape == (side, side) and m.window(0).id == 0
+    assert m.window(0).dense.shape == (side, side) and m.window(0).id == 0
 
 
 def test_newcomer_stays_put_on_its_first_step():

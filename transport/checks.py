@@ -118,7 +118,7 @@ def params(given: dict[str, wire.Tensor], expected: dict[str, tuple[int, ...]]) 
 def window(w: wire.Window, side: int) -> str | None:
     if w.side != side:
         return "a window of the wrong side"
-    values = w.array()
+    values = w.dense
     if not (np.isfinite(values).all() and (values >= 0).all()):
         return "negative or non-finite pheromone"
     return None

@@ -14,6 +14,7 @@ import logging
 import threading
 import time
 from collections import defaultdict
+from functools import cached_property
 from typing import Literal, TypeVar
 
 import msgpack
@@ -305,7 +306,7 @@ class Window(Message):
     @model_validator(mode="after")
     def _check(self):
         _sized(self.mask, np.uint8, packed_size(self.side, self.side), "window mask")
-        _sized(self.values, np.float32, int(self._mask().sum()), "window values")
+        _sized(self.values, np.float32, int(self.held.sum()), "window values")
         return self
 
     @classmethod
@@ -319,12 +320,16 @@ class Window(Message):
             values=array_bytes(window[held], np.float32),
         )
 
-    def _mask(self) -> np.ndarray:
+    @cached_property
+    def held(self) -> np.ndarray:
         return unpack_map(self.mask, (self.side, self.side))
 
-    def array(self) -> np.ndarray:
+    @cached_property
+    def dense(self) -> np.ndarray:
+        """The side x side window, read-only: computed once for the checks and the agent."""
         out = np.zeros((self.side, self.side), np.float32)
-        out[self._mask()] = np.frombuffer(self.values, np.float32)
+        out[self.held] = np.frombuffer(self.values, np.float32)
+        out.flags.writeable = False
         return out
 
 
