@@ -201,3 +201,17 @@ def test_window_offsets_match_flat_index() -> None:
     off = window_offsets(2)
     assert off[flat(-1, 0)].tolist() == [-1, 0] and off[flat(2, -1)].tolist() == [2, -1]
     assert off[len(off) // 2].tolist() == [0, 0]
+
+
+@pytest.mark.parametrize("lead", [(1, 1), (3,), (2, 5), (4, 1, 3)])
+def test_pick_is_take_along_axis(lead):
+    """choose() picks a window's row and a row's cumulative weight by one fancy index: the
+    same entries as np.take_along_axis, for any leading shape."""
+    gen = np.random.default_rng(len(lead))
+    a = gen.random((*lead, 6, 7))
+    index = gen.integers(0, 6, lead)
+    rows = np.take_along_axis(a, index[..., None, None], axis=-2)[..., 0, :]
+    np.testing.assert_array_equal(attr._pick(a, index), rows)
+    cum = a[..., 0]
+    values = np.take_along_axis(cum, index[..., None], axis=-1)[..., 0]
+    np.testing.assert_array_equal(attr._pick(cum, index), values)
