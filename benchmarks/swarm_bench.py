@@ -11,15 +11,21 @@ agent-step, in messages and bytes by key class. Missed deadlines (the world's `m
 events) and the agents' timeouts (their log lines) are counted, and with --check the
 positions of every step are compared with the in-process simulator's.
 
-Three parts, each optional:
+Three parts, each optional, then the model:
   --shapes/--methods  before and after: each shape with each method (default 1, 4, 0: 65,
                       119, 179 agents; sirl and dc);
   --flat              the per-agent load at other sizes (SPEC or SPEC:AGENTS, e.g. 6@2:500
                       4@3:1000): it should not grow with the swarm;
-  --largest           one large run with --check (e.g. 4@3:1000).
+  --largest           one large run with --check (e.g. 4@3:1000);
+  the model           (deploy.capacity) for each method, its costs from this tree's smallest
+                      run and a 2-agent run for the latency: its prediction for every run of
+                      this tree against what it measured, then --project sizes over hosts of
+                      --per-host agents. --from FILE prints it from an earlier invocation's
+                      JSON instead of running anything.
 
   .venv/bin/python benchmarks/swarm_bench.py [--baseline DIR] [--shapes 1 4 0] [--methods sirl dc] [--steps 100]
       [--flat 1 0 6@2:500 4@3:1000] [--flat-steps 30] [--largest 4@3:1000] [--largest-steps 50] [--json FILE]
+      [--project 1000 10000 100000] [--per-host 125] [--hop-ms 0] [--from FILE]
 """
 
 from __future__ import annotations
@@ -42,15 +48,19 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from deploy import capacity  # noqa: E402
+
 JOINING = ("info", "weights")  # asked once by each agent as it joins (a formation run sends weights only then)
 TIMEOUTS = ("no priority from", "no pheromone window", "no weights update")  # an agent that waited out a timeout
 
 
+def memory_mb() -> float:
+    kb = next(line.split()[1] for line in Path("/proc/meminfo").read_text().splitlines() if line.startswith("MemTotal"))
+    return int(kb) / 1024
+
+
 def machine() -> str:
-    mem = next(
-        line.split()[1] for line in Path("/proc/meminfo").read_text().splitlines() if line.startswith("MemTotal")
-    )
-    return f"{platform.node()}: {os.cpu_count()} CPUs, {int(mem) / 2**20:.1f} GiB, Python {platform.python_version()}"
+    return f"{platform.node()}: {os.cpu_count()} CPUs, {memory_mb() / 1024:.1f} GiB, Python {platform.python_version()}"
 
 
 def run(tree: Path, spec: str, method: str, steps: int, out: Path, check: bool = False) -> dict:
@@ -90,6 +100,7 @@ def run(tree: Path, spec: str, method: str, steps: int, out: Path, check: bool =
         raise RuntimeError(f"{' '.join(cmd)}: exit {code}\n{''.join(tail)}")
     r = json.loads(report.read_text())
     report.unlink()
+    report.with_suffix(".png").unlink(missing_ok=True)
     mine = r["agent_load"]
     n = max(mine["agent_steps"], 1)
     mem = r["memory"]
@@ -105,6 +116,8 @@ def run(tree: Path, spec: str, method: str, steps: int, out: Path, check: bool =
         "start_s": first[0],
         "cpu_ms_per_agent_step": 1000 * sum(v for v in r["cpu_s"].values() if v is not None) / n,
         "cpu_s": r["cpu_s"],
+        "cpu_s_stepping": r["cpu_s_stepping"],
+        "agent_steps": r["agent_steps"],
         "agent_pss_mb": pss.get("mean"),
         "total_pss_mb": (pss.get("mean") or 0) * r["agents"] + sum((mem.get("service_pss_mb") or {}).values()),
         "received_messages": mine["received_messages_per_agent_step"],
@@ -174,6 +187,56 @@ def classes(row: dict) -> str:
     )
 
 
+def measured_rows(out: dict) -> list[dict]:
+    """Every run of this tree in an invocation's figures."""
+    return [r["this tree"] for r in out["compare"]] + out["flat"] + ([out["largest"]] if "largest" in out else [])
+
+
+def latencies(out: dict, json_dir: Path) -> dict[str, float]:
+    """Each method's step time at 2 agents (the model's L), on the shape of its smallest run."""
+    found: dict[str, float] = {}
+    for row in sorted(measured_rows(out), key=lambda r: r["agents"]):
+        if row["method"] not in found:
+            found[row["method"]] = 1.0 / run(ROOT, f"{row['shape']}:2", row["method"], 200, json_dir)["steps_per_s"]
+    return found
+
+
+def model(out: dict, args: argparse.Namespace) -> None:
+    """The model's costs from this tree's smallest run of each method, its prediction for every
+    run of this tree, then the projections (deploy.capacity; docs/scaling.md, "The model")."""
+    cores, mem = out["cores"], out["memory_mb"]
+    rows = measured_rows(out)
+    for method, latency in out["latency_s"].items():
+        mine = sorted((r for r in rows if r["method"] == method), key=lambda r: r["agents"])
+        ref = mine[0]
+        costs = capacity.Costs.measured(ref, latency)
+        print(
+            f"\n== the model, {method}: from {ref['shape']} ({ref['agents']} agents) a = {1000 * costs.parallel_s:.2f} ms, "
+            f"s = {1000 * costs.serial_s:.3f} ms, L = {1000 * costs.latency_s:.1f} ms (a 2-agent swarm's step), "
+            f"{costs.router_msgs:.2f} msgs / {costs.router_bytes:.0f} B through the agent's router per agent-step; "
+            f"{cores} cores",
+            flush=True,
+        )
+        for row in mine:
+            p = capacity.project(costs, row["agents"], 1, cores)
+            err = p.steps_per_s / row["steps_per_s"] - 1
+            print(
+                f"  {row['shape']:>7} {row['agents']:5d} agents, 1 host: predicted {p.steps_per_s:.2f} steps/s, "
+                f"measured {row['steps_per_s']:.2f} ({100 * err:+.0f} %)"
+            )
+        by_memory, by_cpu = capacity.host_capacity(costs, cores, mem, 1.0)
+        print(f"  a host like this one holds {by_memory} agents by memory, {by_cpu} by CPU at 1 step/s")
+        for n in args.project:
+            hosts = max(1, -(-n // args.per_host))
+            p = capacity.project(costs, n, hosts, cores, args.hop_ms / 1000)
+            print(
+                f"  {n:7d} agents on {hosts:4d} hosts: T = {p.hosts_cpu_s:.3f} + {p.serial_s:.3f} + {p.latency_s:.3f} s "
+                f"(hosts' CPU + serial + latency), {p.steps_per_s:.3f} steps/s; bound by {p.binds}; "
+                f"each router {p.router_msgs_per_step:.0f} msgs / {p.router_bytes_per_step / 1e3:.0f} kB a step, "
+                f"the world's host sends {p.world_host_egress_bytes / 1e6:.1f} MB a step to the other hosts"
+            )
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--baseline", type=Path, help="a checkout to run the same shapes with, for the ratios")
@@ -185,10 +248,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--largest", help="SPEC or SPEC:AGENTS, run with --check")
     ap.add_argument("--largest-steps", type=int, default=50)
     ap.add_argument("--json", type=Path, default=Path("out/swarm_bench.json"))
+    ap.add_argument("--project", nargs="*", type=int, default=[1000, 10000, 100000], help="swarm sizes to project")
+    ap.add_argument("--per-host", type=int, default=125, help="agents per host in the projections")
+    ap.add_argument("--hop-ms", type=float, default=0.0, help="one router-to-router hop, across hosts")
+    ap.add_argument("--from", dest="source", type=Path, help="the model from this earlier JSON; run nothing")
     args = ap.parse_args(argv)
     args.json.parent.mkdir(parents=True, exist_ok=True)
+    if args.source is not None:
+        out = json.loads(args.source.read_text())
+        if "latency_s" not in out or any("cpu_s_stepping" not in r for r in measured_rows(out)):
+            raise SystemExit(f"{args.source}: written before the model's figures were kept; run the benchmark again")
+        print(out["machine"], "·", out["command"])
+        model(out, args)
+        return 0
     out: dict = {
         "machine": machine(),
+        "cores": os.cpu_count(),
+        "memory_mb": memory_mb(),
         "command": " ".join([sys.executable, *sys.argv]),
         "load_at_start": os.getloadavg(),
     }
@@ -229,6 +305,8 @@ def main(argv: list[str] | None = None) -> int:
         out["largest"] = row
         print("  " + line(row), flush=True)
         print(classes(row), flush=True)
+    out["latency_s"] = latencies(out, args.json.parent)
+    model(out, args)
     out["load_at_end"] = os.getloadavg()
     args.json.write_text(json.dumps(out, indent=1))
     print(f"\nload average at the end {os.getloadavg()[0]:.1f}; wrote {args.json}")

@@ -473,6 +473,7 @@ class Launcher:
         self.run = Run(None if cfg.train else cfg.steps, prep.shape.labeled.shape, prep.shape.labeled)
         self.book = load.Book()
         self.memory: dict = {}
+        self.cpu_at_start: dict[str, dict[int, float]] | None = None  # each process's CPU at step 0
         self.next_id = prep.agents
         self.live: Live | None = None
         self.shown = 0.0
@@ -614,6 +615,8 @@ class Launcher:
             return
         if self.book.due():
             self.book.update(load.collect(self.node, timeout=1.0), run.agent_steps)
+        if tick.step == 0 and self.cpu_at_start is None:
+            self.cpu_at_start = self.cpu()
         if tick.step == (20 if self.cfg.train else self.cfg.steps // 2) and not self.memory:
             agents = [m for p in children.agents().values() if (m := pss_mb(p.pid)) is not None]
             self.memory |= {
@@ -643,10 +646,22 @@ class Launcher:
         self.live.update(render(self.run.labeled, tick, line), refresh=True)
         self.shown = time.monotonic()
 
+    def cpu(self) -> dict[str, dict[int, float]]:
+        """CPU seconds so far of every live process, by role (`agents`, the launcher with its
+        router, each service) and pid; a process gone is left out, as its /proc is."""
+        procs = {"agents": list(self.children.agents().values())}
+        procs |= {n: [self.children.procs[n]] for n in SERVICES}
+        out = {
+            role: {p.pid: c for p in ps if p.pid is not None and (c := cpu_s(p.pid)) is not None}
+            for role, ps in procs.items()
+        }
+        return {**out, "launcher": {os.getpid(): cpu_s(os.getpid()) or 0.0}}
+
     def report(self, interrupted: bool, ended: str = "finished") -> dict:
-        cfg, run, children = self.cfg, self.run, self.children
+        cfg, run = self.cfg, self.run
         loads = self.book.all()
-        cpu = [c for p in children.agents().values() if (c := cpu_s(p.pid)) is not None]
+        cpu, start = self.cpu(), self.cpu_at_start or {}
+        total = {role: sum(by_pid.values()) if by_pid else None for role, by_pid in cpu.items()}
         last = run.last
         agents = [m for m in loads if m.process.startswith("agent-")]  # what the agents send and receive
         out = {
@@ -666,11 +681,12 @@ class Launcher:
             "agent_load": load.per_agent_step(load.totals(agents), self.book.agent_steps, len(agents)),
             "refused": load.refused(loads),
             "memory": self.memory,
-            "cpu_ms_per_agent_step": 1000 * sum(cpu) / max(run.agent_steps, 1),
-            "cpu_s": {
-                "agents": sum(cpu),
-                "launcher": cpu_s(os.getpid()),
-                **{n: cpu_s(children.procs[n].pid) for n in SERVICES},
+            "cpu_ms_per_agent_step": 1000 * (total["agents"] or 0.0) / max(run.agent_steps, 1),
+            "cpu_s": total,
+            "agent_steps": run.agent_steps,
+            "cpu_s_stepping": {  # from step 0 on: a process started later counts whole, one gone not at all
+                role: sum(c - start.get(role, {}).get(pid, 0.0) for pid, c in by_pid.items()) if by_pid else None
+                for role, by_pid in cpu.items()
             },
             "final_positions": [[int(i), int(r), int(c)] for i, (r, c) in zip(*last.arrays())] if last else [],
             "interrupted": interrupted,

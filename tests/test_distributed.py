@@ -167,6 +167,10 @@ def test_conformance_with_the_simulator(swarm, method):
     assert load["dropped"] == 0 and 2 <= per_step <= 8  # (start-up queries, info and weights, aside)
     assert {"tick", "sense", "coord", "intent"} <= set(load["by_key_class"])
     assert load["by_key_class"]["sense"]["messages"] == pytest.approx(1.0)  # one pushed window per agent-step
+    assert report["agent_steps"] == 40 * report["agents"]
+    whole, stepping = report["cpu_s"], report["cpu_s_stepping"]  # the start-up left out of the second
+    assert set(whole) == set(stepping) == {"agents", "launcher", "world", "pheromone_server", "virtual_agent"}
+    assert all(0 <= stepping[p] < whole[p] for p in whole) and stepping["agents"] > 0, (whole, stepping)
 
 
 def test_federal_training_over_the_bus_equals_in_process(swarm, tmp_path):
