@@ -17,10 +17,10 @@ Three parts, each optional, then the model:
   --flat              the per-agent load at other sizes (SPEC or SPEC:AGENTS, e.g. 6@2:500
                       4@3:1000): it should not grow with the swarm;
   --largest           one large run with --check (e.g. 4@3:1000);
-  the model           (deploy.capacity) for each method, its costs from this tree's smallest
-                      run and a 2-agent run for the latency: its prediction for every run of
-                      this tree against what it measured, then --project sizes over hosts of
-                      --per-host agents. --from FILE prints it from an earlier invocation's
+  the model           (deploy.capacity) for each method, its costs from this tree's run
+                      nearest --per-host agents and a 2-agent run for the latency: its
+                      prediction for every run of this tree against what it measured, then
+                      --project sizes over hosts of --per-host agents. --from FILE prints it from an earlier invocation's
                       JSON instead of running anything.
 
   .venv/bin/python benchmarks/swarm_bench.py [--baseline DIR] [--shapes 1 4 0] [--methods sirl dc] [--steps 100]
@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import re
@@ -202,13 +203,14 @@ def latencies(out: dict, json_dir: Path) -> dict[str, float]:
 
 
 def model(out: dict, args: argparse.Namespace) -> None:
-    """The model's costs from this tree's smallest run of each method, its prediction for every
-    run of this tree, then the projections (deploy.capacity; docs/scaling.md, "The model")."""
+    """For each method, the model's costs from this tree's run nearest --per-host agents (an
+    agent-step costs more the more processes share a core), its prediction for every run of
+    this tree, then the projections (deploy.capacity; docs/scaling.md, "The model")."""
     cores, mem = out["cores"], out["memory_mb"]
     rows = measured_rows(out)
     for method, latency in out["latency_s"].items():
         mine = sorted((r for r in rows if r["method"] == method), key=lambda r: r["agents"])
-        ref = mine[0]
+        ref = min(mine, key=lambda r: abs(math.log(r["agents"] / args.per_host)))  # a host's load, as projected
         costs = capacity.Costs.measured(ref, latency)
         print(
             f"\n== the model, {method}: from {ref['shape']} ({ref['agents']} agents) a = {1000 * costs.parallel_s:.2f} ms, "
@@ -220,9 +222,11 @@ def model(out: dict, args: argparse.Namespace) -> None:
         for row in mine:
             p = capacity.project(costs, row["agents"], 1, cores)
             err = p.steps_per_s / row["steps_per_s"] - 1
+            own = capacity.Costs.measured(row, latency)
             print(
                 f"  {row['shape']:>7} {row['agents']:5d} agents, 1 host: predicted {p.steps_per_s:.2f} steps/s, "
-                f"measured {row['steps_per_s']:.2f} ({100 * err:+.0f} %)"
+                f"measured {row['steps_per_s']:.2f} ({100 * err:+.0f} %); its own a = {1000 * own.parallel_s:.2f} ms, "
+                f"s = {1000 * own.serial_s:.3f} ms"
             )
         by_memory, by_cpu = capacity.host_capacity(costs, cores, mem, 1.0)
         print(f"  a host like this one holds {by_memory} agents by memory, {by_cpu} by CPU at 1 step/s")
