@@ -83,6 +83,7 @@ SUPERVISE_S = 0.5  # how often the launcher looks for children that ended
 SETTLE_S = 5.0  # training with a restarted virtual agent: how long its last version may take
 
 
+AGENT_FLOOR_MB = 12.0  # below any agent process: a dc agent holds 12.8 MB of its own (docs/scaling.md)
 STEP_CPU_S = 0.007  # CPU of one agent-step, every process together, at 1,000 agents on 2 cores (docs/scaling.md)
 
 
@@ -216,6 +217,37 @@ def pss_mb(pid: int | None) -> float | None:
     except OSError:
         return None
     return None
+
+
+def available_mb() -> float | None:
+    """Memory the processes this launcher starts may still take: the kernel's MemAvailable, or
+    less where the launcher's memory cgroup (v1 or v2) is limited; None if neither is readable."""
+    found: list[float] = []
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                found.append(int(line.split()[1]) / 1024)
+        for line in Path("/proc/self/cgroup").read_text().splitlines():
+            _, controllers, path = line.split(":", 2)
+            if controllers == "memory":  # v1
+                where, limit, usage = (
+                    Path("/sys/fs/cgroup/memory", path.lstrip("/")),
+                    "limit_in_bytes",
+                    "usage_in_bytes",
+                )
+            elif controllers == "":  # v2
+                where, limit, usage = Path("/sys/fs/cgroup", path.lstrip("/")), "max", "current"
+            else:
+                continue
+            try:
+                cap = (where / f"memory.{limit}").read_text().strip()
+                if cap != "max":
+                    found.append((int(cap) - int((where / f"memory.{usage}").read_text())) / 2**20)
+            except (OSError, ValueError):
+                pass  # that hierarchy not mounted here
+    except (OSError, ValueError):
+        pass
+    return min(found) if found else None
 
 
 def cpu_s(pid: int | None) -> float | None:
@@ -424,6 +456,11 @@ def prepare(cfg: RunConfig, console: Console) -> Prepared:
     method.agent_policy(NetConfig())  # refuses a method no single agent can run
     sirl = SirlConfig.load(cfg.config)
     agents = swarm_size(cfg, shape)
+    if (free := available_mb()) is not None and agents * AGENT_FLOOR_MB > free:
+        cli.fail(
+            f"--agents {agents}: their processes need at least {agents * AGENT_FLOOR_MB / 1024:.1f} GiB "
+            f"({AGENT_FLOOR_MB:.0f} MB each), and {free / 1024:.1f} GiB is available here"
+        )
     if cfg.then and cfg.train:
         raise ShapeError("--then: a training run keeps its shape")
     retarget.schedule(shape, [cfg.then] if cfg.then else [], cfg.steps, cfg.mnist_dir)

@@ -43,6 +43,10 @@ REFUSED = {
     "run_swarm connect": (RUN + ["--connect", "garbage"], "error: --connect: a zenoh endpoint is <protocol>/"),
     "run_swarm option": (RUN + ["--bogus", "1"], "error: unrecognized arguments: --bogus 1"),
     "run_swarm agents": (RUN + ["--agents", "5000"], "error: --agents 5000: the 28x28 grid of shape"),
+    "run_swarm memory": (  # 224x224 cells hold them; no machine here has 586 GiB to spare
+        RUN + ["--shape", "4@8", "--agents", "50000"],
+        "error: --agents 50000: their processes need at least 585.9 GiB (12 MB each), and ",
+    ),
     "run_swarm method": (RUN + ["--method", "cs"], "error: --method cs: needs more than one agent"),
     "evaluate runs": (["-m", "deploy.evaluate", "--method", "dc", "--runs", "0"], "error: argument --runs: must be"),
     "evaluate method": (["-m", "deploy.evaluate", "--method", "nope"], "error: --method 'nope': unknown"),
@@ -108,6 +112,43 @@ def test_a_bad_swarm_name_leaves_no_endpoint_file(refused):
     assert refused["run_swarm swarm"][1].returncode == 2
     assert not endpoint_file(SWARM).parent.joinpath(SWARM).exists()
     assert not endpoint_file(SWARM).exists()
+
+
+@pytest.fixture
+def memory_cgroup():
+    """A memory cgroup of 1 GiB (v1, as this machine has), removed after; skipped where none can be made."""
+    root = Path("/sys/fs/cgroup/memory")
+    where = root / f"sirl-test-{uuid.uuid4().hex[:8]}"
+    try:
+        where.mkdir()
+        (where / "memory.limit_in_bytes").write_text(str(2**30))
+    except OSError as exc:
+        pytest.skip(f"no memory cgroup to make here ({exc})")
+    yield where
+    for _ in range(50):  # the processes it held are gone; the kernel lets go of it shortly after
+        try:
+            where.rmdir()
+            return
+        except OSError:
+            time.sleep(0.1)
+
+
+def test_a_swarm_its_cgroup_cannot_hold_is_refused_before_anything_starts(memory_cgroup, tmp_path):
+    """The launcher reads its cgroup's limit, not only the machine's memory: 100 agents need more
+    than 1 GiB, 8 do not (they run)."""
+
+    def launch(agents: int) -> subprocess.CompletedProcess:
+        cmd = f"echo $$ > {memory_cgroup}/cgroup.procs && exec {PY} {' '.join(RUN)} --insecure --method dc"
+        cmd += f" --shape 1 --agents {agents} --steps 2 --swarm {SWARM}m{agents} --report {tmp_path}/run.json"
+        return subprocess.run(["sh", "-c", cmd], cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=120)
+
+    big = launch(100)
+    assert big.returncode == 2, big.stderr
+    assert big.stderr.startswith("error: --agents 100: their processes need at least 1.2 GiB (12 MB each), and 0.")
+    assert big.stderr.strip().endswith("GiB is available here") and len(big.stderr.splitlines()) == 1
+    small = launch(8)
+    assert small.returncode == 0, small.stderr
+    assert json.loads((tmp_path / "run.json").read_text())["final_agents"] == 8
 
 
 # ------------------------------------------------------------ --connect where nobody listens
