@@ -116,12 +116,19 @@ def test_a_bad_swarm_name_leaves_no_endpoint_file(refused):
 
 @pytest.fixture
 def memory_cgroup():
-    """A memory cgroup of 1 GiB (v1, as this machine has), removed after; skipped where none can be made."""
-    root = Path("/sys/fs/cgroup/memory")
-    where = root / f"sirl-test-{uuid.uuid4().hex[:8]}"
+    """A memory cgroup of 1 GiB (v1 where its hierarchy is mounted, as here, else v2), removed
+    after; skipped where none can be made."""
+    name = f"sirl-test-{uuid.uuid4().hex[:8]}"
+    v1, v2 = Path("/sys/fs/cgroup/memory"), Path("/sys/fs/cgroup")
+    if v1.is_dir():
+        where, limit = v1 / name, "memory.limit_in_bytes"
+    elif (v2 / "cgroup.subtree_control").exists() and "memory" in (v2 / "cgroup.subtree_control").read_text().split():
+        where, limit = v2 / name, "memory.max"
+    else:
+        pytest.skip("no memory cgroup controller here")
     try:
         where.mkdir()
-        (where / "memory.limit_in_bytes").write_text(str(2**30))
+        (where / limit).write_text(str(2**30))
     except OSError as exc:
         pytest.skip(f"no memory cgroup to make here ({exc})")
     yield where
