@@ -42,7 +42,7 @@ class Costs:
         """From a swarm_bench row: its CPU by process from step 0 on (the start-up left out),
         its agent-steps, PSS and load by key class."""
         n = row["agent_steps"]
-        if n <= 0:
+        if n <= 0 or row["cpu_s_stepping"] is None:
             raise ValueError(f"{row['shape']} {row['method']}: a run without agent-steps measures no cost")
         cpu = {k: v or 0.0 for k, v in row["cpu_s_stepping"].items()}
         step = {c: v for c, v in row["by_key_class"].items() if c not in ("info", "weights")}

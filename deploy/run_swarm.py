@@ -724,7 +724,9 @@ class Launcher:
             "cpu_s_stepping": {  # from step 0 on: a process started later counts whole, one gone not at all
                 role: sum(c - start.get(role, {}).get(pid, 0.0) for pid, c in by_pid.items()) if by_pid else None
                 for role, by_pid in cpu.items()
-            },
+            }
+            if self.cpu_at_start is not None
+            else None,  # no step 0: nothing but start-up
             "final_positions": [[int(i), int(r), int(c)] for i, (r, c) in zip(*last.arrays())] if last else [],
             "interrupted": interrupted,
             "ended": ended,

@@ -46,8 +46,9 @@ def test_costs_are_per_agent_step_from_step_0_and_leave_joining_out():
 
 
 def test_a_run_without_agent_steps_is_refused():
-    with pytest.raises(ValueError, match="1 dc: a run without agent-steps"):
-        capacity.Costs.measured(row(agent_steps=0), 0.004)
+    for bad in (row(agent_steps=0), row(cpu_s_stepping=None)):  # (None: it ended before step 0)
+        with pytest.raises(ValueError, match="1 dc: a run without agent-steps"):
+            capacity.Costs.measured(bad, 0.004)
 
 
 def test_projection_terms():
