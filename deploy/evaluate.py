@@ -150,7 +150,7 @@ def parser() -> cli.Parser:
         help=f"learned: {', '.join(methods.learned())}; hand-set and central: {', '.join(methods.baselines())}",
     )
     ap.add_argument("--checkpoint", help=f"weights of a learned method (default for {bundled}: the bundled one)")
-    ap.add_argument("--shape", default="4", help="4 | mnist:<index> | png:PATH | txt:PATH")
+    ap.add_argument("--shape", default="4", help="4 | mnist:<index> | png:PATH | txt:PATH, [@K] [+RxC]")
     ap.add_argument("--mnist-dir", help="directory with the t10k IDX files, for mnist:<index> not shipped")
     ap.add_argument("--runs", type=cli.positive, default=5)
     ap.add_argument("--steps", type=cli.positive, default=None, help="default: the config's steps (400)")

@@ -91,7 +91,7 @@ def parser() -> cli.Parser:
     add = sub.add_parser("add", help="add agents")
     add.add_argument("count", type=cli.positive)
     shape = sub.add_parser("shape", help="change the target shape (same grid) from the next step on")
-    shape.add_argument("spec", help="4 | mnist:<index> | png:PATH | txt:PATH, read on the launcher's host")
+    shape.add_argument("spec", help="4 | mnist:<index> | png:PATH | txt:PATH, [@K] [+RxC], read on the launcher's host")
     kill = sub.add_parser("kill", help="stop agents by id")
     kill.add_argument("ids", type=cli.natural, nargs="+")
     return ap

@@ -7,6 +7,10 @@ One `--shape` syntax everywhere:
   `txt:PATH`          a text grid, `#` labeled and `.` free, one row per line
   `SPEC@K`            any of these scaled up by the integer K (each cell a K x K block, the
                       grid K times larger each way: `mnist:1679@3`, 84 x 84, 1,044 agents)
+  `SPEC+RxC`          any of these tiled R rows by C columns (`1+2x2`: four 1s on 56 x 56,
+                      260 agents): a larger swarm with the same neighbourhoods as the one
+                      shape, where scaling up thickens its strokes
+The operators apply left to right: `4@2+2x2` tiles the scaled 4, `4+2x2@2` scales the tiling.
 Every failure raises `ShapeError` with one line saying what and where.
 """
 
@@ -21,6 +25,7 @@ import numpy as np
 
 THRESHOLD = 128
 MAX_SCALE = 8  # `@K`: a 28 x 28 digit up to 224 x 224
+MAX_TILES = 8  # `+RxC`: up to 8 copies each way
 # digit -> t10k index of the paper's shape (docs/design.md §6)
 PAPER_SHAPES = {1: 265, 4: 1679, 2: 1381, 0: 6264, 6: 1458, 8: 7524}
 PAPER_ORDER = (1, 4, 2, 0, 6, 8)
@@ -140,13 +145,21 @@ def _text(path: Path) -> np.ndarray:
 def load_shape(spec: str, mnist_dir: str | Path | None = None) -> Shape:
     """Parse one `--shape` value (see the module docstring)."""
     spec = str(spec).strip()
-    base, at, factor = spec.rpartition("@")
-    if at:
-        if not factor.isdigit() or not 1 <= int(factor) <= MAX_SCALE:
-            raise ShapeError(f"--shape {spec!r}: the scale after @ must be an integer from 1 to {MAX_SCALE}")
-        shape = load_shape(base, mnist_dir)
-        k = int(factor)
-        return validate(Shape(spec, np.kron(shape.labeled, np.ones((k, k), dtype=bool)).astype(bool)))
+    whole_path = spec.startswith(("png:", "txt:")) and Path(spec[4:]).is_file()  # a file named with @ or +
+    cut = -1 if whole_path else max(spec.rfind("@"), spec.rfind("+"))  # the last operator applies last
+    if cut >= 0:
+        base, op, arg = spec[:cut], spec[cut], spec[cut + 1 :]
+        if op == "@":
+            if not arg.isdigit() or not 1 <= int(arg) <= MAX_SCALE:
+                raise ShapeError(f"--shape {spec!r}: the scale after @ must be an integer from 1 to {MAX_SCALE}")
+            k = int(arg)
+            return validate(Shape(spec, np.kron(load_shape(base, mnist_dir).labeled, np.ones((k, k), dtype=bool))))
+        rows, x, cols = arg.partition("x")
+        if not (
+            x and rows.isdigit() and cols.isdigit() and 1 <= int(rows) <= MAX_TILES and 1 <= int(cols) <= MAX_TILES
+        ):
+            raise ShapeError(f"--shape {spec!r}: the tiling after + must be RxC, each from 1 to {MAX_TILES}")
+        return validate(Shape(spec, np.tile(load_shape(base, mnist_dir).labeled, (int(rows), int(cols)))))
     kind, _, arg = spec.partition(":")
     if not arg:
         if not spec.isdigit() or int(spec) not in PAPER_SHAPES:

@@ -308,3 +308,25 @@ def test_a_shape_scaled_up_by_an_integer_factor():
     for bad in ("4@0", "4@x", "4@9", "4@"):
         with pytest.raises(ShapeError, match="scale after @"):
             load_shape(bad)
+
+
+def test_a_shape_tiled_rows_by_columns():
+    one, tiled = load_shape("1"), load_shape("1+2x3")
+    assert tiled.labeled.shape == (56, 84) and tiled.agents == 6 * one.agents == 390 and tiled.name == "1+2x3"
+    for r in range(2):
+        for c in range(3):
+            assert (tiled.labeled[28 * r : 28 * (r + 1), 28 * c : 28 * (c + 1)] == one.labeled).all()
+    # left to right: the scaled 4 tiled, the tiled 4 scaled (the same cells here, not the same spec)
+    a, b = load_shape("4@2+2x1"), load_shape("4+2x1@2")
+    assert a.labeled.shape == b.labeled.shape == (112, 56) and (a.labeled == b.labeled).all()
+    assert (a.labeled[:56] == load_shape("4@2").labeled).all()
+    for bad in ("1+2", "1+0x2", "1+2x9", "1+x2", "1+2x", "1+", "1+2y2"):
+        with pytest.raises(ShapeError, match="tiling after \\+ must be RxC"):
+            load_shape(bad)
+
+
+def test_a_file_whose_name_holds_an_operator_is_read_whole(tmp_path):
+    path = tmp_path / "a+2x2@3.txt"
+    path.write_text("..#\n.##\n...\n")
+    assert load_shape(f"txt:{path}").labeled.shape == (3, 3)
+    assert load_shape(f"txt:{path}+1x2").labeled.shape == (3, 6)  # and tiled when the operator follows it

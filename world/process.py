@@ -22,7 +22,7 @@ from world.core import DEADLINE_S, Plan, World, WorldCore
 class SwarmSpec(bus.BusConfig):
     """What defines a swarm run: the world takes it, and run_swarm.py passes it on."""
 
-    shape: str = Field("4", description="4 | mnist:<index> | png:PATH | txt:PATH (step.shapes)")
+    shape: str = Field("4", description="4 | mnist:<index> | png:PATH | txt:PATH, [@K] [+RxC] (step.shapes)")
     mnist_dir: str | None = Field(None, description="directory of the t10k IDX files")
     seed: int = Field(0, ge=0, description="run seed")
     steps: int = Field(400, ge=1, description="steps to run")
