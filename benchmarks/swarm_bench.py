@@ -20,8 +20,8 @@ Three parts, each optional, then the model:
   the model           (deploy.capacity) for each method, its costs from this tree's run
                       nearest --per-host agents and a 2-agent run for the latency: its
                       prediction for every run of this tree against what it measured, then
-                      --project sizes over hosts of --per-host agents. --from FILE prints it from an earlier invocation's
-                      JSON instead of running anything.
+                      --project sizes over hosts of --per-host agents. --from FILE prints
+                      it from an earlier invocation's JSON instead of running anything.
 
   .venv/bin/python benchmarks/swarm_bench.py [--baseline DIR] [--shapes 1 4 0] [--methods sirl dc] [--steps 100]
       [--flat 1 0 6@2:500 4@3:1000] [--flat-steps 30] [--largest 4@3:1000] [--largest-steps 50] [--json FILE]
