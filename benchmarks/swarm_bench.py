@@ -51,7 +51,6 @@ sys.path.insert(0, str(ROOT))
 
 from deploy import capacity  # noqa: E402
 
-JOINING = ("info", "weights")  # asked once by each agent as it joins (a formation run sends weights only then)
 TIMEOUTS = ("no priority from", "no pheromone window", "no weights update")  # an agent that waited out a timeout
 
 
@@ -106,7 +105,7 @@ def run(tree: Path, spec: str, method: str, steps: int, out: Path, check: bool =
     n = max(mine["agent_steps"], 1)
     mem = r["memory"]
     pss = mem.get("agent_pss_mb") or {}
-    steady = {c: v for c, v in mine["by_key_class"].items() if c not in JOINING}  # what every step brings
+    steady = {c: v for c, v in mine["by_key_class"].items() if c not in capacity.JOINING}  # what every step brings
     row = {
         "tree": str(tree),
         "shape": shape,

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 PARALLEL = ("agents", "launcher", "virtual_agent")  # processes whose work spreads over the hosts
 SERIAL = ("world", "pheromone_server")  # one process each, every agent in turn
 FROM_SERVICES = ("tick", "sense")  # what an agent's router brings it from the world's host
+JOINING = ("info", "weights")  # asked once by each agent as it joins (a formation run sends weights only then)
 
 
 @dataclass(frozen=True)
@@ -45,7 +46,7 @@ class Costs:
         if n <= 0 or row["cpu_s_stepping"] is None:
             raise ValueError(f"{row['shape']} {row['method']}: a run without agent-steps measures no cost")
         cpu = {k: v or 0.0 for k, v in row["cpu_s_stepping"].items()}
-        step = {c: v for c, v in row["by_key_class"].items() if c not in ("info", "weights")}
+        step = {c: v for c, v in row["by_key_class"].items() if c not in JOINING}
         services = [step[c] for c in FROM_SERVICES if c in step]
         return cls(
             parallel_s=sum(cpu.get(p, 0.0) for p in PARALLEL) / n,
