@@ -55,6 +55,60 @@ def _match(e: list[str], k: list[str]) -> bool:
 
 
 @dataclass
+class _Node:
+    children: dict[str, _Node] = field(default_factory=dict)
+    subs: dict[str, tuple[int, Process]] = field(default_factory=dict)  # name -> (declared as, subscriber)
+
+
+class Subscriptions:
+    """Subscribers by key expression, in a tree of chunks: a put finds its subscribers by
+    walking its key's chunks, not by testing every expression (a swarm holds one or more per
+    agent). The same matches as `intersects`, in the same order: exact expressions before
+    those with wildcards, each in the order declared (a repeated declaration keeps its place)."""
+
+    def __init__(self) -> None:
+        self._root = _Node()
+        self._declared = itertools.count()
+
+    def add(self, proc: Process, expr: str) -> None:
+        node = self._root
+        for chunk in expr.split("/"):
+            node = node.children.setdefault(chunk, _Node())
+        node.subs.setdefault(proc.name, (next(self._declared), proc))
+
+    def remove(self, name: str, expr: str) -> None:
+        path = [self._root]
+        for chunk in expr.split("/"):
+            if (node := path[-1].children.get(chunk)) is None:
+                return
+            path.append(node)
+        path[-1].subs.pop(name, None)
+        for parent, chunk, node in zip(reversed(path[:-1]), reversed(expr.split("/")), reversed(path[1:])):
+            if node.subs or node.children:
+                break
+            del parent.children[chunk]  # no empty branches left behind by a moving swarm
+
+    def match(self, key: str) -> list[tuple[Process, str]]:
+        """Every (subscriber, expression) that matches the concrete `key`."""
+        found: dict[tuple[str, str], tuple[bool, int, Process]] = {}
+        self._walk(self._root, key.split("/"), 0, [], found)
+        return [(proc, expr) for (_, expr), (_, _, proc) in sorted(found.items(), key=lambda kv: kv[1][:2])]
+
+    def _walk(self, node: _Node, key: list[str], i: int, path: list[str], found: dict) -> None:
+        if i == len(key):
+            expr = "/".join(path)
+            for name, (order, proc) in node.subs.items():
+                found[name, expr] = ("*" in expr, order, proc)
+        if (deep := node.children.get("**")) is not None:  # any number of chunks, none included
+            for j in range(i, len(key) + 1):
+                self._walk(deep, key, j, [*path, "**"], found)
+        if i < len(key):
+            for chunk in {key[i], "*"}:
+                if chunk != "**" and (child := node.children.get(chunk)) is not None:
+                    self._walk(child, key, i + 1, [*path, chunk], found)
+
+
+@dataclass
 class Process:
     """One core on the bus, with what it declared."""
 
@@ -80,8 +134,7 @@ class SimBus:
         self._seq = itertools.count()
         self._queries = itertools.count()
         self._pending: dict[int, tuple[str, str, type[wire.Message]]] = {}  # query -> asker, key, model
-        self._exact: dict[str, dict[str, Process]] = {}  # key -> subscribers by name, in declaration order
-        self._wild: dict[tuple[str, str], Process] = {}  # (name, key expression) -> subscriber
+        self._subs = Subscriptions()
         self.saved: dict[tuple[str, str], bytes] = {}  # (process, name) -> what its Save kept, across restarts
         self.observers: list[Callable[[str, str, wire.Message], None]] = []  # see every put as sent
 
@@ -185,9 +238,7 @@ class SimBus:
         return [f.latency + (self.draw.random() * f.delay if f.delay else 0.0) for _ in range(copies)]
 
     def _put(self, sender: Process | None, key: str, payload: bytes) -> None:
-        targets = [(p, key) for p in self._exact.get(key, {}).values()]
-        targets += [(p, sub) for (_, sub), p in self._wild.items() if intersects(sub, key)]
-        for proc, sub in targets:
+        for proc, sub in self._subs.match(key):
             for delay in self._delays(wire.key_class(key)):
                 self.at(self.now + delay, partial(self._receive, proc, sub, key, payload))
 
@@ -267,12 +318,8 @@ class SimBus:
 
     def _subscribe(self, proc: Process, key: str, model: type[wire.Message]) -> None:
         proc.subs[key] = model
-        if "*" in key:
-            self._wild[proc.name, key] = proc
-        else:
-            self._exact.setdefault(key, {})[proc.name] = proc
+        self._subs.add(proc, key)
 
     def _unsubscribe(self, proc: Process, key: str) -> None:
         if proc.subs.pop(key, None) is not None:
-            self._wild.pop((proc.name, key), None)
-            self._exact.get(key, {}).pop(proc.name, None)
+            self._subs.remove(proc.name, key)

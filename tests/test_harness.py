@@ -4,12 +4,16 @@ run equals the in-process trainer; deaths and joins keep the world's invariants.
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from small import SMALL
 
-from harness.simbus import Faults, SimBus, intersects
+from harness.simbus import Faults, Process, SimBus, Subscriptions, intersects
 from harness.swarm import build, formation, training
 from learning.learned import VARIANTS
 from sim import samples as sample_set
@@ -45,6 +49,32 @@ def test_key_expressions_match_as_zenoh_does():
     assert not intersects("sirl/s/alive/agent/*/*", "sirl/s/alive/agent/3")
     assert intersects("sirl/s/load/**", "sirl/s/load/agent-1") and intersects("sirl/**", "sirl")
     assert not intersects("sirl/s/coord/1/2", "sirl/s/coord/1/20")
+
+
+CHUNKS = st.sampled_from(["a", "b", "1", "", "*", "**"])
+EXPRS = st.lists(CHUNKS, min_size=1, max_size=4).map("/".join)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    ops=st.lists(st.tuples(st.integers(0, 3), EXPRS, st.booleans()), max_size=16),
+    key=st.lists(CHUNKS, min_size=1, max_size=5),
+)
+def test_the_subscription_tree_finds_what_testing_every_expression_finds(ops, key):
+    """Subscriptions.match against `intersects` over every declaration still held, order
+    included: exact expressions first, then those with wildcards, each as first declared."""
+    procs = [Process(f"p{i}", None, wire.Counters(f"p{i}")) for i in range(4)]  # type: ignore[arg-type]
+    tree, held, order = Subscriptions(), {}, itertools.count()
+    for who, expr, declare in ops:
+        if declare:
+            tree.add(procs[who], expr)
+            held.setdefault((who, expr), next(order))
+        else:
+            tree.remove(procs[who].name, expr)
+            held.pop((who, expr), None)
+    concrete = "/".join(c for c in key if "*" not in c)
+    want = sorted((h for h in held if intersects(h[1], concrete)), key=lambda h: ("*" in h[1], held[h]))
+    assert [(int(p.name[1:]), expr) for p, expr in tree.match(concrete)] == want
 
 
 @pytest.mark.parametrize("method,seed", [("dc", 0), ("dc", 3), ("sirl", 2), ("random", 1)])
