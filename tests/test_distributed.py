@@ -170,7 +170,11 @@ def test_conformance_with_the_simulator(swarm, method):
     assert report["agent_steps"] == 40 * report["agents"]
     whole, stepping = report["cpu_s"], report["cpu_s_stepping"]  # the start-up left out of the second
     assert set(whole) == set(stepping) == {"agents", "launcher", "world", "pheromone_server", "virtual_agent"}
-    assert all(0 <= stepping[p] < whole[p] for p in whole) and stepping["agents"] > 0, (whole, stepping)
+    # (a service's start-up may take less than the clock's tick of 10 ms: equal, then)
+    assert all(0 <= stepping[p] <= whole[p] for p in whole) and 0 < stepping["agents"] < whole["agents"], (
+        whole,
+        stepping,
+    )
 
 
 def test_federal_training_over_the_bus_equals_in_process(swarm, tmp_path):

@@ -325,6 +325,28 @@ class Credentials:
         return out
 
 
+def warm() -> None:
+    """Build OpenSSL's lazily made state (its providers, the P-256 curve, the PEM and X.509
+    readers) now, with a throwaway key and certificate read back and checked as `identity`
+    checks a process's own: the launcher's forkserver calls it, so that every process forked
+    from it shares that state instead of building its own (docs/scaling.md)."""
+    key = ec.generate_private_key(ec.SECP256R1())
+    now, name = datetime.datetime.now(datetime.UTC), _name("warm-up")
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(name)
+        .issuer_name(name)
+        .public_key(key.public_key())
+        .serial_number(1)
+        .not_valid_before(now)
+        .not_valid_after(now + datetime.timedelta(days=1))
+        .sign(key, hashes.SHA256())
+    )
+    read = x509.load_pem_x509_certificate(cert.public_bytes(serialization.Encoding.PEM))
+    read.verify_directly_issued_by(read)
+    serialization.load_pem_private_key(_pem_key(key), password=None)
+
+
 def _pem_key(key: ec.EllipticCurvePrivateKey) -> bytes:
     return key.private_bytes(
         serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
