@@ -10,7 +10,9 @@ from agent.core import COORD_TIMEOUT_S, SENSE_TIMEOUT_S, AgentCore
 from sim import methods
 from sim.methods import MethodError
 from step.config import NetConfig
-from transport import bus, cli
+from transport import bus, cli, credentials
+
+PROG, DOC = "python -m agent", "One agent of a swarm."
 
 
 class AgentConfig(bus.BusConfig):
@@ -21,7 +23,7 @@ class AgentConfig(bus.BusConfig):
 
 
 def main(argv: list[str] | None = None) -> int:
-    cfg = bus.parse_config(AgentConfig, argv, "python -m agent", "One agent of a swarm.")
+    cfg = bus.parse_config(AgentConfig, argv, PROG, DOC)
     try:  # an unknown method, or one no single agent can run, is refused before the agent joins
         method = methods.get(cfg.method)
         if not method.one_agent:
@@ -29,6 +31,17 @@ def main(argv: list[str] | None = None) -> int:
     except MethodError as exc:
         cli.fail(str(exc))
     return run(cfg)
+
+
+def warm() -> None:
+    """Build, once in the launcher's forkserver, what every agent process otherwise builds for
+    itself as it joins, before any session is open: OpenSSL's state (credentials.warm), its
+    command line's parser and a learned policy's nets (torch's and learning.nets' lazily made
+    state). Each child forked after it shares these pages instead of faulting in its own
+    (docs/scaling.md)."""
+    credentials.warm()
+    bus.parse_config(AgentConfig, ["--id", "0"], PROG, DOC)
+    next(m for m in methods.METHODS if m.learned and m.one_agent).agent_policy(NetConfig())
 
 
 def run(cfg: AgentConfig) -> int:

@@ -7,17 +7,17 @@ forkserver never receives the main path its `"__main__"` preload needs, so witho
 agent re-ran run_swarm.py after the fork: about 8 MB of private memory per process, copied
 on write from the forkserver (docs/scaling.md), for a module no child uses.
 
-It also builds OpenSSL's lazily made state once (transport.credentials.warm), which every
-child otherwise built for itself as it checked its identity: 8.0 ms of CPU and 1,233 page
-faults an agent, 2.3 ms and 511 with the forkserver's (65 agents, measured in the child).
+It also builds, once, what every agent otherwise builds for itself as it joins
+(agent.process.warm): OpenSSL's state alone cost an agent 8.0 ms of CPU and 1,233 page faults
+to check its identity, 2.3 ms and 511 with the forkserver's (65 agents, measured in the child).
 """
 
 from __future__ import annotations
 
 import sys
 
+from agent import process as agent_process
 from deploy import run_swarm
-from transport import credentials
 
 sys.modules["__main__"] = sys.modules["__mp_main__"] = run_swarm
-credentials.warm()
+agent_process.warm()
