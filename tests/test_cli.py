@@ -43,9 +43,9 @@ REFUSED = {
     "run_swarm connect": (RUN + ["--connect", "garbage"], "error: --connect: a zenoh endpoint is <protocol>/"),
     "run_swarm option": (RUN + ["--bogus", "1"], "error: unrecognized arguments: --bogus 1"),
     "run_swarm agents": (RUN + ["--agents", "5000"], "error: --agents 5000: the 28x28 grid of shape"),
-    "run_swarm memory": (  # 224x224 cells hold them; no machine here has 586 GiB to spare
+    "run_swarm memory": (  # 224x224 cells hold them; no machine here has 440 GiB to spare
         RUN + ["--shape", "4@8", "--agents", "50000"],
-        "error: --agents 50000: their processes need at least 585.9 GiB (12 MB each), and ",
+        "error: --agents 50000: their processes need at least 439.5 GiB (9 MB each), and ",
     ),
     "run_swarm method": (RUN + ["--method", "cs"], "error: --method cs: needs more than one agent"),
     "evaluate runs": (["-m", "deploy.evaluate", "--method", "dc", "--runs", "0"], "error: argument --runs: must be"),
@@ -141,7 +141,7 @@ def memory_cgroup():
 
 
 def test_a_swarm_its_cgroup_cannot_hold_is_refused_before_anything_starts(memory_cgroup, tmp_path):
-    """The launcher reads its cgroup's limit, not only the machine's memory: 100 agents need more
+    """The launcher reads its cgroup's limit, not only the machine's memory: 150 agents need more
     than 1 GiB, 8 do not (they run)."""
 
     def launch(agents: int) -> subprocess.CompletedProcess:
@@ -149,9 +149,9 @@ def test_a_swarm_its_cgroup_cannot_hold_is_refused_before_anything_starts(memory
         cmd += f" --shape 1 --agents {agents} --steps 2 --swarm {SWARM}m{agents} --report {tmp_path}/run.json"
         return subprocess.run(["sh", "-c", cmd], cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=120)
 
-    big = launch(100)
+    big = launch(150)
     assert big.returncode == 2, big.stderr
-    assert big.stderr.startswith("error: --agents 100: their processes need at least 1.2 GiB (12 MB each), and 0.")
+    assert big.stderr.startswith("error: --agents 150: their processes need at least 1.3 GiB (9 MB each), and 0.")
     assert big.stderr.strip().endswith("GiB is available here") and len(big.stderr.splitlines()) == 1
     small = launch(8)
     assert small.returncode == 0, small.stderr
