@@ -116,8 +116,8 @@ def run(tree: Path, spec: str, method: str, steps: int, out: Path, check: bool =
         "start_s": first[0],
         "cpu_ms_per_agent_step": 1000 * sum(v for v in r["cpu_s"].values() if v is not None) / n,
         "cpu_s": r["cpu_s"],
-        "cpu_s_stepping": r["cpu_s_stepping"],
-        "agent_steps": r["agent_steps"],
+        "cpu_s_stepping": r.get("cpu_s_stepping"),  # (a baseline's report may predate these two)
+        "agent_steps": r.get("agent_steps"),
         "agent_pss_mb": pss.get("mean"),
         "total_pss_mb": (pss.get("mean") or 0) * r["agents"] + sum((mem.get("service_pss_mb") or {}).values()),
         "received_messages": mine["received_messages_per_agent_step"],
