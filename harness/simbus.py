@@ -74,7 +74,8 @@ class Subscriptions:
         node = self._root
         for chunk in expr.split("/"):
             node = node.children.setdefault(chunk, _Node())
-        node.subs.setdefault(proc.name, (next(self._declared), proc))
+        held = node.subs.get(proc.name)
+        node.subs[proc.name] = (next(self._declared) if held is None else held[0], proc)
 
     def remove(self, name: str, expr: str) -> None:
         path = [self._root]
