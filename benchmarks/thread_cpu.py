@@ -2,9 +2,10 @@
 
 Starts deploy/run_swarm.py, waits `--warmup` seconds (past the start-up), then reads every
 `sirl-*` process's threads from /proc twice, `--window` seconds apart: user and system CPU
-and context switches (the thread going to sleep, or preempted), summed by role (agent, world, launcher with its router, ...) and by
-thread (zenoh's rx, tx, app, acc and net runtimes, the Python main thread), and per
-agent-step over the steps the launcher's progress lines counted in the window.
+and context switches (the thread going to sleep, or preempted), summed by role (agent,
+world, launcher with its router, ...) and by thread (zenoh's rx, tx, app, acc and net
+runtimes, the Python main thread), and per agent-step over the steps the launcher's
+progress lines counted in the window.
 
   .venv/bin/python benchmarks/thread_cpu.py [--shape 1] [--agents N] [--method sirl] [--steps 250] [--warmup 9] [--window 10]
 """
