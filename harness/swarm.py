@@ -17,7 +17,7 @@ import numpy as np
 
 from agent.core import AgentCore
 from harness.simbus import Faults, SimBus
-from learning.training import sessions
+from learning.schedule import sessions
 from pheromone_server.core import PheromoneCore
 from sim import methods
 from sim.samples import Samples

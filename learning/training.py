@@ -24,8 +24,6 @@ functions run in each agent process and the virtual agent averages what they sen
 
 from __future__ import annotations
 
-import math
-from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,11 +34,9 @@ from learning.federal import FederalAverager
 from learning.learned import Variant, inputs
 from learning.nets import Brain
 from step import rules
-from step.config import SirlConfig, TrainConfig
+from step.config import SirlConfig
 from step.sessions import Kind
 from step.view import View
-
-TEST_SEED = 1_000_000  # held-out starts: the sample set is drawn from seeds below this
 
 
 @dataclass
@@ -65,31 +61,6 @@ def step_reward(variant: Variant, cfg: SirlConfig, view, pos, now_in, dsi) -> np
             view.pos, pos, view.attractor, view.has_attractor, view.inside, now_in, view.radius, cfg.reward
         )
     return rules.table2_reward(view.inside, now_in, np.asarray(dsi, dtype=np.float64).reshape(-1), cfg.reward)
-
-
-def round_draw(seed: int, round: int, samples: int, runs: int) -> tuple[np.ndarray, np.ndarray]:
-    """The samples a round plays (indices) and the run seed of each: fixed by (seed, round)."""
-    draw = np.random.default_rng([seed, round])
-    return draw.choice(samples, size=runs, replace=False), draw.integers(0, TEST_SEED, size=runs)
-
-
-def sessions(variant: Variant, rounds: int) -> Iterator[tuple[int, Kind]]:
-    """(round, kind) of every session of Algorithm 1, in order."""
-    kinds = ([Kind.EVALUATION] if variant.evaluation else []) + [Kind.BEHAVIOR]
-    for k in range(rounds):
-        for kind in kinds:
-            yield k, kind
-
-
-def syncs_targets(round: int, period: int) -> bool:
-    """Target nets are copied when round `round` starts (after period rounds, and so on)."""
-    return round > 0 and round % period == 0
-
-
-def averages_at(round: int, train: TrainConfig) -> bool:
-    """A snapshot of the nets joins the deployed average when round `round` has ended: every
-    average_every rounds from the share average_from of the run on."""
-    return round >= math.ceil(train.average_from * train.rounds) and round % train.average_every == 0
 
 
 def gradients(brain: Brain, loss: torch.Tensor) -> dict[str, torch.Tensor]:

@@ -13,17 +13,8 @@ import torch
 from learning.federal import FederalAverager, WeightAverage
 from learning.learned import LearnedPolicy, Variant, inputs
 from learning.nets import Brain
-from learning.training import (
-    TEST_SEED,
-    Step,
-    averages_at,
-    behavior_loss,
-    evaluation_loss,
-    federal_step,
-    round_draw,
-    step_reward,
-    syncs_targets,
-)
+from learning.schedule import TEST_SEED, averages_at, round_draw, syncs_targets
+from learning.training import Step, behavior_loss, evaluation_loss, federal_step, step_reward
 from sim.samples import Samples
 from sim.simulator import Simulator
 from step.config import SirlConfig

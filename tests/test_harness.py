@@ -231,7 +231,7 @@ def test_training_goes_on_through_a_virtual_agent_restart(tmp_path):
     never goes backwards and the run ends."""
     cfg = SirlConfig.model_validate({"train": {"runs": 1, "t_max": 6}})
     samples = sample_set.generate(0, cfg, "4", runs=2, steps=40, every=4)
-    from learning.training import sessions
+    from learning.schedule import sessions
     from world.core import Plan
 
     plan = Plan(samples, sessions(VARIANTS["sirl"], 4), 4, cfg.train.t_max)

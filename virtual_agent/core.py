@@ -28,7 +28,7 @@ from learning import checkpoint
 from learning.federal import FederalAverager
 from learning.learned import VARIANTS
 from learning.nets import Brain
-from learning.training import syncs_targets
+from learning.schedule import syncs_targets
 from step.config import SirlConfig
 from step.sessions import Phase
 from transport import checks, events, wire

@@ -14,9 +14,9 @@ Membership: ids 0..N-1 present at the start stand at sim.simulator.random_start;
 agent (added later, or late) is placed at the next tick on the first free cell of a
 permutation drawn from (seed, START, id), and acts from that tick.
 
-Training (a `Plan`): the world plays the sessions of Algorithm 1 (learning.training.sessions),
+Training (a `Plan`): the world plays the sessions of Algorithm 1 (learning.schedule.sessions),
 one recorded configuration per round drawn as the in-process trainer draws it
-(learning.training.round_draw with one run). Each session starts with a `place` tick with the
+(learning.schedule.round_draw with one run). Each session starts with a `place` tick with the
 sample's cells (ids 0..N-1; others on free cells), answered by STOP; then `act` ticks, the
 first carrying the sample's pheromone map, until t_max steps or until SI is above its start;
 then one `learn` tick gives the result of the last step, from which the agents learn
@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from learning.training import round_draw
+from learning.schedule import round_draw
 from sim.samples import Samples
 from step import rng, rules
 from step.grid import windows
@@ -48,7 +48,7 @@ class Plan:
     """What a training world plays: the sessions of Algorithm 1 from one sample each round."""
 
     samples: Samples
-    sessions: Iterator[tuple[int, Kind]]  # (round, kind), learning.training.sessions
+    sessions: Iterator[tuple[int, Kind]]  # (round, kind), learning.schedule.sessions
     seed: int
     t_max: int
 

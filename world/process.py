@@ -10,7 +10,7 @@ import numpy as np
 from pydantic import Field
 
 from learning.learned import VARIANTS
-from learning.training import sessions
+from learning.schedule import sessions
 from sim import samples as sample_set
 from step import retarget
 from step.config import ConfigError, SirlConfig
