@@ -26,16 +26,20 @@ from __future__ import annotations
 
 import logging
 from collections import deque
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from learning.learned import LearnedPolicy
-from learning.training import Learner, Took, syncs_targets
+from learning.schedule import syncs_targets
 from sim.methods import make_agent_policy
 from step import rules
 from step.sessions import Kind, Phase, session_neighbourhood
 from step.view import Policy, View, random_start
 from transport import checks, events, wire
+
+if TYPE_CHECKING:
+    from learning.training import Learner, Took
 
 log = logging.getLogger("sirl.agent")
 COORD_TIMEOUT_S = 0.5  # for a silent neighbour's priority (below the world's step deadline)
@@ -190,7 +194,8 @@ class AgentCore:
         self.id, self.method, self.pid, self.keys = agent, method, pid, keys
         self.coord_timeout, self.sense_timeout = coord_timeout, sense_timeout
         self.logic: AgentLogic | None = None
-        self.learner: Learner | None = None
+        self.joined: dict[str, np.ndarray] | None = None  # the weights it joined with, a policy with nets
+        self.learner: Learner | None = None  # training: made at its first session (_learner)
         self.listening: set[tuple[int, int]] = set()  # coord cells subscribed
         self.ticks: deque[wire.AgentTick] = deque()  # a tick waits until the step before it is done
         self.asking = False  # for the info of a change of target its next tick is decided on
@@ -241,12 +246,11 @@ class AgentCore:
                     return [events.ask_later(key)]  # not yet the world's info of that change
                 self.asking = False
                 self._logic().take_target(info)
-            case events.Answered(key, wire.Weights() as w) if self.learner is None:
-                if (why := checks.params(w.params, self._shapes())) is not None:
+            case events.Answered(key, wire.Weights() as w) if self.joined is None:
+                if (why := checks.params(w.params, self.nets.shapes())) is not None:
                     return [events.Drop("weights", why, "virtual_agent"), events.ask_later(key)]
-                self.nets.load_parameters(w.tensors(), w.version)
-                self.nets.brain.sync_targets()  # the target nets start as the weights served, as in process
-                self.learner = Learner(self.nets.brain, self.nets.variant, self._logic().cfg)
+                self.joined = w.arrays()
+                self.nets.load_parameters(self.joined, w.version)
                 return self._member()
             case events.Presence(_, True):  # the world came back (its restart, or this agent's router's)
                 self.clock.reopen()
@@ -284,14 +288,14 @@ class AgentCore:
             case events.Received(_, wire.Event() as ev):
                 self._logic().forget(ev.id, ev.step)
             case events.Received(_, wire.Weights() as w) if w.version > self.nets.version:
-                if (why := checks.params(w.params, self._shapes())) is not None:
+                if (why := checks.params(w.params, self.nets.shapes())) is not None:
                     return [events.Drop("weights", why, "virtual_agent")]
-                self.nets.load_parameters(w.tensors(), w.version)
+                self.nets.load_parameters(w.arrays(), w.version)
             case events.Fired("sense") if self.sensing:
                 self.sense_late = True
             case events.Fired("coord") if self.listening_for:
                 self.coord_late = True
-            case events.Fired("weights") if self.learner is not None and self.nets.version < self.need:
+            case events.Fired("weights") if self.joined is not None and self.nets.version < self.need:
                 log.warning(
                     "agent %d: no weights update after step %d; deciding with version %d",
                     self.id,
@@ -307,9 +311,16 @@ class AgentCore:
         msg = wire.Announce(id=self.id, step=self._logic().t, row=r, col=c)
         return [events.Put(self.keys.announce(self.id), msg), events.Arm("announce", ANNOUNCE_S)]
 
-    def _shapes(self) -> dict[str, tuple[int, ...]]:
-        """The parameters the virtual agent's weights must have: those of this agent's nets."""
-        return {name: tuple(p.shape) for name, p in self.nets.brain.trainable().items()}
+    def _learner(self) -> Learner:
+        """Training: what learns with its nets, made at its first session, so that a formation
+        swarm's agents never load torch (docs/scaling.md); its target nets are the weights it
+        joined with, as the in-process trainer's start as the weights it starts from."""
+        if self.learner is None:
+            from learning.training import Learner
+
+            assert self.joined is not None, "a member with nets"
+            self.learner = Learner(self.nets.torch_brain(self.joined), self.nets.variant, self._logic().cfg)
+        return self.learner
 
     def _joined(self, info: wire.Info) -> list[events.Effect]:
         """The swarm's description is in: the policy, then its weights if it has nets."""
@@ -323,13 +334,13 @@ class AgentCore:
 
     def _is_member(self) -> bool:
         """Joined: it has the swarm's info and, if its policy has nets, their weights."""
-        return self.learner is not None or not self._has_nets()
+        return self.joined is not None or not self._has_nets()
 
     def _member(self) -> list[events.Effect]:
         """Subscribe to what a member needs, then show itself to the world (its token)."""
         k, logic = self.keys, self._logic()
         out: list[events.Effect] = []
-        if self.learner is not None:
+        if self.joined is not None:
             out.append(events.Subscribe(k.weights(), wire.Weights))
         out += [
             events.Subscribe(k.agent_tick(self.id), wire.AgentTick),
@@ -395,7 +406,7 @@ class AgentCore:
         if self.sensing and (logic.t in self.windows or self.sense_late):
             self._perceive(out)
             return True
-        if self.view is not None and (self.learner is None or self.nets.version >= self.need):
+        if self.view is not None and (self.joined is None or self.nets.version >= self.need):
             self._decide(out)
             return True
         if self.listening_for and (self.coord_late or not logic.missing()):
@@ -426,17 +437,17 @@ class AgentCore:
     def _decide(self, out: list[events.Effect]) -> None:
         logic = self._logic()
         session = logic.session
-        if session is not None and self.learner is not None:  # Evaluation: greedy; Behavior: sampled
+        if session is not None and self.joined is not None:  # Evaluation: greedy; Behavior: sampled
             self.nets.greedy = session.kind == Kind.EVALUATION
             if syncs_targets(session.round, logic.cfg.train.target_period) and session.round > self.synced_round:
-                self.nets.brain.sync_targets()
+                self._learner().brain.sync_targets()
                 self.synced_round = session.round
         assert self.view is not None and logic.pos is not None  # perceived, on a placed cell
         coord = logic.decide(self.view, self.coordinated)
         if logic.exchanges:
             out.append(events.Put(self.keys.coord(*logic.pos, self.id), coord))
         self.decided, self.view = self.view, None
-        if self.learner is not None:
+        if self.joined is not None:
             out.append(events.Disarm("weights"))
         self.listening_for = True
         out.append(events.Arm("coord", self.coord_timeout))
@@ -451,12 +462,11 @@ class AgentCore:
         if intent.action != rules.STOP:
             out += self._listen(logic.ring(logic.target(intent.action)), keep=False)
         out.append(events.Put(self.keys.intent(self.id), intent))
-        if logic.session is not None and self.learner is None:
+        if logic.session is not None and self.joined is None:
             self.owed = logic.t
         elif logic.session is not None:
-            assert self.learner is not None and self.decided is not None
-            assert logic.tick is not None and logic.tick.si is not None
-            self.took = self.learner.took(
+            assert self.decided is not None and logic.tick is not None and logic.tick.si is not None
+            self.took = self._learner().took(
                 logic.t, logic.session.kind, self.decided, logic.action, logic.won, logic.tick.si
             )
         self.listening_for = self.coord_late = False

@@ -36,9 +36,8 @@ def main(argv: list[str] | None = None) -> int:
 def warm() -> None:
     """Build, once in the launcher's forkserver, what every agent process otherwise builds for
     itself as it joins, before any session is open: OpenSSL's state (credentials.warm), its
-    command line's parser and a learned policy's nets (torch's and learning.nets' lazily made
-    state). Each child forked after it shares these pages instead of faulting in its own
-    (docs/scaling.md)."""
+    command line's parser and a learned policy's nets (learning.forward, in numpy). Each child
+    forked after it shares these pages instead of faulting in its own (docs/scaling.md)."""
     credentials.warm()
     bus.parse_config(AgentConfig, ["--id", "0"], PROG, DOC)
     next(m for m in methods.METHODS if m.learned and m.one_agent).agent_policy(NetConfig())

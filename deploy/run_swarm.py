@@ -17,8 +17,8 @@ that endpoint where deploy.swarmctl and deploy.load find it. Every link is mutua
 swarm's credentials (made on first use in --credentials, default ~/.sirl/<swarm>; an agent's
 certificate is minted as it is started) under the swarm's access-control policy
 (transport.acl, agent ids below --max-agents); --insecure (loopback only) runs plain tcp. Agents and services are forked
-from a forkserver that imported torch, zenoh and this module but never opened a session
-(copy-on-write memory); each opens its own session after the fork.
+from a forkserver that imported zenoh and this module (and torch, for --train) but never opened
+a session (copy-on-write memory); each opens its own session after the fork.
 """
 
 from __future__ import annotations
@@ -49,7 +49,6 @@ from rich.text import Text  # noqa: E402
 
 from agent import core as agent_core  # noqa: E402
 from deploy import dashboard, load, supervise  # noqa: E402
-from learning.checkpoint import CheckpointError, check_fits, restore  # noqa: E402
 from sim import methods  # noqa: E402
 from sim import samples as sample_set  # noqa: E402
 from sim.methods import MethodError  # noqa: E402
@@ -62,15 +61,17 @@ from world.process import SwarmSpec, WorldConfig, load_plan, swarm_size  # noqa:
 
 PRELOAD = [
     "numpy",
-    "torch",
     "zenoh",
     "transport.bus",
     "agent.process",
     "world.process",
     "pheromone_server.process",
-    "virtual_agent.process",
     "deploy.forkserver_main",  # last: see there
 ]
+# torch only where a process trains: its 130 MB of mappings made every fork copy 0.6 MB of
+# page tables and cost 5-6 ms; a formation swarm's agents never load it, and its virtual agent
+# (the one process that needs torch to serve a checkpoint) imports it after the fork
+TRAINING_PRELOAD = ["torch", "learning.training", "virtual_agent.process"]
 SERVICES = {
     "world": "world.process:main",
     "pheromone_server": "pheromone_server.process:main",
@@ -474,8 +475,13 @@ def prepare(cfg: RunConfig, console: Console) -> Prepared:
     if method.learned:
         if ckpt is None:
             raise MethodError(f"--method {cfg.method}: no bundled checkpoint; pass --checkpoint FILE")
-        _, _, data = restore(ckpt, cfg.method.lower())
-        check_fits(data, sirl, ckpt)
+        from learning import checkpoint  # torch, here only: the forkserver imports this module, not torch
+
+        try:
+            _, _, data = checkpoint.restore(ckpt, cfg.method.lower())
+            checkpoint.check_fits(data, sirl, ckpt)
+        except checkpoint.CheckpointError as exc:
+            raise MethodError(str(exc)) from None
     return Prepared(shape, sirl, agents, ckpt, creds=creds)
 
 
@@ -486,7 +492,7 @@ class Launcher:
     def __init__(self, cfg: RunConfig, prep: Prepared, console: Console):
         self.cfg, self.prep, self.console = cfg, prep, console
         ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(PRELOAD)
+        ctx.set_forkserver_preload((TRAINING_PRELOAD if cfg.train else []) + PRELOAD)
         multiprocessing.forkserver.ensure_running()  # before any zenoh session exists in this process
         self.started, self.started_at = time.monotonic(), time.time()
         creds = prep.creds
@@ -796,7 +802,7 @@ def main(argv: list[str] | None = None) -> int:
         err = Console(stderr=True)
         err.print(f"error: {exc}; wrote {cfg.report}", style="bold red", highlight=False, markup=False, soft_wrap=True)
         return 2
-    except (ShapeError, MethodError, CheckpointError, ConfigError) as exc:
+    except (ShapeError, MethodError, ConfigError) as exc:
         Console(stderr=True).print(f"error: {exc}", style="bold red", highlight=False, markup=False, soft_wrap=True)
         return 2
     path = write_report(cfg, report)

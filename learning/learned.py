@@ -10,18 +10,22 @@ reward.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
 from learning import window
+from learning.forward import OneRow
 from learning.handset import random_actions
-from learning.nets import Brain, OneRow
 from step import rng, rules
 from step import state as local
-from step.config import Neighbourhood
+from step.config import Neighbourhood, NetConfig
 from step.view import View
+
+if TYPE_CHECKING:
+    from learning.nets import Brain
 
 # Priorities and logits are rounded before they are compared, so that a one-row forward
 # pass (an agent process) and a batched one (the simulator) take the same decisions even
@@ -80,7 +84,10 @@ def inputs(view: View, variant: Variant) -> np.ndarray:
 
 
 def sample_actions(logits: np.ndarray, view: View) -> np.ndarray:
-    """Draw actions from softmax(logits) with the counter-based generator (seed, id, step)."""
+    """Draw actions from softmax(logits) with the counter-based generator (seed, id, step).
+    Only training samples, so torch is loaded here, not by an agent process that never trains."""
+    import torch
+
     probs = rounded(torch.softmax(torch.from_numpy(logits).double(), dim=-1).numpy())
     cum = np.cumsum(probs, axis=-1)
     u = view.uniform(rng.ACTION) * cum[..., -1]
@@ -93,18 +100,44 @@ class LearnedPolicy:
     has no direction in its state, and a greedy net would repeat one fixed action for as
     long as it sees nothing: outside the shape it explores at random instead, as DC's agents
     do; inside it stays, since there is no vacancy near it to fill and a move would make one
-    or leave the shape. `one_row`: the view is one agent's (an agent process), and the
-    forward pass runs in numpy (learning.nets.OneRow)."""
+    or leave the shape. An agent process's policy (`for_agent`) runs its one row in numpy
+    (learning.forward.OneRow) and makes its torch Brain only when it trains (`torch_brain`)."""
 
-    def __init__(self, brain: Brain, variant: Variant, greedy: bool = True, one_row: bool = False):
-        self.brain, self.variant, self.greedy = brain, variant, greedy
+    def __init__(self, brain: Brain | None, variant: Variant, greedy: bool = True, one_row: OneRow | None = None):
+        self.brain, self.variant, self.greedy, self.one_row = brain, variant, greedy, one_row
         self.neighbourhood = variant.neighbourhood
-        self.one_row = OneRow(brain) if one_row else None
+        self.version = 0
 
-    def load_parameters(self, params: dict[str, torch.Tensor], version: int) -> None:
+    @classmethod
+    def for_agent(cls, variant: Variant, net: NetConfig) -> LearnedPolicy:
+        """One agent process's: zero parameters until it takes the virtual agent's."""
+        return cls(None, variant, one_row=OneRow(variant.input_size, net))
+
+    def shapes(self) -> dict[str, tuple[int, ...]]:
+        """The parameters the virtual agent's weights must have (an agent process's policy)."""
+        assert self.one_row is not None, "an agent process's policy (for_agent)"
+        return self.one_row.shapes
+
+    def load_parameters(self, params: Mapping[str, np.ndarray], version: int) -> None:
         """Take the virtual agent's weights (an agent process, on every broadcast)."""
-        self.brain.load_trainable(params)
+        if self.one_row is not None:
+            self.one_row.load(params)
+        if self.brain is not None:
+            self.brain.load_trainable(params)
         self.version = version
+
+    def torch_brain(self, targets: Mapping[str, np.ndarray]) -> Brain:
+        """An agent process that trains: its nets in torch, made once from the numpy ones,
+        with target nets of `targets` (the weights it joined with, as if made then)."""
+        if self.brain is None:
+            from learning.nets import Brain  # torch: loaded only by an agent that trains
+
+            assert self.one_row is not None, "an agent process's policy (for_agent)"
+            self.brain = Brain(self.one_row.inputs, self.one_row.cfg)
+            self.brain.load_trainable(targets)
+            self.brain.sync_targets()
+            self.brain.load_trainable(self.one_row.params)
+        return self.brain
 
     def decide(self, view: View) -> tuple[np.ndarray, np.ndarray]:
         priority, logits = self.forward(inputs(view, self.variant))
@@ -125,5 +158,8 @@ class LearnedPolicy:
         """(priority, logits) of the nets on inputs x, as float32 numpy."""
         if self.one_row is not None:
             return self.one_row(x)
+        import torch  # (the batched pass: loaded with the Brain that runs it)
+
+        assert self.brain is not None, "a policy with neither nets nor a one-row pass"
         priority, logits = self.brain.priority_and_logits(torch.from_numpy(x))
         return priority.numpy(), logits.numpy()

@@ -19,10 +19,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Literal
 
-from learning import checkpoint
 from learning.handset import DC, RandomWalk
 from learning.learned import VARIANTS, LearnedPolicy, Variant
-from learning.nets import Brain
 from sim.central import CS, Oracle
 from step.config import NetConfig, SirlConfig
 from step.view import Policy
@@ -78,6 +76,8 @@ class Method:
                 f"--method {self.name}: no bundled checkpoint; train one (python -m deploy.train "
                 f"--method {self.name} --out DIR) and pass --checkpoint DIR/checkpoint.pt"
             )
+        from learning import checkpoint  # torch: not for the agent processes, which take the virtual agent's weights
+
         return checkpoint.policy(path, self.name, cfg)
 
     def agent_policy(self, net: NetConfig) -> Policy:
@@ -89,7 +89,7 @@ class Method:
                 f"(python -m deploy.evaluate)"
             )
         if self.variant is not None:  # learned (__post_init__: exactly the learned ones have a variant)
-            return LearnedPolicy(Brain(self.variant.input_size, net), self.variant, one_row=True)
+            return LearnedPolicy.for_agent(self.variant, net)
         assert self.make is not None
         return self.make()
 

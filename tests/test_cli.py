@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import re
 import signal
 import socket
 import subprocess
@@ -151,8 +152,11 @@ def test_a_swarm_its_cgroup_cannot_hold_is_refused_before_anything_starts(memory
 
     big = launch(150)
     assert big.returncode == 2, big.stderr
-    assert big.stderr.startswith("error: --agents 150: their processes need at least 1.3 GiB (9 MB each), and 0.")
-    assert big.stderr.strip().endswith("GiB is available here") and len(big.stderr.splitlines()) == 1
+    said = re.fullmatch(
+        r"error: --agents 150: their processes need at least 1\.3 GiB \(9 MB each\), and ([0-9.]+) GiB is available here\n",
+        big.stderr,
+    )
+    assert said and float(said[1]) <= 1.0, big.stderr  # the cgroup's 1 GiB, less what the launcher holds
     small = launch(8)
     assert small.returncode == 0, small.stderr
     assert json.loads((tmp_path / "run.json").read_text())["final_agents"] == 8
@@ -239,6 +243,7 @@ def cmdline(pid: int) -> str:
 def test_ps_lists_every_process_by_role(running):
     s = running
     s.wait_step(5)
+    s.wait_services()
     procs = json.loads(s.ctl("ps", "--json"))
     roles = [p["role"] for p in procs]
     assert roles == ["world", "pheromone_server", "virtual_agent"] + ["agent"] * 18 + ["launcher"]

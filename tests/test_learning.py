@@ -8,9 +8,10 @@ import torch
 
 from learning import checkpoint
 from learning.federal import FederalAverager, WeightAverage
+from learning.forward import OneRow
 from learning.handset import random_actions
 from learning.learned import VARIANTS, LearnedPolicy, inputs
-from learning.nets import Brain, OneRow
+from learning.nets import Brain
 from sim import samples as sample_set
 from sim.methods import MethodError, make_policy
 from sim.simulator import Simulator
@@ -226,10 +227,13 @@ def test_learned_policy_is_deterministic_and_inputs_have_the_variant_size(tmp_pa
 @pytest.mark.parametrize("inputs_size", [7, 63])
 def test_one_row_forward_equals_the_nets_and_follows_their_updates(inputs_size):
     torch.manual_seed(1)
-    brain = Brain(inputs_size, NetConfig(hidden=16, layers=3))
-    one = OneRow(brain)
+    cfg = NetConfig(hidden=16, layers=3)
+    brain = Brain(inputs_size, cfg)
+    one = OneRow(inputs_size, cfg)
+    assert list(one.shapes.items()) == [(k, tuple(p.shape)) for k, p in brain.trainable().items()]
     x = torch.randn(1, 40, inputs_size)
-    for _ in range(2):  # the second time after an update the forward pass must see
+    for _ in range(2):  # the second time after an update, which the forward pass must follow
+        one.load({k: p.detach().numpy() for k, p in brain.trainable().items()})
         priority, logits = brain.priority_and_logits(x)
         p, lg = one(x.numpy())
         assert p.shape == priority.shape and lg.shape == logits.shape and p.dtype == np.float32

@@ -458,13 +458,14 @@ class Weights(Message):
             },
         )
 
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The parameters as numpy arrays (what an agent process's nets take)."""
+        return {k: np.frombuffer(t.data, np.float32).reshape(t.shape).copy() for k, t in self.params.items()}
+
     def tensors(self) -> dict:
         import torch
 
-        return {
-            k: torch.from_numpy(np.frombuffer(t.data, np.float32).reshape(t.shape).copy())
-            for k, t in self.params.items()
-        }
+        return {k: torch.from_numpy(a) for k, a in self.arrays().items()}
 
 
 class Grad(Message):
