@@ -84,7 +84,7 @@ SUPERVISE_S = 0.5  # how often the launcher looks for children that ended
 SETTLE_S = 5.0  # training with a restarted virtual agent: how long its last version may take
 
 
-AGENT_FLOOR_MB = 9.0  # below any agent process: a dc agent holds 9.8-10.1 MB of its own (docs/scaling.md)
+AGENT_FLOOR_MB = 8.0  # below any agent process: a dc agent holds 8.6-9.0 MB of its own (docs/scaling.md)
 STEP_CPU_S = 0.007  # CPU of one agent-step, every process together, at 1,000 agents on 2 cores (docs/scaling.md)
 
 
