@@ -26,7 +26,9 @@ from __future__ import annotations
 import contextlib
 import json
 import multiprocessing
+import multiprocessing.connection
 import multiprocessing.forkserver
+import multiprocessing.process
 import os
 import shutil
 import signal
@@ -176,6 +178,10 @@ class Children:
     def start(self, name: str, entry: str, argv: list[str]) -> int:
         p = self.ctx.Process(target=bus.child, args=(entry, self.common + argv, os.getpid()), name=name, daemon=False)
         p.start()
+        # multiprocessing polls every child it lists at each start (process._cleanup), a selector
+        # each: half a million polls for a thousand agents, a quarter of a start-up's launcher
+        # CPU. This launcher reaps its own (exited, stop), and its children end with it.
+        vars(multiprocessing.process)["_children"].discard(p)  # (a private set, so not in typeshed)
         self.procs[name], self.args[name] = p, (entry, argv)
         self.ended.discard(name)
         return p.pid or 0
@@ -186,8 +192,11 @@ class Children:
         return self.start(name, entry, argv + [a for a in extra if a not in argv])
 
     def exited(self) -> list[tuple[str, multiprocessing.Process]]:
-        """Children that ended since the last call."""
-        out = [(n, p) for n, p in self.procs.items() if n not in self.ended and not p.is_alive()]
+        """Children that ended since the last call: one poll over the sentinels of those not
+        yet seen to end (is_alive on each would make a selector of its own, every SUPERVISE_S)."""
+        running = {p.sentinel: (n, p) for n, p in self.procs.items() if n not in self.ended}
+        ready = multiprocessing.connection.wait(list(running), timeout=0)
+        out = [running[s] for s in ready if isinstance(s, int) and not running[s][1].is_alive()]
         self.ended |= {n for n, _ in out}
         return out
 
