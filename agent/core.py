@@ -194,7 +194,7 @@ class AgentCore:
         self.id, self.method, self.pid, self.keys = agent, method, pid, keys
         self.coord_timeout, self.sense_timeout = coord_timeout, sense_timeout
         self.logic: AgentLogic | None = None
-        self.joined: dict[str, np.ndarray] | None = None  # the weights it joined with, a policy with nets
+        self.joined: dict[str, np.ndarray] | None = None  # a policy with nets: the weights it joined with
         self.learner: Learner | None = None  # training: made at its first session (_learner)
         self.listening: set[tuple[int, int]] = set()  # coord cells subscribed
         self.ticks: deque[wire.AgentTick] = deque()  # a tick waits until the step before it is done
@@ -312,9 +312,9 @@ class AgentCore:
         return [events.Put(self.keys.announce(self.id), msg), events.Arm("announce", ANNOUNCE_S)]
 
     def _learner(self) -> Learner:
-        """Training: what learns with its nets, made at its first session, so that a formation
-        swarm's agents never load torch (docs/scaling.md); its target nets are the weights it
-        joined with, as the in-process trainer's start as the weights it starts from."""
+        """Training: what learns with its nets, made when its first session needs it, so that a
+        formation swarm's agents never load torch (docs/scaling.md). Its target nets start as
+        the weights it joined with, as they did when the agent made its nets on joining."""
         if self.learner is None:
             from learning.training import Learner
 
