@@ -243,7 +243,6 @@ def cmdline(pid: int) -> str:
 def test_ps_lists_every_process_by_role(running):
     s = running
     s.wait_step(5)
-    s.wait_services()
     procs = json.loads(s.ctl("ps", "--json"))
     roles = [p["role"] for p in procs]
     assert roles == ["world", "pheromone_server", "virtual_agent"] + ["agent"] * 18 + ["launcher"]

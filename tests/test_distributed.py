@@ -81,17 +81,6 @@ class Swarm:
             assert time.monotonic() < deadline, f"step {step} not reached: {''.join(self.lines[-20:])}"
             time.sleep(0.05)
 
-    def wait_services(self, timeout: float = 60.0) -> None:
-        """Until swarmctl ps lists every service: a formation run's virtual agent imports torch
-        after its fork (deploy/run_swarm.py, TRAINING_PRELOAD), so a hand-set swarm, which does
-        not wait for it, may step before it answers."""
-        deadline = time.monotonic() + timeout
-        while {"world", "pheromone_server", "virtual_agent"} - {
-            p["role"] for p in json.loads(self.ctl("ps", "--json"))
-        }:
-            assert time.monotonic() < deadline, "a service never came up"
-            time.sleep(0.2)
-
     def ctl(self, *args: str) -> str:
         out = subprocess.run(
             [PY, "-m", "deploy.swarmctl", "--swarm", self.name, *args],
@@ -302,7 +291,6 @@ def test_garbage_on_every_key_is_dropped(swarm):
     # access-control policy stops it first: tests/test_security.py)
     s = swarm(100000, "--record", "--seed", "1", "--insecure", every=10)  # stopped with Ctrl-C after the spray
     s.wait_step(10)
-    s.wait_services()
     out = subprocess.run(
         [
             PY,

@@ -43,7 +43,6 @@ def alive(pid: int) -> bool:
 def test_a_killed_service_is_restarted_and_the_swarm_goes_on(swarm, service):  # noqa: F811
     s = swarm(100000, "--record", every=5)
     s.wait_step(15)
-    s.wait_services()
     os.kill(pids(s)[service, None], signal.SIGKILL)
     after = s.step
     s.wait_step(after + 30, timeout=60)

@@ -9,7 +9,7 @@ subject may not make is dropped there and reaches nobody. What each may do, on
 | subject | put | subscribe | query | queryable and reply | liveliness |
 |---|---|---|---|---|---|
 | `agent-<i>` | `intent/<i>`, `coord/*/*/<i>`, `grad/<i>`, `announce/<i>` | `tick/<i>`, `sense/<i>`, `coord/**`, `event/left`, `weights`, `ctl/stop` | `info`, `weights/latest` | `load/agent-<i>`, `proc/agent-<i>`, `ctl/kill/<i>` | token `alive/agent/<i>/*`; watch `alive/service/*` |
-| `world` | `tick`, `tick/*`, `event/*` | `intent/**`, `announce/**`, `ctl/stop` | - | `info`, `ctl/target`, its load/proc | token `alive/service/world`; watch `alive/agent/**`, `alive/service/pheromone_server` |
+| `world` | `tick`, `tick/*`, `event/*` | `intent/**`, `announce/**`, `ctl/stop` | - | `info`, `ctl/target`, its load/proc | token `alive/service/world`; watch `alive/agent/**`, `alive/service/pheromone_server`, `alive/service/virtual_agent` |
 | `pheromone_server` | `sense/*` | `tick`, `ctl/stop` | `info` | its load/proc | token `alive/service/pheromone_server` |
 | `virtual_agent` | `weights` | `tick`, `grad/**`, `event/**`, `ctl/stop` | `info` | `weights/latest`, its load/proc | token `alive/service/virtual_agent` |
 | `operator` | `ctl/stop` | `tick`, `event/**`, `ctl/stop` | `ctl/**`, `info`, `weights/latest`, `load/*`, `proc/*` | `ctl/add`, `ctl/shape`, the taps' load/proc | watch and ask `alive/**` |
@@ -90,7 +90,11 @@ def policy(swarm: str, max_agents: int = MAX_AGENTS) -> dict[str, Any]:
         _rule("world/put", ["put"], [f"{base}/tick", f"{base}/tick/*", f"{base}/event/*"]),
         _rule("world/sub", sub, [f"{base}/intent/**", f"{base}/announce/**", stop]),
         _rule("world/serve", serve, [keys.info(), keys.target(), *_own(base, ["world"])]),
-        _rule("world/watch", watch, [f"{base}/alive/agent/**", f"{base}/alive/service/pheromone_server"]),
+        _rule(
+            "world/watch",
+            watch,
+            [f"{base}/alive/agent/**", f"{base}/alive/service/pheromone_server", f"{base}/alive/service/virtual_agent"],
+        ),
         _rule("world/token", ["liveliness_token"], [f"{base}/alive/service/world"]),
         # pheromone server
         _rule("pheromone_server/put", ["put"], [f"{base}/sense/*"]),

@@ -41,6 +41,7 @@ from transport import checks, events, wire
 
 RESUME_S = 2.0  # a restarted world: after the first announcement, time for the other members' ones
 DEADLINE_S = 1.5  # an agent's time for its intent: above its own sense + coordination timeouts
+WAITED = ("pheromone_server", "virtual_agent")  # the services the first tick waits for
 
 
 @dataclass
@@ -332,9 +333,10 @@ class WorldCore:
         self.announced: dict[int, tuple[int, tuple[int, int]]] = {}  # agent -> (step, cell)
         self.tokens: dict[int, int] = {}  # member -> the pid of its token: only that token counts
         self.gathering = False
-        # the pheromone server's token is up, so its subscription to the ticks is (it declares
-        # the token after it): the first tick waits for it, or step 0 would have no windows
-        self.sensing = False
+        # the services whose tokens are up (each declares its token after its subscriptions): the
+        # first tick waits for both, or step 0 would have no windows, a learned swarm's agents no
+        # weights, and a short run could end before its virtual agent (which imports torch) joins
+        self.services = {keys.alive_service(name): False for name in WAITED}
         saved = wire.decode(wire.Target, target, "ctl", wire.Counters("restore")) if target is not None else None
         if saved is not None and saved.step is not None and saved.rows * saved.cols == world.labeled.size:
             world.changes[saved.step] = (saved.labeled_map(), saved.shape)
@@ -348,7 +350,7 @@ class WorldCore:
             events.Subscribe(k.intent(), wire.Intent),
             events.Subscribe(k.announce(), wire.Announce),
             events.Watch(k.alive_agents()),
-            events.Watch(k.alive_service("pheromone_server")),
+            *(events.Watch(key) for key in self.services),
             events.Token(k.alive_service("world")),
             events.Arm("start", self.start_timeout),
         ]
@@ -361,8 +363,8 @@ class WorldCore:
                 out.append(events.Answer(query, key, self.info))
             case events.Asked(key, wire.Target() as target, query) if key == self.keys.target():
                 out += self._retarget(query, target)
-            case events.Presence(key, alive) if key == self.keys.alive_service("pheromone_server"):
-                self.sensing = alive
+            case events.Presence(key, alive) if key in self.services:
+                self.services[key] = alive
             case events.Presence(key, alive):
                 out += self._presence(key, alive)
             case events.Received(key, wire.Intent() as intent):
@@ -385,7 +387,7 @@ class WorldCore:
                 self.resume = False  # no tick was ever published: a fresh start after all
             case events.Fired("deadline"):
                 out += [events.Put(self.keys.event(ev.kind), ev) for ev in world.late()]
-        if world.t < 0 and not self.resume and (start or (world.ready_to_start() and self.sensing)):
+        if world.t < 0 and not self.resume and (start or (world.ready_to_start() and all(self.services.values()))):
             out += [events.Disarm("start"), *self._publish()]
         if world.step_complete():
             world.resolve()
