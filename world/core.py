@@ -334,8 +334,8 @@ class WorldCore:
         self.tokens: dict[int, int] = {}  # member -> the pid of its token: only that token counts
         self.gathering = False
         # the services whose tokens are up (each declares its token after its subscriptions): the
-        # first tick waits for both, or step 0 would have no windows, a learned swarm's agents no
-        # weights, and a short run could end before its virtual agent (which imports torch) joins
+        # first tick waits for both, or step 0 would have no windows, and a short hand-set run
+        # could end before its virtual agent (which imports torch after its fork) had joined
         self.services = {keys.alive_service(name): False for name in WAITED}
         saved = wire.decode(wire.Target, target, "ctl", wire.Counters("restore")) if target is not None else None
         if saved is not None and saved.step is not None and saved.rows * saved.cols == world.labeled.size:
