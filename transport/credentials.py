@@ -235,23 +235,7 @@ class Credentials:
         self.dir.mkdir(parents=True, exist_ok=True)
         os.chmod(self.dir, 0o700)
         key = ec.generate_private_key(ec.SECP256R1())
-        now = datetime.datetime.now(datetime.UTC)
-        name = _name(f"sirl {swarm} CA")
-        cert = (
-            x509.CertificateBuilder()
-            .subject_name(name)
-            .issuer_name(name)
-            .public_key(key.public_key())
-            .serial_number(x509.random_serial_number())
-            .not_valid_before(now - datetime.timedelta(minutes=5))
-            .not_valid_after(now + datetime.timedelta(days=CA_DAYS))
-            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-            .add_extension(
-                x509.KeyUsage(False, False, False, False, False, True, True, False, False), critical=True
-            )  # key_cert_sign, crl_sign
-            .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
-            .sign(key, hashes.SHA256())
-        )
+        cert = _ca_certificate(key, f"sirl {swarm} CA")
         _write(self.path(CA, "key"), _pem_key(key), 0o600)
         _write(self.path(CA, "crt"), cert.public_bytes(serialization.Encoding.PEM), 0o644)
 
@@ -325,23 +309,33 @@ class Credentials:
         return out
 
 
+def _ca_certificate(key: ec.EllipticCurvePrivateKey, cn: str) -> x509.Certificate:
+    """A self-signed CA certificate for `key`, valid for CA_DAYS (from 5 minutes ago)."""
+    now, name = datetime.datetime.now(datetime.UTC), _name(cn)
+    return (
+        x509.CertificateBuilder()
+        .subject_name(name)
+        .issuer_name(name)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(minutes=5))
+        .not_valid_after(now + datetime.timedelta(days=CA_DAYS))
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(
+            x509.KeyUsage(False, False, False, False, False, True, True, False, False), critical=True
+        )  # key_cert_sign, crl_sign
+        .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
+        .sign(key, hashes.SHA256())
+    )
+
+
 def warm() -> None:
     """Build OpenSSL's lazily made state (its providers, the P-256 curve, the PEM and X.509
     readers) now, with a throwaway key and certificate read back and checked as `identity`
     checks a process's own: the launcher's forkserver calls it, so that every process forked
     from it shares that state instead of building its own (docs/scaling.md)."""
     key = ec.generate_private_key(ec.SECP256R1())
-    now, name = datetime.datetime.now(datetime.UTC), _name("warm-up")
-    cert = (
-        x509.CertificateBuilder()
-        .subject_name(name)
-        .issuer_name(name)
-        .public_key(key.public_key())
-        .serial_number(1)
-        .not_valid_before(now)
-        .not_valid_after(now + datetime.timedelta(days=1))
-        .sign(key, hashes.SHA256())
-    )
+    cert = _ca_certificate(key, "warm-up")
     read = x509.load_pem_x509_certificate(cert.public_bytes(serialization.Encoding.PEM))
     read.verify_directly_issued_by(read)
     serialization.load_pem_private_key(_pem_key(key), password=None)
