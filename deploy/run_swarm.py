@@ -63,6 +63,7 @@ from world.process import SwarmSpec, WorldConfig, load_plan, swarm_size  # noqa:
 
 PRELOAD = [
     "numpy",
+    "numpy.random",  # numpy imports it on first use, and every process draws from it: each would hold its own
     "zenoh",
     "transport.bus",
     "agent.process",
@@ -74,6 +75,9 @@ PRELOAD = [
 # page tables and cost 5-6 ms; a formation swarm's agents never load it, and its virtual agent
 # (the one process that needs torch to serve a checkpoint) imports it after the fork
 TRAINING_PRELOAD = ["torch", "learning.training", "virtual_agent.process"]
+# scipy.ndimage only where the agents read their window (sirl-w, learning.window): 15 MB of
+# mappings in the forkserver, about 1.2 ms more for every fork
+WINDOW_PRELOAD = ["scipy.ndimage"]
 SERVICES = {
     "world": "world.process:main",
     "pheromone_server": "pheromone_server.process:main",
@@ -501,7 +505,11 @@ class Launcher:
     def __init__(self, cfg: RunConfig, prep: Prepared, console: Console):
         self.cfg, self.prep, self.console = cfg, prep, console
         ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload((TRAINING_PRELOAD if cfg.train else []) + PRELOAD)
+        variant = methods.get(cfg.method).variant
+        reads_window = variant is not None and variant.window
+        ctx.set_forkserver_preload(
+            (TRAINING_PRELOAD if cfg.train else []) + (WINDOW_PRELOAD if reads_window else []) + PRELOAD
+        )
         multiprocessing.forkserver.ensure_running()  # before any zenoh session exists in this process
         self.started, self.started_at = time.monotonic(), time.time()
         creds = prep.creds

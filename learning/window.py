@@ -33,7 +33,6 @@ from __future__ import annotations
 from functools import lru_cache
 
 import numpy as np
-from scipy import ndimage
 
 from step import rules
 from step.config import SirlConfig
@@ -192,6 +191,8 @@ class Features:
             self.claim[r, a] = claimed.any(axis=(1, 2))
             target = np.where(self.claim[r, a][:, None, None], claimed, vacancy)
             side = (1, 2 * radius + 1, 2 * radius + 1)
+            from scipy import ndimage  # here, not at the top: every agent imports this module, only sirl-w's use it
+
             # paths to vacancies keep within the radius of the vacancies (in sight of them all the
             # way: a detour out of sight would be given up half way)
             near = ndimage.maximum_filter(target, size=side, mode="constant")
@@ -295,6 +296,8 @@ def _taxicab(far: np.ndarray) -> np.ndarray:
     (a large number where a row has none)."""
     if not far.size:
         return np.zeros(far.shape, dtype=np.int64)
+    from scipy import ndimage  # (see Features.__init__)
+
     plane = np.zeros((3, 3, 3), dtype=bool)
     plane[1] = [[0, 1, 0], [1, 1, 1], [0, 1, 0]]
     none = far.all(axis=(1, 2))

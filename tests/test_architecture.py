@@ -81,14 +81,15 @@ def test_layers_contract_catches_an_upward_import(tmp_path: Path) -> None:
     assert "step.rules -> deploy.evaluate" in proc.stdout, shown(proc)
 
 
-def test_a_formation_swarms_processes_never_import_torch() -> None:
+def test_a_formation_swarms_processes_never_import_torch_or_ndimage() -> None:
     """What a formation run's forkserver preloads (deploy.run_swarm.PRELOAD), so every agent,
     world and pheromone server forked from it, runs without torch: its mappings made each fork
-    cost 5-6 ms and each process 0.6 MB of page tables (docs/scaling.md, "Start-up")."""
+    cost 5-6 ms and each process 0.6 MB of page tables (docs/scaling.md, "Start-up"); and
+    without scipy.ndimage, which only sirl-w's agents use."""
     code = (
         "import importlib, sys; from deploy import run_swarm; "
         "[importlib.import_module(m) for m in run_swarm.PRELOAD]; "
-        "print(sorted(m for m in sys.modules if m == 'torch' or m in ('learning.nets', 'learning.training')))"
+        "print(sorted(m for m in sys.modules if m in ('torch', 'learning.nets', 'learning.training', 'scipy.ndimage')))"
     )
     proc = run(sys.executable, "-c", code)
     assert proc.returncode == 0 and proc.stdout.strip() == "[]", shown(proc)
