@@ -34,6 +34,7 @@ import shutil
 import signal
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -85,6 +86,8 @@ SERVICES = {
 }
 AGENT = "agent.process:main"
 GRACE_S = 3.0
+JOINING_PER_CORE = 4  # agents forked and not yet joined at once, per core, as a swarm starts (Joining)
+JOIN_WAIT_S = 10.0  # the longest the launcher waits for a joiner before it forks the next anyway
 CHILD_CONNECT_TIMEOUT_S = 60.0  # a forked child's router is known to be up: only a swamped machine makes it wait
 SUPERVISE_S = 0.5  # how often the launcher looks for children that ended
 SETTLE_S = 5.0  # training with a restarted virtual agent: how long its last version may take
@@ -105,6 +108,51 @@ def paced(agents: int) -> tuple[float, float, float]:
         max(agent_core.COORD_TIMEOUT_S, 2 * step),
         max(agent_core.SENSE_TIMEOUT_S, 2 * step),
     )
+
+
+class Joining:
+    """The agents forked whose token has not appeared yet. As a swarm starts, the launcher forks
+    the next agent only while fewer than `limit` are joining: every joiner opens its session
+    with the router this very process holds, and a thousand joiners forked at once took the
+    CPU the router needed to let them in (from 2,200 agents some waited out their connect
+    timeout; docs/scaling.md, "Start-up"). A joiner that has not joined after JOIN_WAIT_S, or
+    has exited, no longer holds its place."""
+
+    def __init__(self, node: bus.Node, limit: int):
+        self.limit, self.keys = limit, node.keys
+        self.joined: set[int] = set()
+        self.pending: dict[int, tuple[float, multiprocessing.Process]] = {}  # agent -> (forked at, process)
+        self.changed = threading.Condition()
+        self.sub = node.on_presence(self.keys.alive_agents(), self._presence)
+
+    def _presence(self, appeared: bool, key: str) -> None:
+        who = self.keys.agent_of_token(key)
+        if appeared and who is not None:
+            with self.changed:
+                self.joined.add(who[0])
+                self.changed.notify()
+
+    def forked(self, agent: int, proc: multiprocessing.Process) -> None:
+        with self.changed:
+            self.pending[agent] = (time.monotonic(), proc)
+
+    def wait_for_room(self) -> None:
+        """Until fewer than `limit` agents are joining."""
+        with self.changed:
+            while True:
+                now = time.monotonic()
+                self.pending = {
+                    a: (t, p)
+                    for a, (t, p) in self.pending.items()
+                    if a not in self.joined and now - t < JOIN_WAIT_S and p.is_alive()
+                }
+                if len(self.pending) < self.limit:
+                    return
+                oldest = min(t for t, _ in self.pending.values())
+                self.changed.wait(min(SUPERVISE_S, max(0.0, oldest + JOIN_WAIT_S - now)))  # an exit notifies nobody
+
+    def close(self) -> None:
+        self.sub.undeclare()
 
 
 class RunError(RuntimeError):
@@ -571,8 +619,13 @@ class Launcher:
         )
         va = ["--method", cfg.method.lower()] + (["--checkpoint", str(prep.checkpoint)] if prep.checkpoint else [])
         self.children.start("virtual_agent", SERVICES["virtual_agent"], va)
-        for i in sorted(set(range(prep.agents)) - cfg.remote_ids):
-            self.add_agent(i)
+        joining = Joining(self.node, JOINING_PER_CORE * (os.cpu_count() or 1))
+        try:
+            for i in sorted(set(range(prep.agents)) - cfg.remote_ids):
+                joining.wait_for_room()
+                joining.forked(i, self.add_agent(i))
+        finally:
+            joining.close()
 
     def hand_over(self, report: dict) -> dict:
         """The report to the dashboard, if one runs, before close stops it: its pages keep it."""
@@ -580,12 +633,14 @@ class Launcher:
             dashboard.hand_over(self.dashboard_port, self.cfg.report, report)
         return report
 
-    def add_agent(self, agent: int) -> None:
+    def add_agent(self, agent: int) -> multiprocessing.Process:
         if self.prep.creds is not None:
             self.prep.creds.agent(agent)  # its certificate, minted before it starts
         _, coord, sense = paced(self.prep.agents)
         pace = ["--coord-timeout", f"{coord:g}", "--sense-timeout", f"{sense:g}"]
-        self.children.start(f"agent-{agent}", AGENT, ["--id", str(agent), "--method", self.cfg.method, *pace])
+        name = f"agent-{agent}"
+        self.children.start(name, AGENT, ["--id", str(agent), "--method", self.cfg.method, *pace])
+        return self.children.procs[name]
 
     def follow(self) -> None:
         """Until the world's last tick: ticks, add requests, the display."""

@@ -9,6 +9,7 @@ swarm through the CLI tools, and a separate process sprays garbage.
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import re
 import signal
@@ -21,12 +22,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 from small import SMALL_TEXT as SMALL
 
+from deploy import run_swarm
 from sim.methods import make_policy
 from sim.simulator import Simulator
 from step.config import SirlConfig
 from step.shapes import load_shape
+from transport import bus
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
@@ -328,3 +332,45 @@ def test_sigint_stops_every_process(swarm):
         assert time.monotonic() < deadline, s.session_processes()
         time.sleep(0.1)
     assert time.monotonic() - t0 < 10
+
+
+def test_the_launcher_forks_the_next_agent_only_once_a_joiner_is_in():
+    """run_swarm.Joining, with room for one joiner (a real router on loopback, real processes):
+    the next agent waits until the first one's token is up, and a joiner that exits frees its
+    place; neither takes anything near JOIN_WAIT_S."""
+    spawn = multiprocessing.get_context("spawn")
+    endpoint = f"tcp/127.0.0.1:{bus.free_port()}"
+    with zenoh.open(bus.router_config([endpoint])) as router:
+        node = bus.Node("tap-launcher", "joining", session=router)
+        joining = run_swarm.Joining(node, limit=1)
+        sleeper = spawn.Process(target=time.sleep, args=(30,))
+        sleeper.start()
+        quitter = spawn.Process(target=time.sleep, args=(1,))
+        try:
+            joining.forked(0, sleeper)
+
+            def join_late() -> None:
+                time.sleep(1.0)
+                with zenoh.open(bus.client_config(endpoint, 10)) as agent:
+                    token = agent.liveliness().declare_token(node.keys.alive_agent(0, sleeper.pid or 0))
+                    time.sleep(2.0)
+                    token.undeclare()
+
+            late = threading.Thread(target=join_late)
+            t0 = time.monotonic()
+            late.start()
+            joining.wait_for_room()
+            waited = time.monotonic() - t0
+            assert 0.9 < waited < run_swarm.JOIN_WAIT_S / 2, waited
+            quitter.start()
+            joining.forked(1, quitter)
+            t0 = time.monotonic()
+            joining.wait_for_room()
+            waited = time.monotonic() - t0
+            assert 0.5 < waited < run_swarm.JOIN_WAIT_S / 2, waited
+            late.join(10)
+        finally:
+            joining.close()
+            for p in (sleeper, quitter):
+                p.kill()
+                p.join(5)

@@ -411,9 +411,14 @@ class Node:
 
     def watch(self, key: str, tag: Tag) -> zenoh.Subscriber:
         """Liveliness changes of tokens matching `key`: (appeared, key)."""
+        return self.on_presence(key, lambda appeared, k: self.deliver((tag, None, None, (appeared, k), None)))
+
+    def on_presence(self, key: str, callback: Callable[[bool, str], None]) -> zenoh.Subscriber:
+        """`callback(appeared, key)` for each liveliness change of the tokens matching `key`
+        (those already up first), in zenoh's thread."""
 
         def on_change(s: zenoh.Sample) -> None:
-            self.deliver((tag, None, None, (s.kind == zenoh.SampleKind.PUT, str(s.key_expr)), None))
+            callback(s.kind == zenoh.SampleKind.PUT, str(s.key_expr))
 
         return self.session.liveliness().declare_subscriber(
             key, zenoh.handlers.Callback(on_change, indirect=False), history=True
