@@ -93,7 +93,7 @@ SUPERVISE_S = 0.5  # how often the launcher looks for children that ended
 SETTLE_S = 5.0  # training with a restarted virtual agent: how long its last version may take
 
 
-AGENT_FLOOR_MB = 8.0  # below any agent process: a dc agent holds 8.6-9.0 MB of its own (docs/scaling.md)
+AGENT_MB = 10.0  # what a memory cgroup counts for each agent process, its page tables included (docs/scaling.md)
 STEP_CPU_S = 0.007  # CPU of one agent-step, every process together, at 1,000 agents on 2 cores (docs/scaling.md)
 
 
@@ -518,10 +518,10 @@ def prepare(cfg: RunConfig, console: Console) -> Prepared:
     method.agent_policy(NetConfig())  # refuses a method no single agent can run
     sirl = SirlConfig.load(cfg.config)
     agents = swarm_size(cfg, shape)
-    if (free := available_mb()) is not None and agents * AGENT_FLOOR_MB > free:
+    if (free := available_mb()) is not None and agents * AGENT_MB > free:
         cli.fail(
-            f"--agents {agents}: their processes need at least {agents * AGENT_FLOOR_MB / 1024:.1f} GiB "
-            f"({AGENT_FLOOR_MB:.0f} MB each), and {free / 1024:.1f} GiB is available here"
+            f"--agents {agents}: their processes need about {agents * AGENT_MB / 1024:.1f} GiB "
+            f"({AGENT_MB:.0f} MB each), and {free / 1024:.1f} GiB is available here"
         )
     if cfg.then and cfg.train:
         raise ShapeError("--then: a training run keeps its shape")

@@ -46,7 +46,7 @@ REFUSED = {
     "run_swarm agents": (RUN + ["--agents", "5000"], "error: --agents 5000: the 28x28 grid of shape"),
     "run_swarm memory": (  # 224x224 cells hold them; no machine here has 390 GiB to spare
         RUN + ["--shape", "4@8", "--agents", "50000"],
-        "error: --agents 50000: their processes need at least 390.6 GiB (8 MB each), and ",
+        "error: --agents 50000: their processes need about 488.3 GiB (10 MB each), and ",
     ),
     "run_swarm method": (RUN + ["--method", "cs"], "error: --method cs: needs more than one agent"),
     "evaluate runs": (["-m", "deploy.evaluate", "--method", "dc", "--runs", "0"], "error: argument --runs: must be"),
@@ -153,7 +153,7 @@ def test_a_swarm_its_cgroup_cannot_hold_is_refused_before_anything_starts(memory
     big = launch(150)
     assert big.returncode == 2, big.stderr
     said = re.fullmatch(
-        r"error: --agents 150: their processes need at least 1\.2 GiB \(8 MB each\), and ([0-9.]+) GiB is available here\n",
+        r"error: --agents 150: their processes need about 1\.5 GiB \(10 MB each\), and ([0-9.]+) GiB is available here\n",
         big.stderr,
     )
     assert said and float(said[1]) <= 1.0, big.stderr  # the cgroup's 1 GiB, less what the launcher holds
