@@ -44,7 +44,7 @@ REFUSED = {
     "run_swarm connect": (RUN + ["--connect", "garbage"], "error: --connect: a zenoh endpoint is <protocol>/"),
     "run_swarm option": (RUN + ["--bogus", "1"], "error: unrecognized arguments: --bogus 1"),
     "run_swarm agents": (RUN + ["--agents", "5000"], "error: --agents 5000: the 28x28 grid of shape"),
-    "run_swarm memory": (  # 224x224 cells hold them; no machine here has 390 GiB to spare
+    "run_swarm memory": (  # 224x224 cells hold them; no machine here has 488 GiB to spare
         RUN + ["--shape", "4@8", "--agents", "50000"],
         "error: --agents 50000: their processes need about 488.3 GiB (10 MB each), and ",
     ),
