@@ -9,7 +9,8 @@ Step t, as seen by an agent (docs/distributed.md):
      attractor, priority and action;
   3. it publishes its priority on `coord/<row>/<col>` of its cell and waits for the
      priorities of the neighbours it saw in its block (policy's neighbourhood; never for one
-     that `left`, at most `coord_timeout` s for one that froze); rules.outranks says if it acts;
+     that `left`, for one that froze at most `coord_timeout` s or the tick's `wait`, paced by
+     the world to the swarm); rules.outranks says if it acts;
   4. it sends its `intent` (its action if it won, else STOP) to the world.
 
 Subscriptions to coord cells follow the agent: before sending an intent to move it also
@@ -401,7 +402,7 @@ class AgentCore:
                     )
                 else:
                     self.sensing = True
-                    out.append(events.Arm("sense", self.sense_timeout))
+                    out.append(events.Arm("sense", max(self.sense_timeout, tick.wait)))
             return True
         if self.sensing and (logic.t in self.windows or self.sense_late):
             self._perceive(out)
@@ -450,7 +451,8 @@ class AgentCore:
         if self.joined is not None:
             out.append(events.Disarm("weights"))
         self.listening_for = True
-        out.append(events.Arm("coord", self.coord_timeout))
+        assert logic.tick is not None  # deciding on a tick
+        out.append(events.Arm("coord", max(self.coord_timeout, logic.tick.wait)))
 
     def _act(self, out: list[events.Effect]) -> None:
         """Conflict avoidance is settled (or timed out): the intent, and what training remembers."""

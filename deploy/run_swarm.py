@@ -50,7 +50,6 @@ from rich.console import Console  # noqa: E402
 from rich.live import Live  # noqa: E402
 from rich.text import Text  # noqa: E402
 
-from agent import core as agent_core  # noqa: E402
 from deploy import dashboard, load, supervise  # noqa: E402
 from sim import methods  # noqa: E402
 from sim import samples as sample_set  # noqa: E402
@@ -59,7 +58,6 @@ from step import retarget  # noqa: E402
 from step.config import ConfigError, NetConfig, SirlConfig  # noqa: E402
 from step.shapes import Shape, ShapeError, load_shape  # noqa: E402
 from transport import acl, bus, checks, cli, credentials, wire  # noqa: E402
-from world import core as world_core  # noqa: E402
 from world.process import SwarmSpec, WorldConfig, load_plan, swarm_size  # noqa: E402
 
 PRELOAD = [
@@ -97,17 +95,14 @@ AGENT_MB = 10.0  # what a memory cgroup counts for each agent process, its page 
 STEP_CPU_S = 0.007  # CPU of one agent-step, every process together, at 1,000 agents on 2 cores (docs/scaling.md)
 
 
-def paced(agents: int) -> tuple[float, float, float]:
-    """The world's step deadline and the agents' coordination and sense timeouts for a swarm of
-    `agents` on this host: a step costs agents x STEP_CPU_S of CPU, spread over its cores, and
-    a deadline that healthy agents miss detects no fault. Up to about 50 agents per core these
-    are the defaults; beyond, they grow with the swarm (a frozen member then costs more)."""
-    step = agents * STEP_CPU_S / (os.cpu_count() or 1)
-    return (
-        max(world_core.DEADLINE_S, 4 * step),
-        max(agent_core.COORD_TIMEOUT_S, 2 * step),
-        max(agent_core.SENSE_TIMEOUT_S, 2 * step),
-    )
+def deadline_per_agent() -> float:
+    """The world's step deadline for each agent placed, on this host. A step costs every agent
+    STEP_CPU_S of CPU spread over the cores, and a wait that healthy agents outlast detects no
+    fault: an agent's wait for its window and for a silent neighbour, a third of the deadline
+    each (in its tick), is twice a step. Up to about 35 agents per core the deadline is the
+    world's default (1.5 s); beyond, it grows with the swarm as it runs, `swarmctl add`
+    included, so a frozen member of a large swarm costs more."""
+    return 6 * STEP_CPU_S / (os.cpu_count() or 1)
 
 
 class Joining:
@@ -610,7 +605,7 @@ class Launcher:
         world += ["--mnist-dir", cfg.mnist_dir] if cfg.mnist_dir else []
         world += ["--config", cfg.config] if cfg.config else []
         world += ["--then", cfg.then] if cfg.then else []
-        world += ["--state-dir", str(self.state / "world"), "--step-deadline", f"{paced(prep.agents)[0]:g}"]
+        world += ["--state-dir", str(self.state / "world"), "--deadline-per-agent", f"{deadline_per_agent():g}"]
         if cfg.train:
             world += ["--train", cfg.method.lower(), "--rounds", str(cfg.rounds), "--samples", str(prep.samples)]
         self.children.start("world", SERVICES["world"], world)
@@ -636,10 +631,8 @@ class Launcher:
     def add_agent(self, agent: int) -> multiprocessing.Process:
         if self.prep.creds is not None:
             self.prep.creds.agent(agent)  # its certificate, minted before it starts
-        _, coord, sense = paced(self.prep.agents)
-        pace = ["--coord-timeout", f"{coord:g}", "--sense-timeout", f"{sense:g}"]
         name = f"agent-{agent}"
-        self.children.start(name, AGENT, ["--id", str(agent), "--method", self.cfg.method, *pace])
+        self.children.start(name, AGENT, ["--id", str(agent), "--method", self.cfg.method])
         return self.children.procs[name]
 
     def follow(self) -> None:

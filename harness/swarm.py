@@ -135,6 +135,7 @@ def build(
     faults: Faults = Faults(),
     bus_seed: int = 0,
     step_deadline: float = DEADLINE_S,
+    deadline_per_agent: float = 0.0,
     evict_after: int = 3,
     then: Sequence[Change] = (),
 ) -> Swarm:
@@ -153,7 +154,9 @@ def build(
     def world(resume: bool) -> WorldCore:
         state = World(shape.labeled, seed, agents, steps, plan, evict_after, then)
         clock, target = bus.saved.get(("world", "clock")), bus.saved.get(("world", "target"))
-        return WorldCore(state, info, bus.keys, START_TIMEOUT_S, step_deadline, resume, clock, target)
+        return WorldCore(
+            state, info, bus.keys, START_TIMEOUT_S, step_deadline, resume, clock, target, deadline_per_agent
+        )
 
     services: dict[str, Callable[[bool], Core]] = {
         "world": world,

@@ -122,6 +122,7 @@ def bad_agent_tick(draw, on: Aim = HARNESS) -> tuple[str, wire.Message]:
     msg = wire.AgentTick(
         step=step,
         id=(me + 1) % on.agents if kind == "other" else me,
+        wait=0.5,
         cell=cell,
         block=wire.array_bytes(block, wire.IDS),
         side=side,
@@ -245,7 +246,9 @@ def test_forged_and_garbage_messages_change_nothing(attacks, method, token):
 
 def test_each_forgery_is_counted_by_receiver_sender_and_reason():
     taken = bytes(wire.packed_size(SIDE, SIDE))
-    forged_block = wire.AgentTick(step=1, id=0, cell=(0, 0), block=bytes(36), side=SIDE, taken=taken)  # nine agent 0s
+    forged_block = wire.AgentTick(
+        step=1, id=0, wait=0.5, cell=(0, 0), block=bytes(36), side=SIDE, taken=taken
+    )  # nine agent 0s
     attacks = [
         (RUN_S / 2, (HARNESS.keys.tick(), tick))
         for tick in (

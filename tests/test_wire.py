@@ -163,7 +163,9 @@ def agent_tick(step: int, me: int, cell: tuple[int, int], left: int | None = Non
     if left is not None:
         block[3], taken[side // 2, side // 2 - 1] = left, True
     ids = wire.array_bytes(block, wire.IDS)
-    return wire.AgentTick(step=step, id=me, cell=cell, block=ids, side=side, taken=np.packbits(taken).tobytes())
+    return wire.AgentTick(
+        step=step, id=me, wait=0.5, cell=cell, block=ids, side=side, taken=np.packbits(taken).tobytes()
+    )
 
 
 def test_a_priority_from_the_wrong_cell_hides_nothing_and_a_member_back_is_waited_for():

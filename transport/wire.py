@@ -340,11 +340,14 @@ class AgentTick(Message):
     (`taken`, np.packbits of side x side, its own cell included, cells off the grid not). Not
     placed (an agent waiting for a cell, or evicted): no cell. `changed`: the step of the
     change of target in force (docs/retarget.md), None before any; an agent whose map is
-    older asks the world's `info` for the new one."""
+    older asks the world's `info` for the new one. v2: `wait`, how long the agent waits this
+    step for its window and for a silent neighbour (a third of the world's step deadline,
+    which grows with the swarm)."""
 
-    v: Literal[1] = 1
+    v: Literal[2] = 2
     step: int = Field(ge=0)
     id: int = Field(ge=0)
+    wait: float = Field(gt=0, le=3600)
     cell: tuple[int, int] | None = None
     block: bytes = b""  # int32 (9,), row-major around the cell
     side: int = Field(1, ge=1, le=25)

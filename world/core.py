@@ -41,6 +41,7 @@ from transport import checks, events, wire
 
 RESUME_S = 2.0  # a restarted world: after the first announcement, time for the other members' ones
 DEADLINE_S = 1.5  # an agent's time for its intent: above its own sense + coordination timeouts
+WAITS_PER_DEADLINE = 3  # an agent's wait for its window and for a silent neighbour add up below the deadline
 WAITED = ("pheromone_server", "virtual_agent")  # the services the first tick waits for
 
 
@@ -264,14 +265,16 @@ class World:
         self.moves.append(int(moved.sum()))
         self.si.append(self._si())
 
-    def agent_ticks(self, tick: wire.Tick, radius: int, members: Iterable[int]) -> list[wire.AgentTick]:
+    def agent_ticks(self, tick: wire.Tick, radius: int, members: Iterable[int], wait: float) -> list[wire.AgentTick]:
         """Each member's own part of `tick`: a placed agent its cell, 3x3 block of ids and the
         occupancy of its sensing window of `radius` (what the agent process used to compute from
-        the whole tick); a member with no cell (waiting, or evicted) only the step."""
+        the whole tick); a member with no cell (waiting, or evicted) only the step. `wait`: how
+        long an agent waits this step for its window and for a silent neighbour."""
         ids, cells = self._arrays()
         side = 2 * radius + 1
         common = {
             "step": tick.step,
+            "wait": wait,
             "side": side,
             "si": tick.si,
             "moves": tick.moves,
@@ -321,14 +324,18 @@ class WorldCore:
         resume: bool = False,
         clock: bytes | None = None,
         target: bytes | None = None,
+        deadline_per_agent: float = 0.0,
     ):
         """With `resume` it takes over a running swarm (a restart): it starts from the cells the
         members announce, and `clock` (what it saved: the last step it published), never from
         the start cells; `target` (what it saved: the last live change of target) is applied
-        again from its step."""
+        again from its step. A step's deadline is `step_deadline`, or `deadline_per_agent` for
+        each agent placed if that is longer: a swarm that grows as it runs (`swarmctl add`)
+        takes longer a step without being faulty."""
         self.world, self.info, self.keys = world, info, keys
         self.radius = info.sirl_config().sensing.radius
         self.start_timeout, self.step_deadline, self.resume = start_timeout, step_deadline, resume
+        self.deadline_per_agent = deadline_per_agent
         self.clock = int(clock) if clock is not None and clock.strip().isdigit() else -1
         self.announced: dict[int, tuple[int, tuple[int, int]]] = {}  # agent -> (step, cell)
         self.tokens: dict[int, int] = {}  # member -> the pid of its token: only that token counts
@@ -444,10 +451,11 @@ class WorldCore:
                 self.info = self.info.model_copy(update=update)
             out += [events.Put(self.keys.event(ev.kind), ev) for ev in evs]
             out.append(events.Put(self.keys.tick(), tick))
-            mine = self.world.agent_ticks(tick, self.radius, self.tokens)
+            deadline = max(self.step_deadline, self.deadline_per_agent * len(self.world.pos))
+            mine = self.world.agent_ticks(tick, self.radius, self.tokens, deadline / WAITS_PER_DEADLINE)
             out += [events.Put(self.keys.agent_tick(t.id), t) for t in mine]
             out.append(events.Save("clock", str(tick.step).encode()))
             if self.world.acting:
-                return [*out, events.Arm("deadline", self.step_deadline)]
+                return [*out, events.Arm("deadline", deadline)]
             if not self.world.running:
                 return [*out, events.Disarm("deadline")]

@@ -38,6 +38,12 @@ class WorldConfig(SwarmSpec):
     step_deadline: float = Field(
         DEADLINE_S, gt=0, description="seconds an agent has for its intent; later it stays put that step"
     )
+    deadline_per_agent: float = Field(
+        0.0,
+        ge=0,
+        description="seconds the step deadline grows by for each agent placed, where that is longer "
+        "(deploy.run_swarm paces it to its host's cores)",
+    )
     evict_after: int = Field(3, ge=1, description="deadlines missed running after which an agent is removed")
     state_dir: str | None = Field(None, description="directory for the saved clock (a --resume goes on from it)")
     resume: bool = Field(
@@ -86,7 +92,9 @@ def make_core(cfg: WorldConfig, keys: wire.Keys) -> WorldCore:
     clock, target = (
         (state / name).read_bytes() if state and (state / name).is_file() else None for name in ("clock", "target")
     )
-    return WorldCore(world, info, keys, cfg.start_timeout, cfg.step_deadline, cfg.resume, clock, target)
+    return WorldCore(
+        world, info, keys, cfg.start_timeout, cfg.step_deadline, cfg.resume, clock, target, cfg.deadline_per_agent
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
