@@ -23,6 +23,7 @@ a session (copy-on-write memory); each opens its own session after the fork.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import json
 import multiprocessing
@@ -84,7 +85,8 @@ SERVICES = {
 }
 AGENT = "agent.process:main"
 GRACE_S = 3.0
-JOINING_PER_CORE = 4  # agents forked and not yet joined at once, per core, as a swarm starts (Joining)
+JOINING_PER_CORE = 4  # agents forked and not yet joined at once, per core (Joining)
+JOIN_POLL_S = 0.05  # how often the launcher looks for room while agents wait to be forked
 JOIN_WAIT_S = 10.0  # the longest the launcher waits for a joiner before it forks the next anyway
 CHILD_CONNECT_TIMEOUT_S = 60.0  # a forked child's router is known to be up: only a swamped machine makes it wait
 SUPERVISE_S = 0.5  # how often the launcher looks for children that ended
@@ -106,15 +108,17 @@ def deadline_per_agent() -> float:
 
 
 class Joining:
-    """The agents forked whose token has not appeared yet. As a swarm starts, the launcher forks
-    the next agent only while fewer than `limit` are joining: every joiner opens its session
-    with the router this very process holds, and a thousand joiners forked at once took the
-    CPU the router needed to let them in (from 2,200 agents some waited out their connect
-    timeout; docs/scaling.md, "Start-up"). A joiner that has not joined after JOIN_WAIT_S, or
-    has exited, no longer holds its place."""
+    """The agents asked for and not yet forked, and those forked whose token has not appeared
+    yet. The launcher forks the next agent only while fewer than `limit` are joining, as a
+    swarm starts and for `swarmctl add`: every joiner opens its session with the router this
+    very process holds, and a thousand joiners forked at once took the CPU the router needed
+    to let them in (from 2,200 agents some waited out their connect timeout; docs/scaling.md,
+    "Start-up"). A joiner that has not joined after JOIN_WAIT_S, or has exited, no longer
+    holds its place."""
 
     def __init__(self, node: bus.Node, limit: int):
         self.limit, self.keys = limit, node.keys
+        self.waiting: collections.deque[int] = collections.deque()  # asked for, not yet forked
         self.joined: set[int] = set()
         self.pending: dict[int, tuple[float, multiprocessing.Process]] = {}  # agent -> (forked at, process)
         self.changed = threading.Condition()
@@ -127,6 +131,16 @@ class Joining:
                 self.joined.add(who[0])
                 self.changed.notify()
 
+    def ask(self, agents: list[int]) -> None:
+        self.waiting.extend(agents)
+
+    def due(self) -> list[int]:
+        """The agents to fork now, as many as there is room for; the caller forks each and
+        calls `forked`."""
+        with self.changed:
+            room = self._room() if self.waiting else 0
+            return [self.waiting.popleft() for _ in range(min(room, len(self.waiting)))]
+
     def forked(self, agent: int, proc: multiprocessing.Process) -> None:
         with self.changed:
             self.pending[agent] = (time.monotonic(), proc)
@@ -134,17 +148,19 @@ class Joining:
     def wait_for_room(self) -> None:
         """Until fewer than `limit` agents are joining."""
         with self.changed:
-            while True:
-                now = time.monotonic()
-                self.pending = {
-                    a: (t, p)
-                    for a, (t, p) in self.pending.items()
-                    if a not in self.joined and now - t < JOIN_WAIT_S and p.is_alive()
-                }
-                if len(self.pending) < self.limit:
-                    return
+            while self._room() <= 0:
                 oldest = min(t for t, _ in self.pending.values())
-                self.changed.wait(min(SUPERVISE_S, max(0.0, oldest + JOIN_WAIT_S - now)))  # an exit notifies nobody
+                wait = max(0.0, oldest + JOIN_WAIT_S - time.monotonic())
+                self.changed.wait(min(SUPERVISE_S, wait))  # an exit notifies nobody
+
+    def _room(self) -> int:
+        now = time.monotonic()
+        self.pending = {
+            a: (t, p)
+            for a, (t, p) in self.pending.items()
+            if a not in self.joined and now - t < JOIN_WAIT_S and p.is_alive()
+        }
+        return self.limit - len(self.pending)
 
     def close(self) -> None:
         self.sub.undeclare()
@@ -578,6 +594,7 @@ class Launcher:
         self.memory: dict = {}
         self.cpu_at_start: dict[str, dict[int, float]] | None = None  # each process's CPU at step 0
         self.next_id = prep.agents
+        self.joining = Joining(self.node, JOINING_PER_CORE * (os.cpu_count() or 1))
         self.live: Live | None = None
         self.shown = 0.0
         self.before_load: tuple[dict, int] | None = None
@@ -614,13 +631,15 @@ class Launcher:
         )
         va = ["--method", cfg.method.lower()] + (["--checkpoint", str(prep.checkpoint)] if prep.checkpoint else [])
         self.children.start("virtual_agent", SERVICES["virtual_agent"], va)
-        joining = Joining(self.node, JOINING_PER_CORE * (os.cpu_count() or 1))
-        try:
-            for i in sorted(set(range(prep.agents)) - cfg.remote_ids):
-                joining.wait_for_room()
-                joining.forked(i, self.add_agent(i))
-        finally:
-            joining.close()
+        self.joining.ask(sorted(set(range(prep.agents)) - cfg.remote_ids))
+        while self.joining.waiting:
+            self.joining.wait_for_room()
+            self.fork_waiting()
+
+    def fork_waiting(self) -> None:
+        """Fork as many of the agents asked for as there is room for among the joiners (Joining)."""
+        for agent in self.joining.due():
+            self.joining.forked(agent, self.add_agent(agent))
 
     def hand_over(self, report: dict) -> dict:
         """The report to the dashboard, if one runs, before close stops it: its pages keep it."""
@@ -646,9 +665,10 @@ class Launcher:
             )
         with self.live or contextlib.nullcontext():
             while not self.run.done:
-                item = self.node.recv(timeout=SUPERVISE_S)
+                item = self.node.recv(timeout=JOIN_POLL_S if self.joining.waiting else SUPERVISE_S)
                 if time.monotonic() - self.supervised >= SUPERVISE_S:
                     self.supervise()
+                self.fork_waiting()
                 if item is not None and item[0] == "add":
                     self.on_add(*item[1])
                 elif item is not None and item[0] == "shape":
@@ -682,8 +702,9 @@ class Launcher:
             self.note("restarted", process=name, pid=pid, restarts=budget.total)
 
     def on_add(self, query, req: wire.AddRequest) -> None:
-        """Fork `req.count` agents with fresh ids, no more than the grid has free cells for."""
-        alive = sum(p.is_alive() for p in self.children.agents().values())
+        """Fresh ids for `req.count` agents, no more than the grid has free cells for, answered
+        at once; they are forked a few at a time (Joining), as at the start."""
+        alive = sum(p.is_alive() for p in self.children.agents().values()) + len(self.joining.waiting)
         count = max(0, min(req.count, self.prep.shape.labeled.size - alive))
         if self.prep.creds is not None:  # the router's policy admits ids below --max-agents only
             count = max(0, min(count, self.cfg.max_agents - self.next_id))
@@ -691,9 +712,9 @@ class Launcher:
             self.node.counters.dropped("ctl", "more agents than free cells", "add")
         ids = list(range(self.next_id, self.next_id + count))
         self.next_id += count
-        for i in ids:
-            self.add_agent(i)
+        self.joining.ask(ids)
         self.node.reply(query, self.keys.add(), wire.Added(ids=ids))
+        self.fork_waiting()
 
     def on_shape(self, query, req: wire.ShapeRequest) -> None:
         """`swarmctl shape SPEC`: the shape read here (this host's files and --mnist-dir),
@@ -821,6 +842,7 @@ class Launcher:
         except zenoh.ZError:
             pass
         self.children.stop()
+        self.joining.close()
         self.node.close()
         self.session.close()
         if not self.cfg.connect:

@@ -374,3 +374,34 @@ def test_the_launcher_forks_the_next_agent_only_once_a_joiner_is_in():
             for p in (sleeper, quitter):
                 p.kill()
                 p.join(5)
+
+
+def test_agents_asked_for_are_forked_only_as_joiners_make_room():
+    """run_swarm.Joining's queue, which the start and `swarmctl add` both go through (a real
+    router on loopback): with room for two, a third agent asked for waits until a joiner's
+    token is up, and no agent is handed out twice."""
+    spawn = multiprocessing.get_context("spawn")
+    endpoint = f"tcp/127.0.0.1:{bus.free_port()}"
+    with zenoh.open(bus.router_config([endpoint])) as router:
+        node = bus.Node("tap-launcher", "joining", session=router)
+        joining = run_swarm.Joining(node, limit=2)
+        sleeper = spawn.Process(target=time.sleep, args=(30,))
+        sleeper.start()
+        try:
+            joining.ask([5, 6, 7])
+            handed = joining.due()
+            for agent in handed:
+                joining.forked(agent, sleeper)
+            assert handed == [5, 6] and list(joining.waiting) == [7] and joining.due() == []
+            with zenoh.open(bus.client_config(endpoint, 10)) as agent_session:
+                token = agent_session.liveliness().declare_token(node.keys.alive_agent(5, sleeper.pid or 0))
+                deadline = time.monotonic() + run_swarm.JOIN_WAIT_S / 2
+                while not (handed := joining.due()):
+                    assert time.monotonic() < deadline, "agent 7 never had room"
+                    time.sleep(0.02)
+                token.undeclare()
+            assert handed == [7] and not joining.waiting and joining.due() == []
+        finally:
+            joining.close()
+            sleeper.kill()
+            sleeper.join(5)
