@@ -333,6 +333,9 @@ class Window(Message):
         return out
 
 
+MAX_WAIT_S = 3600.0  # the longest wait a tick may name
+
+
 class AgentTick(Message):
     """Step `step` as one agent needs it, on `tick/<id>`: what its own sensing gives it in the
     world's `tick`, not the swarm's every cell (docs/scaling.md). Placed: its cell, the ids of
@@ -347,7 +350,7 @@ class AgentTick(Message):
     v: Literal[2] = 2
     step: int = Field(ge=0)
     id: int = Field(ge=0)
-    wait: float = Field(gt=0, le=3600)
+    wait: float = Field(gt=0, le=MAX_WAIT_S)
     cell: tuple[int, int] | None = None
     block: bytes = b""  # int32 (9,), row-major around the cell
     side: int = Field(1, ge=1, le=25)

@@ -452,7 +452,8 @@ class WorldCore:
             out += [events.Put(self.keys.event(ev.kind), ev) for ev in evs]
             out.append(events.Put(self.keys.tick(), tick))
             deadline = max(self.step_deadline, self.deadline_per_agent * len(self.world.pos))
-            mine = self.world.agent_ticks(tick, self.radius, self.tokens, deadline / WAITS_PER_DEADLINE)
+            wait = min(deadline / WAITS_PER_DEADLINE, wire.MAX_WAIT_S)
+            mine = self.world.agent_ticks(tick, self.radius, self.tokens, wait)
             out += [events.Put(self.keys.agent_tick(t.id), t) for t in mine]
             out.append(events.Save("clock", str(tick.step).encode()))
             if self.world.acting:
