@@ -331,7 +331,7 @@ class WorldCore:
         the start cells; `target` (what it saved: the last live change of target) is applied
         again from its step. A step's deadline is `step_deadline`, or `deadline_per_agent` for
         each agent placed if that is longer: a swarm that grows as it runs (`swarmctl add`)
-        takes longer a step without being faulty."""
+        takes longer per step without being faulty."""
         self.world, self.info, self.keys = world, info, keys
         self.radius = info.sirl_config().sensing.radius
         self.start_timeout, self.step_deadline, self.resume = start_timeout, step_deadline, resume
