@@ -8,6 +8,7 @@ swarm through the CLI tools, and a separate process sprays garbage.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing
 import os
@@ -334,25 +335,37 @@ def test_sigint_stops_every_process(swarm):
     assert time.monotonic() - t0 < 10
 
 
+@contextlib.contextmanager
+def joining_on_a_router(limit: int):
+    """run_swarm.Joining with room for `limit`, on a real router on loopback, and a real process
+    that stands for a forked agent; yields (joining, endpoint, the process)."""
+    spawn = multiprocessing.get_context("spawn")
+    endpoint = f"tcp/127.0.0.1:{bus.free_port()}"
+    with zenoh.open(bus.router_config([endpoint])) as router:
+        joining = run_swarm.Joining(bus.Node("tap-launcher", "joining", session=router), limit)
+        sleeper = spawn.Process(target=time.sleep, args=(30,))
+        sleeper.start()
+        try:
+            yield joining, endpoint, sleeper
+        finally:
+            joining.close()
+            sleeper.kill()
+            sleeper.join(5)
+
+
 def test_the_launcher_forks_the_next_agent_only_once_a_joiner_is_in():
     """run_swarm.Joining, with room for one joiner (a real router on loopback, real processes):
     the next agent waits until the first one's token is up, and a joiner that exits frees its
     place; neither takes anything near JOIN_WAIT_S."""
-    spawn = multiprocessing.get_context("spawn")
-    endpoint = f"tcp/127.0.0.1:{bus.free_port()}"
-    with zenoh.open(bus.router_config([endpoint])) as router:
-        node = bus.Node("tap-launcher", "joining", session=router)
-        joining = run_swarm.Joining(node, limit=1)
-        sleeper = spawn.Process(target=time.sleep, args=(30,))
-        sleeper.start()
-        quitter = spawn.Process(target=time.sleep, args=(1,))
+    with joining_on_a_router(limit=1) as (joining, endpoint, sleeper):
+        quitter = multiprocessing.get_context("spawn").Process(target=time.sleep, args=(1,))
         try:
             joining.forked(0, sleeper)
 
             def join_late() -> None:
                 time.sleep(1.0)
                 with zenoh.open(bus.client_config(endpoint, 10)) as agent:
-                    token = agent.liveliness().declare_token(node.keys.alive_agent(0, sleeper.pid or 0))
+                    token = agent.liveliness().declare_token(joining.keys.alive_agent(0, sleeper.pid or 0))
                     time.sleep(2.0)
                     token.undeclare()
 
@@ -370,38 +383,25 @@ def test_the_launcher_forks_the_next_agent_only_once_a_joiner_is_in():
             assert 0.5 < waited < run_swarm.JOIN_WAIT_S / 2, waited
             late.join(10)
         finally:
-            joining.close()
-            for p in (sleeper, quitter):
-                p.kill()
-                p.join(5)
+            quitter.kill()
+            quitter.join(5)
 
 
 def test_agents_asked_for_are_forked_only_as_joiners_make_room():
     """run_swarm.Joining's queue, which the start and `swarmctl add` both go through (a real
     router on loopback): with room for two, a third agent asked for waits until a joiner's
     token is up, and no agent is handed out twice."""
-    spawn = multiprocessing.get_context("spawn")
-    endpoint = f"tcp/127.0.0.1:{bus.free_port()}"
-    with zenoh.open(bus.router_config([endpoint])) as router:
-        node = bus.Node("tap-launcher", "joining", session=router)
-        joining = run_swarm.Joining(node, limit=2)
-        sleeper = spawn.Process(target=time.sleep, args=(30,))
-        sleeper.start()
-        try:
-            joining.ask([5, 6, 7])
-            handed = joining.due()
-            for agent in handed:
-                joining.forked(agent, sleeper)
-            assert handed == [5, 6] and list(joining.waiting) == [7] and joining.due() == []
-            with zenoh.open(bus.client_config(endpoint, 10)) as agent_session:
-                token = agent_session.liveliness().declare_token(node.keys.alive_agent(5, sleeper.pid or 0))
-                deadline = time.monotonic() + run_swarm.JOIN_WAIT_S / 2
-                while not (handed := joining.due()):
-                    assert time.monotonic() < deadline, "agent 7 never had room"
-                    time.sleep(0.02)
-                token.undeclare()
-            assert handed == [7] and not joining.waiting and joining.due() == []
-        finally:
-            joining.close()
-            sleeper.kill()
-            sleeper.join(5)
+    with joining_on_a_router(limit=2) as (joining, endpoint, sleeper):
+        joining.ask([5, 6, 7])
+        handed = joining.due()
+        for agent in handed:
+            joining.forked(agent, sleeper)
+        assert handed == [5, 6] and list(joining.waiting) == [7] and joining.due() == []
+        with zenoh.open(bus.client_config(endpoint, 10)) as agent_session:
+            token = agent_session.liveliness().declare_token(joining.keys.alive_agent(5, sleeper.pid or 0))
+            deadline = time.monotonic() + run_swarm.JOIN_WAIT_S / 2
+            while not (handed := joining.due()):
+                assert time.monotonic() < deadline, "agent 7 never had room"
+                time.sleep(0.02)
+            token.undeclare()
+        assert handed == [7] and not joining.waiting and joining.due() == []
