@@ -3,7 +3,10 @@
 Every run is deploy/run_swarm.py (embedded router on 127.0.0.1, credentials as by default)
 of a source tree: this one, and with --baseline DIR the same runs of another checkout
 (`git worktree add /tmp/base <commit>`), so that each figure comes with its ratio against a
-baseline measured in the same invocation, on the same machine. For each run it prints
+baseline measured in the same invocation, on the same machine: each pair of runs in turn
+the other way round (baseline first, then this tree first), after a short unmeasured run of
+each tree (--warmup-steps), since a machine's first run after a pause is the slowest (its
+libraries' pages faulted in again, docs/scaling.md). For each run it prints
 steps per second, the time from launch to step 1, CPU ms per agent-step counting every
 process (agents, world, pheromone server, virtual agent, and the launcher with its router),
 PSS per agent process and in all, and what the agent processes receive and send per
@@ -246,6 +249,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--shapes", nargs="*", default=["1", "4", "0"])
     ap.add_argument("--methods", nargs="+", default=["sirl", "dc"])
     ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--warmup-steps", type=int, default=5, help="an unmeasured run of each tree first (0: none)")
     ap.add_argument("--flat", nargs="*", default=[], help="SPEC or SPEC:AGENTS (method: the first of --methods)")
     ap.add_argument("--flat-steps", type=int, default=30)
     ap.add_argument("--largest", help="SPEC or SPEC:AGENTS, run with --check")
@@ -275,15 +279,22 @@ def main(argv: list[str] | None = None) -> int:
     tag = lambda tree: "baseline" if tree == args.baseline else "this tree"  # noqa: E731
     trees = [t for t in (args.baseline, ROOT) if t is not None]
     out["compare"] = []
+    if args.warmup_steps > 0:
+        spec = next(iter(args.shapes or args.flat or [args.largest or "1"]))
+        print(f"warm-up: {spec} for {args.warmup_steps} steps, unmeasured, in each tree", flush=True)
+        for t in trees:
+            run(t, spec, args.methods[0], args.warmup_steps, args.json.parent)
     if args.shapes:
         print(f"\n== before and after ({args.steps} steps; ratios: this tree / baseline)", flush=True)
-    for shape in args.shapes:
-        for method in args.methods:
-            rows = {tag(t): run(t, shape, method, args.steps, args.json.parent) for t in trees}
-            out["compare"].append(rows)
-            for name, row in rows.items():
-                print(f"  {name:9s} " + line(row, rows.get("baseline") if name == "this tree" else None), flush=True)
-                print(classes(row), flush=True)
+    pairs = [(shape, method) for shape in args.shapes for method in args.methods]
+    for i, (shape, method) in enumerate(pairs):
+        turn = trees if i % 2 == 0 else trees[::-1]  # neither tree always first
+        rows = {tag(t): run(t, shape, method, args.steps, args.json.parent) for t in turn}
+        rows = {name: rows[name] for name in map(tag, trees)}  # printed baseline first
+        out["compare"].append(rows)
+        for name, row in rows.items():
+            print(f"  {name:9s} " + line(row, rows.get("baseline") if name == "this tree" else None), flush=True)
+            print(classes(row), flush=True)
     out["flat"] = []
     if args.flat:
         print(f"\n== per-agent load by swarm size ({args.flat_steps} steps, {args.methods[0]}; ratio to the first)")
