@@ -3,14 +3,14 @@
 Every run is deploy/run_swarm.py (embedded router on 127.0.0.1, credentials as by default)
 of a source tree: this one, and with --baseline DIR the same runs of another checkout
 (`git worktree add /tmp/base <commit>`), so that each figure comes with its ratio against a
-baseline measured in the same invocation, on the same machine: each pair of runs in turn
-the other way round (baseline first, then this tree first), after a short unmeasured run of
-each tree (--warmup-steps), since a machine's first run after a pause is the slowest (its
-libraries' pages faulted in again, docs/scaling.md). For each run it prints
-steps per second, the time from launch to step 1, CPU ms per agent-step counting every
-process (agents, world, pheromone server, virtual agent, and the launcher with its router),
-PSS per agent process and in all, and what the agent processes receive and send per
-agent-step, in messages and bytes by key class. Missed deadlines (the world's `missed`
+baseline measured in the same invocation, on the same machine. Each pair of runs goes the
+other way round from the pair of the shape or the method before (baseline first, then this
+tree first), after a short unmeasured run of each tree (--warmup-steps): a machine's first
+run after a pause is its slowest (docs/scaling.md). For each run it prints steps per
+second, the time from launch to step 1, CPU ms per agent-step counting every process
+(agents, world, pheromone server, virtual agent, and the launcher with its router), PSS per
+agent process and in all, and what the agent processes receive and send per agent-step, in
+messages and bytes by key class. Missed deadlines (the world's `missed`
 events) and the agents' timeouts (their log lines) are counted, and with --check the
 positions of every step are compared with the in-process simulator's.
 
@@ -286,9 +286,9 @@ def main(argv: list[str] | None = None) -> int:
             run(t, spec, args.methods[0], args.warmup_steps, args.json.parent)
     if args.shapes:
         print(f"\n== before and after ({args.steps} steps; ratios: this tree / baseline)", flush=True)
-    pairs = [(shape, method) for shape in args.shapes for method in args.methods]
-    for i, (shape, method) in enumerate(pairs):
-        turn = trees if i % 2 == 0 else trees[::-1]  # neither tree always first
+    pairs = [(i + j, shape, method) for i, shape in enumerate(args.shapes) for j, method in enumerate(args.methods)]
+    for flip, shape, method in pairs:
+        turn = trees[::-1] if flip % 2 else trees  # neither tree always first, for a shape or a method
         rows = {tag(t): run(t, shape, method, args.steps, args.json.parent) for t in turn}
         rows = {name: rows[name] for name in map(tag, trees)}  # printed baseline first
         out["compare"].append(rows)
