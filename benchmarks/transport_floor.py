@@ -37,6 +37,7 @@ from transport import bus  # noqa: E402
 TICK_B, WINDOW_B, COORD_B, INTENT_B = 218, 188, 32, 40
 BLOCK = zenoh.CongestionControl.BLOCK
 HZ = os.sysconf("SC_CLK_TCK")
+STALL_S = 60.0
 
 
 def payload(step: int, size: int) -> bytes:
@@ -137,14 +138,32 @@ def by_role(roles: dict[str, list[int]]) -> dict[str, float]:
     return {role: sum(map(cpu_s, pids)) for role, pids in roles.items()}
 
 
+def until(step: int, done, procs: list) -> None:
+    """Until the world has finished `step` steps; SystemExit naming a process that ended, or
+    after STALL_S with no step (a step waits for every agent)."""
+    last, since = done.value, time.monotonic()
+    while done.value < step:
+        if gone := [p.name for p in procs if not p.is_alive()]:
+            raise SystemExit(f"{len(gone)} processes ended at step {done.value}: {', '.join(gone[:5])}")
+        if done.value != last:
+            last, since = done.value, time.monotonic()
+        elif time.monotonic() - since > STALL_S:
+            raise SystemExit(f"no step for {STALL_S:.0f} s after step {done.value}")
+        time.sleep(0.01)
+
+
 def measure(n: int, k: int, steps: int, warmup: int) -> dict:
     ctx = multiprocessing.get_context("forkserver")
     endpoint = f"tcp/127.0.0.1:{bus.free_port()}"
     with zenoh.open(bus.router_config([endpoint])):
         ready, go, done = ctx.Semaphore(0), ctx.Event(), ctx.Value("i", 0)
-        procs = [ctx.Process(target=agent, args=(endpoint, i, n, k, ready), daemon=True) for i in range(n)]
-        procs.append(ctx.Process(target=pheromone_server, args=(endpoint, n, ready), daemon=True))
-        procs.append(ctx.Process(target=world, args=(endpoint, n, warmup + steps, go, done), daemon=True))
+        procs = [
+            ctx.Process(target=agent, args=(endpoint, i, n, k, ready), name=f"agent-{i}", daemon=True) for i in range(n)
+        ]
+        procs.append(
+            ctx.Process(target=pheromone_server, args=(endpoint, n, ready), name="pheromone-server", daemon=True)
+        )
+        procs.append(ctx.Process(target=world, args=(endpoint, n, warmup + steps, go, done), name="world", daemon=True))
         try:
             for p in procs:
                 p.start()
@@ -155,13 +174,9 @@ def measure(n: int, k: int, steps: int, warmup: int) -> dict:
             go.set()
             pids = [p.pid for p in procs if p.pid is not None]
             roles = {"agents": pids[:n], "world and pheromone server": pids[n:], "router": [os.getpid()]}
-            while done.value < warmup:
-                time.sleep(0.01)
+            until(warmup, done, procs)
             c0, t0 = by_role(roles), time.monotonic()
-            while done.value < warmup + steps:
-                if not procs[-1].is_alive():
-                    raise SystemExit(f"{n} agents: the world ended at step {done.value}")
-                time.sleep(0.01)
+            until(warmup + steps, done, procs)
             wall, c1 = time.monotonic() - t0, by_role(roles)
         finally:
             for p in procs:
