@@ -11,7 +11,8 @@ starts the next step when every intent is in. Payloads are zero bytes of the siz
 65-agent sirl swarm sends (a tick 218 B, a window 188 B, a priority 32 B, an intent 40 B),
 headed by the step. Each callback runs in zenoh's thread, as transport.bus.drive's do, and
 does nothing but count. CPU is every process's, the router's (this one) included, read from
-/proc over `--steps` steps after `--warmup` steps.
+/proc over `--steps` steps after `--warmup` steps, with the times an agent's threads went
+to sleep (each a wake-up; benchmarks/thread_cpu.py counts the same in a real swarm).
 
   .venv/bin/python benchmarks/transport_floor.py [--agents 65 119 179] [--neighbours 4] [--steps 200] [--warmup 20]
 """
@@ -138,6 +139,16 @@ def by_role(roles: dict[str, list[int]]) -> dict[str, float]:
     return {role: sum(map(cpu_s, pids)) for role, pids in roles.items()}
 
 
+def sleeps(pids: list[int]) -> int:
+    """Times the threads of `pids` went to sleep (voluntary context switches): one wake-up each."""
+    total = 0
+    for pid in pids:
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            status = Path(f"/proc/{pid}/task/{tid}/status").read_text()
+            total += int(status.split("voluntary_ctxt_switches:")[1].split()[0])
+    return total
+
+
 def until(step: int, done, procs: list) -> None:
     """Until the world has finished `step` steps; SystemExit naming a process that ended, or
     after STALL_S with no step (a step waits for every agent)."""
@@ -175,9 +186,9 @@ def measure(n: int, k: int, steps: int, warmup: int) -> dict:
             pids = [p.pid for p in procs if p.pid is not None]
             roles = {"agents": pids[:n], "world and pheromone server": pids[n:], "router": [os.getpid()]}
             until(warmup, done, procs)
-            c0, t0 = by_role(roles), time.monotonic()
+            c0, t0, z0 = by_role(roles), time.monotonic(), sleeps(roles["agents"])
             until(warmup + steps, done, procs)
-            wall, c1 = time.monotonic() - t0, by_role(roles)
+            wall, c1, z1 = time.monotonic() - t0, by_role(roles), sleeps(roles["agents"])
         finally:
             for p in procs:
                 p.terminate()
@@ -188,6 +199,7 @@ def measure(n: int, k: int, steps: int, warmup: int) -> dict:
         "agents": n,
         "neighbours": k,
         "steps_per_s": steps / wall,
+        "agent_sleeps_per_agent_step": (z1 - z0) / (n * steps),
         "cpu_ms_per_agent_step": sum(ms.values()),
         "by_role": ms,
     }
@@ -208,7 +220,7 @@ def main(argv: list[str] | None = None) -> int:
             f"  {n:5d} null agents, {args.neighbours} neighbours: {r['steps_per_s']:.2f} steps/s, "
             f"{r['cpu_ms_per_agent_step']:.3f} ms CPU per agent-step, all processes ("
             + ", ".join(f"{role} {ms:.3f}" for role, ms in r["by_role"].items())
-            + ")",
+            + f"); an agent's threads slept {r['agent_sleeps_per_agent_step']:.1f} times an agent-step",
             flush=True,
         )
     return 0
