@@ -10,7 +10,7 @@ heard its `--neighbours` neighbours' (on a ring: i±1, i±2, ...), its intent; t
 starts the next step when every intent is in. Payloads are zero bytes of the sizes a
 65-agent sirl swarm sends (a tick 218 B, a window 188 B, a priority 32 B, an intent 40 B),
 headed by the step. Each callback runs in zenoh's thread, as transport.bus.drive's do, and
-does nothing but count. CPU is every process's, the router's (this one) included, read from
+does nothing but count and put. CPU is every process's, the router's (this one) included, read from
 /proc over `--steps` steps after `--warmup` steps, with the times an agent's threads went
 to sleep (each a wake-up; benchmarks/thread_cpu.py counts the same in a real swarm).
 
@@ -212,6 +212,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--warmup", type=int, default=20)
     args = ap.parse_args(argv)
+    if args.neighbours < 0 or min(args.agents) <= args.neighbours:
+        ap.error(f"--neighbours {args.neighbours}: between 0 and one less than the smallest --agents")
     multiprocessing.set_forkserver_preload(["zenoh", "transport.bus"])
     print(machine(), "·", " ".join([sys.executable, *sys.argv]), flush=True)
     for n in args.agents:
