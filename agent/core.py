@@ -13,7 +13,8 @@ Step t, as seen by an agent (docs/distributed.md):
      the world to the swarm); rules.outranks says if it acts;
   4. it sends its `intent` (its action if it won, else STOP) to the world.
 
-Subscriptions to coord cells follow the agent: before sending an intent to move it also
+Subscriptions to coord cells follow the agent: before sending an intent to move that the
+world can let through (to a cell on the grid, free at the start of the step) it also
 subscribes to the cells around its target, so the subscriptions are in place before any
 neighbour can publish for the next step. An agent whose neighbourhood was not subscribed
 before its tick arrived (it just joined) publishes its priority but stays put that step.
@@ -176,6 +177,17 @@ class AgentLogic:
         assert self.pos is not None, "target of an agent not placed"
         dr, dc = rules.MOVES[action]
         return self.pos[0] + int(dr), self.pos[1] + int(dc)
+
+    def may_move(self, action: int) -> bool:
+        """Whether the world can let `action` through: its target on the grid, and free at the
+        start of the step as its tick's block shows, or held by an agent that has left since
+        (rules.resolve_moves refuses any other move, whatever the priorities). A departure it
+        hears of only after it acts can still free the target: then it arrives unsubscribed
+        and stays put one step, as a newcomer does."""
+        (r, c), (dr, dc) = self.target(action), rules.MOVES[action]
+        h, w = self.labeled.shape
+        occupant = int(self.block[0, 0, (dr + 1) * 3 + dc + 1])
+        return 0 <= r < h and 0 <= c < w and (occupant == rules.EMPTY or occupant in self.gone)
 
 
 class AgentCore:
@@ -461,7 +473,7 @@ class AgentCore:
             log.warning("agent %d: no priority from %s at step %d", self.id, logic.missing(), logic.t)
         out += [events.Drop("coord", "a priority from a cell it does not stand on", i) for i in logic.misplaced()]
         intent = logic.intent()
-        if intent.action != rules.STOP:
+        if intent.action != rules.STOP and logic.may_move(intent.action):  # a refused move would drop them again
             out += self._listen(logic.ring(logic.target(intent.action)), keep=False)
         out.append(events.Put(self.keys.intent(self.id), intent))
         if logic.session is not None and self.joined is None:

@@ -168,6 +168,20 @@ def agent_tick(step: int, me: int, cell: tuple[int, int], left: int | None = Non
     )
 
 
+def test_an_agent_listens_around_a_target_only_where_the_world_may_let_it_move():
+    """rules.resolve_moves refuses a move off the grid or to a cell taken at the start of the
+    step (unless its agent left since), so the agent subscribes around no such target (it
+    would drop them at its next tick)."""
+    a = AgentLogic(1, info(), DC())
+    a.on_tick(agent_tick(3, 1, (5, 5), left=2))
+    assert not a.may_move(rules.LEFT) and a.may_move(rules.RIGHT) and a.may_move(rules.UP)
+    a.forget(2, 3)  # it left during the step: the world resolves without it
+    assert a.may_move(rules.LEFT)
+    a.on_tick(agent_tick(4, 1, (0, 9)))
+    assert not a.may_move(rules.UP) and not a.may_move(rules.RIGHT) and a.may_move(rules.DOWN)
+    assert a.may_move(rules.LEFT)
+
+
 def test_a_priority_from_the_wrong_cell_hides_nothing_and_a_member_back_is_waited_for():
     """A neighbour's priority from its own cell counts, whatever comes after it from another
     one; a neighbour that left and is placed again is waited for again."""
