@@ -36,7 +36,6 @@ from benchmarks.swarm_bench import machine  # noqa: E402
 from transport import bus  # noqa: E402
 
 TICK_B, WINDOW_B, COORD_B, INTENT_B = 218, 188, 32, 40
-BLOCK = zenoh.CongestionControl.BLOCK
 HZ = os.sysconf("SC_CLK_TCK")
 STALL_S = 60.0
 
@@ -54,7 +53,7 @@ def on(session: zenoh.Session, key: str, callback) -> zenoh.Subscriber:
 
 
 def put(session: zenoh.Session, key: str, data: bytes) -> None:
-    session.put(key, data, congestion_control=BLOCK, express=False)
+    session.put(key, data, congestion_control=bus.BLOCK, express=False)  # as bus.Node.put
 
 
 def agent(endpoint: str, me: int, n: int, k: int, ready) -> None:
@@ -131,6 +130,8 @@ def world(endpoint: str, n: int, steps: int, go, done) -> None:
 
 
 def cpu_s(pid: int) -> float:
+    """As deploy.run_swarm.cpu_s, which is not imported: every forkserver child imports this
+    module, and a null agent should not carry the launcher's imports."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / HZ
 
