@@ -20,7 +20,6 @@ import sys
 import time
 from pathlib import Path
 
-import torch
 from pydantic import ValidationError
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -64,7 +63,6 @@ def configure(args) -> SirlConfig:
 
 
 def train(args, console: Console) -> Path:
-    torch.set_num_threads(1)  # tiny nets: threads cost more than they give
     cfg = configure(args)
     out = Path(args.out)
     ckpt, log_path = out / "checkpoint.pt", out / "log.jsonl"

@@ -18,6 +18,11 @@ from torch import nn
 from learning.forward import ACTIONS
 from step.config import NetConfig
 
+# The nets are tiny: torch's intra-op threads cost more than they give, and on a busy machine
+# each op waits for its threads to be scheduled. A round of the tests' small trainer took
+# 2.5-3 s with torch's default of 2 threads and 0.07 s with 1 (2 cores, load about 2).
+torch.set_num_threads(1)
+
 
 def mlp(inputs: int, outputs: int, cfg: NetConfig) -> nn.Sequential:
     layers: list[nn.Module] = []
