@@ -858,11 +858,12 @@ def launch(cfg: RunConfig, console: Console) -> dict:
         return launcher.hand_over(launcher.report(interrupted=False))
     except KeyboardInterrupt as stop:  # the report of what was seen, with the last load figures taken
         console.print("interrupted: stopping every process", style="bold yellow")
-        return launcher.report(interrupted=True, ended=str(stop) or "SIGINT")
+        return launcher.hand_over(launcher.report(interrupted=True, ended=str(stop) or "SIGINT"))
+    except RunError as exc:
+        launcher.hand_over(exc.report)
+        raise
     except (RuntimeError, zenoh.ZError) as exc:
-        if isinstance(exc, RunError):
-            raise
-        raise RunError(str(exc), launcher.report(interrupted=False, ended=f"error: {exc}")) from exc
+        raise RunError(str(exc), launcher.hand_over(launcher.report(interrupted=False, ended=f"error: {exc}"))) from exc
     finally:
         launcher.close()
 

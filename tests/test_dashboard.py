@@ -3,7 +3,8 @@ its page opened in headless Chromium (Debian's package, driven by Playwright for
 the system browser). The page must show the swarm's agents and a rising SI, lose a killed
 agent from the grid and the process table within a second, show two added agents, stay up
 through garbage on the bus (counted as dropped), draw the new target after a live change of
-target (swarmctl shape), and show the launcher's report at the end.
+target (swarmctl shape), and show the launcher's report once it is stopped (SIGTERM, as
+`kill` or a service manager stops it; it never ends on its own).
 
 Without /usr/bin/chromium (scripts/setup.sh installs it where apt-get works) or the playwright
 package, the test is skipped with the reason (pytest -rs lists it).
@@ -12,6 +13,8 @@ package, the test is skipped with the reason (pytest -rs lists it).
 from __future__ import annotations
 
 import json
+import os
+import signal
 import socket
 import subprocess
 import time
@@ -125,7 +128,7 @@ def until(page, swarm: Swarm, condition: str, timeout_s: float) -> None:
 def test_the_dashboard_in_a_browser(tmp_path):
     sync_playwright = chromium()
     port = free_port()
-    swarm = Swarm(tmp_path, 2500, "--dashboard", str(port), every=100)
+    swarm = Swarm(tmp_path, 100000, "--dashboard", str(port), every=100)
     try:
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=str(CHROMIUM), args=ARGS, headless=True)
@@ -187,14 +190,16 @@ def test_the_dashboard_in_a_browser(tmp_path):
             shot = tmp_path / "dashboard.png"
             page.screenshot(path=str(shot), full_page=True)
 
-            until(page, swarm, "!document.getElementById('report').hidden", 400)
+            os.kill(swarm.proc.pid, signal.SIGTERM)  # the launcher alone: it stops the rest
+            until(page, swarm, "!document.getElementById('report').hidden", 60)
             assert page.text_content("#report-path") == str(swarm.report)
             href = page.get_attribute("#report-link", "href") or ""
             shown = page.evaluate("async (href) => (await fetch(href)).json()", href)
-            assert href.startswith("blob:") and shown["steps"] == 2500 and shown["final_agents"] == 19
+            assert href.startswith("blob:") and shown["interrupted"] and shown["ended"] == "SIGTERM", shown["ended"]
+            assert shown["steps"] == 100000 and shown["final_agents"] == 19
             page.screenshot(path=str(tmp_path / "dashboard-end.png"), full_page=True)
             browser.close()
-        assert swarm.proc.wait(60) == 0, "".join(swarm.lines[-20:])
+        assert swarm.proc.wait(60) == 130, "".join(swarm.lines[-20:])
         report = json.loads(swarm.report.read_text())
         assert report["final_si"] == shown["final_si"]
         assert any(e["kind"] == "exited" and e["process"] == "agent-5" for e in report["timeline"])
