@@ -37,7 +37,12 @@ def parser() -> cli.Parser:
 
 
 def show(creds: credentials.Credentials) -> None:
-    for path in sorted(creds.dir.glob("*.crt")):
+    """Every certificate with its state; a directory with none is refused (a mistyped --dir or
+    --swarm would otherwise look like an empty swarm)."""
+    certificates = sorted(creds.dir.glob("*.crt"))
+    if not certificates:
+        raise credentials.CredentialError(f"credentials: {creds.dir}: no certificates there (*.crt)")
+    for path in certificates:
         subject = path.stem
         cert = creds.certificate(subject)
         cn = ",".join(str(a.value) for a in cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME))

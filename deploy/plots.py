@@ -11,20 +11,116 @@ before and after them; `--gif` adds an animation of the first run re-forming.
 
 from __future__ import annotations
 
-import argparse
 import json
 import re
 import sys
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
 matplotlib.use("Agg")  # files only: no display, and the same output everywhere
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator  # noqa: E402
+
+from transport import cli  # noqa: E402
 
 DPI = 100
 ON, OFF = "#2ca02c", "#d62728"
+
+Cell = tuple[int, int]
+
+
+class Run(BaseModel):
+    """What the figures read of a run of a report."""
+
+    seed: int
+    final_si: float
+    si: list[float] = Field(min_length=1)
+    final_positions: list[Cell]
+
+
+class TargetChange(BaseModel):
+    """What the figures read of a change of target (deploy.evaluate --then)."""
+
+    step: int
+    shape: str
+    cells: int
+    target: list[str] = Field(min_length=1)
+    reform_95: list[int | None]
+    positions_before: list[list[Cell]] = Field(min_length=1)
+
+
+class Report(BaseModel):
+    """A report of deploy.evaluate as far as the figures read it (the rest is kept as it is),
+    checked whole before the first figure, so that a wrong one is one line naming what is
+    wrong rather than a crash half-way through the figures."""
+
+    model_config = ConfigDict(extra="allow")
+
+    method: str
+    shape: str
+    agents: int
+    steps: int
+    target: list[str] = Field(min_length=1)
+    runs: list[Run] = Field(min_length=1)
+    changes: list[TargetChange] = []
+    config: dict[str, Any] = {}
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Report:
+        """The runs' SI curves of one length, each map a rectangle, each formation on its map
+        (the one before each change, the last one at the end)."""
+        if len({len(run.si) for run in self.runs}) > 1:
+            raise ValueError("runs: their si lists are not all of one length")
+        maps = [("target", self.target), *((f"changes[{k}].target", c.target) for k, c in enumerate(self.changes))]
+        placed = [
+            [(f"changes[{k}].positions_before[{i}]", p) for i, p in enumerate(c.positions_before)]
+            for k, c in enumerate(self.changes)
+        ]
+        placed.append([(f"runs[{i}].final_positions", run.final_positions) for i, run in enumerate(self.runs)])
+        for (name, rows), formations in zip(maps, placed):
+            h, w = len(rows), len(rows[0])
+            if w == 0 or any(len(row) != w for row in rows):
+                raise ValueError(f"{name}: its rows are not all of one length (> 0)")
+            for where, cells in formations:
+                off = [cell for cell in cells if not (0 <= cell[0] < h and 0 <= cell[1] < w)]
+                if off:
+                    raise ValueError(f"{where}: cell {off[0]} is off the {h}x{w} grid of {name}")
+        return self
+
+
+def _field(loc: tuple[int | str, ...]) -> str:
+    """A place in a report: ("runs", 0, "si") is runs[0].si."""
+    return "".join(f"[{part}]" if isinstance(part, int) else f".{part}" for part in loc).removeprefix(".")
+
+
+def _check(model: type[BaseModel], data: Any, name: str, under: tuple[str, ...] = ()) -> Any:
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        line = cli.validation_line(exc, lambda loc: _field((*under, *loc)))
+        raise ValueError(f"{name}: not a report of deploy.evaluate: {line}") from None
+
+
+def read_report(name: str, gif: bool = False) -> dict:
+    """The report in file `name`, checked whole (and, with `gif`, the config its animation
+    replays) before any figure is drawn: ValueError naming the file and what is wrong."""
+    try:
+        data = json.loads(Path(name).read_text())
+    except OSError as exc:
+        raise ValueError(f"{name}: cannot read it ({exc.strerror})") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{name}: not JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{name}: not a report of deploy.evaluate: its top level is not a JSON object")
+    report = _check(Report, data, name)
+    if gif and report.changes:
+        from step.config import SirlConfig
+
+        _check(SirlConfig, report.config, name, ("config",))
+    return report.model_dump()
 
 
 def _slug(text: str) -> str:
@@ -236,22 +332,28 @@ def _retarget_paths(reports: list[dict], out: Path, gif: bool) -> list[Path]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m deploy.plots", description=__doc__.split("\n\n")[0])
+    ap = cli.Parser(prog="python -m deploy.plots", description=__doc__.split("\n\n")[0])
     ap.add_argument("reports", nargs="+", help="JSON reports written by deploy.evaluate --json")
-    ap.add_argument("--out", required=True, help="directory for the PNGs")
+    ap.add_argument("--out", required=True, help="directory for the PNGs (made if missing)")
     ap.add_argument("--gif", action="store_true", help="also animate the first run of each report with --then changes")
     args = ap.parse_args(argv)
     try:
-        reports = []
-        for name in args.reports:
-            try:
-                reports.append(json.loads(Path(name).read_text()))
-            except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-                raise ValueError(f"{name}: cannot read report ({exc})") from exc
-        paths = plot_reports(reports, args.out, args.gif)
-    except (ValueError, KeyError, TypeError, IndexError) as exc:
-        print(f"error: {exc if not isinstance(exc, KeyError) else f'report lacks key {exc}'}", file=sys.stderr)
-        return 2
+        reports = [read_report(name, args.gif) for name in args.reports]
+    except ValueError as exc:
+        cli.fail(str(exc))
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        cli.fail(f"--out {out}: a file, not a directory")
+    except OSError as exc:
+        cli.fail(f"--out {out}: cannot make the directory ({exc.strerror})")
+    try:
+        paths = plot_reports(reports, out, args.gif)
+    except OSError as exc:
+        cli.fail(f"--out {out}: cannot write ({exc.strerror or exc})")
+    except ValueError as exc:  # the method of an animated report unknown here, say
+        cli.fail(str(exc))
     for path in paths:
         print(f"wrote {path}")
     return 0

@@ -15,6 +15,7 @@ set on first use (deploy.train, deploy/run_swarm.py --train).
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -62,17 +63,27 @@ def made_with(cfg: SirlConfig) -> str:
     return json.dumps({"medium": cfg.medium.model_dump(), "sensing": cfg.sensing.model_dump()}, sort_keys=True)
 
 
-def save(samples: Samples, path: str | Path, seed: int) -> None:
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(
-        path,
-        format=FORMAT,
-        shape=samples.shape,
-        seed=seed,
-        pos=samples.pos.astype(np.uint8),
-        pheromone=samples.pheromone.astype(np.float16),
-        made_with=samples.made_with,
-    )
+def save(samples: Samples, path: str | Path, seed: int) -> Path:
+    """Write the set to exactly `path` (given a name, numpy would add .npz to one without it),
+    whole or not at all (through a temporary file beside it); return the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            np.savez_compressed(
+                f,
+                format=FORMAT,
+                shape=samples.shape,
+                seed=seed,
+                pos=samples.pos.astype(np.uint8),
+                pheromone=samples.pheromone.astype(np.float16),
+                made_with=samples.made_with,
+            )
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
 
 
 def load(path: str | Path, cfg: SirlConfig) -> Samples:

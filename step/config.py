@@ -12,9 +12,13 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+# A run keeps its SI for every step (reports, tables): a bound keeps a typo in --steps from
+# asking for terabytes.
+STEPS_MAX = 10**6
+
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class MediumConfig(_Strict):
@@ -94,7 +98,7 @@ class SirlConfig(_Strict):
     reward: RewardConfig = RewardConfig()
     net: NetConfig = NetConfig()
     train: TrainConfig = TrainConfig()
-    steps: int = Field(400, ge=1, description="test iterations (Algorithm 2)")
+    steps: int = Field(400, ge=1, le=STEPS_MAX, description="test iterations (Algorithm 2)")
 
     @classmethod
     def load(cls, path: str | Path | None) -> SirlConfig:

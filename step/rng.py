@@ -15,6 +15,10 @@ ACTION = 2
 START = 3
 CENTRAL = 4
 
+# A run seed fits 32 bits, so that the seeds derived from it (run i: seed + i; a sample set's
+# runs: seed * 1000 + i) stay well inside the 64-bit integers the draws are made with.
+SEED_MAX = 2**32 - 1
+
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
 _M2 = np.uint64(0x94D049BB133111EB)
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)

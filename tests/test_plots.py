@@ -99,7 +99,8 @@ def test_cli(tmp_path: Path, reports: list[dict]) -> None:
         text=True,
         timeout=120,
     )
-    assert proc.returncode == 2 and proc.stderr.startswith("error: ") and "Traceback" not in proc.stderr
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1, proc.stderr
+    assert proc.stderr.startswith(f"error: {tmp_path / 'bad.json'}: not JSON (Expecting"), proc.stderr
 
 
 def test_evaluate_plot_flag(tmp_path: Path) -> None:

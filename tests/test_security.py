@@ -91,6 +91,23 @@ def test_issue_command_mints_an_agent_and_widens_the_router(creds):
     assert out.returncode == 2 and out.stderr.count("\n") == 1 and "agent-100.key" in out.stderr
 
 
+def test_a_refused_export_or_make_writes_nothing(creds, tmp_path):
+    """Export reads and checks every file before it writes the first; what the filesystem
+    refuses (a file where the directory would be) is a CredentialError, not an OSError."""
+    creds.path("agent-4", "key").write_text("broken")
+    with pytest.raises(CredentialError, match=r"agent-4\.key: not an unencrypted PEM private key"):
+        creds.export(["world", "agent-4"], tmp_path / "hostb")
+    assert not (tmp_path / "hostb").exists()
+    with pytest.raises(CredentialError, match="that is the credentials directory itself"):
+        creds.export(["world"], creds.dir)
+    (tmp_path / "file").write_text("")
+    with pytest.raises(CredentialError, match=r"file: not a directory"):
+        creds.export(["world"], tmp_path / "file")
+    with pytest.raises(CredentialError, match=r"file: not a directory"):
+        Credentials(tmp_path / "file").make(SWARM)
+    assert (tmp_path / "file").read_text() == ""
+
+
 # ------------------------------------------------------------------ sessions and the policy
 
 

@@ -10,9 +10,13 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, NoReturn
 
 from pydantic import ValidationError
+
+from step import rng
+from step.config import STEPS_MAX
 
 USAGE = 2  # exit code of a command line refused
 
@@ -52,21 +56,48 @@ def validation_line(exc: ValidationError, name: Callable[[tuple[int | str, ...]]
     return "; ".join(clauses)
 
 
+def writable(name: str, option: str) -> Path:
+    """The file `option` names, its directory made: refused now, not after the work, where it
+    is a directory (or ends in /) or a file stands where its directory would be."""
+    out = Path(name)
+    if out.is_dir() or name.endswith("/"):
+        fail(f"{option} {name}: names a directory, not a file")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        fail(f"{option} {out}: {out.parent} is a file, not a directory")
+    except OSError as exc:
+        fail(f"{option} {out}: cannot make its directory {out.parent} ({exc.strerror})")
+    return out
+
+
 def natural(text: str) -> int:
     """An argparse type: an integer >= 0."""
-    return _at_least(text, 0)
+    return _within(text, 0)
 
 
 def positive(text: str) -> int:
     """An argparse type: an integer >= 1."""
-    return _at_least(text, 1)
+    return _within(text, 1)
 
 
-def _at_least(text: str, low: int) -> int:
+def seed(text: str) -> int:
+    """An argparse type: a run seed (step.rng.SEED_MAX)."""
+    return _within(text, 0, rng.SEED_MAX)
+
+
+def steps(text: str) -> int:
+    """An argparse type: a run's steps (step.config.STEPS_MAX)."""
+    return _within(text, 1, STEPS_MAX)
+
+
+def _within(text: str, low: int, high: int | None = None) -> int:
     try:
         value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
     if value < low:
         raise argparse.ArgumentTypeError(f"must be >= {low} (got {value})")
+    if high is not None and value > high:
+        raise argparse.ArgumentTypeError(f"must be <= {high} (got {value})")
     return value

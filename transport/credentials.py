@@ -14,11 +14,11 @@ needs `ca.crt` and its members' pairs, not `ca.key` (`export`).
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import ipaddress
 import os
 import re
-import shutil
 import socket
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -77,15 +77,33 @@ class Identity:
 
 
 def _write(path: Path, data: bytes, mode: int) -> None:
-    """Write `data` to `path` atomically, created with `mode` (never a moment world-readable)."""
+    """Write `data` to `path` atomically, created with `mode` (never a moment world-readable);
+    a filesystem that refuses is a CredentialError naming the file, with no stray temporary."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode)
     try:
-        os.write(fd, data)
-    finally:
-        os.close(fd)
-    os.chmod(tmp, mode)
-    tmp.replace(path)
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode)
+        try:
+            os.write(fd, data)
+        finally:
+            os.close(fd)
+        os.chmod(tmp, mode)
+        tmp.replace(path)
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise CredentialError(f"credentials: {path}: cannot write ({exc.strerror})") from None
+
+
+def _private_dir(path: Path) -> None:
+    """Make `path` (and its parents) a directory only its owner can enter; one that cannot be
+    (a file is there, no permission) is a CredentialError naming it."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        os.chmod(path, 0o700)
+    except FileExistsError:
+        raise CredentialError(f"credentials: {path}: not a directory") from None
+    except OSError as exc:
+        raise CredentialError(f"credentials: {path}: cannot make the directory ({exc.strerror})") from None
 
 
 def _name(cn: str) -> x509.Name:
@@ -157,6 +175,14 @@ class Credentials:
 
     # ------------------------------------------------------------ reading
 
+    def _has(self, subject: str, kind: str) -> bool:
+        """Whether `subject`'s file of `kind` is there (one that cannot be looked at: a CredentialError)."""
+        path = self.path(subject, kind)
+        try:
+            return path.exists()
+        except OSError as exc:
+            raise CredentialError(f"credentials: {path}: cannot read ({exc.strerror})") from None
+
     def _read(self, path: Path) -> bytes:
         try:
             return path.read_bytes()
@@ -206,34 +232,33 @@ class Credentials:
         """The identity a process of this node name presents (subjects_of, the first one here)."""
         options = subjects_of(process)
         for subject in options[:-1]:
-            if self.path(subject, "crt").exists():
+            if self._has(subject, "crt"):
                 return self.identity(subject)
         return self.identity(options[-1])
 
     # ------------------------------------------------------------ minting
 
     def has_ca(self) -> bool:
-        return self.path(CA, "key").exists()
+        return self._has(CA, "key")
 
     def make(self, swarm: str, router_names: Iterable[str] = ()) -> Credentials:
         """The CA (on first use) and every role's certificate that is missing; the router's
         again if it lacks one of `router_names` (addresses its clients and peers dial)."""
         if not self.has_ca():
-            if self.path(CA, "crt").exists():
+            if self._has(CA, "crt"):
                 raise CredentialError(f"credentials: {self.path(CA, 'key')}: missing (cannot mint certificates)")
             self._make_ca(swarm)
         for role in ROLES:
             if role == ROUTER:
                 self.router(router_names)
-            elif not self.path(role, "crt").exists():
+            elif not self._has(role, "crt"):
                 self.issue(role)
             else:
                 self.identity(role)  # a corrupt or foreign one is said now, not by a child later
         return self
 
     def _make_ca(self, swarm: str) -> None:
-        self.dir.mkdir(parents=True, exist_ok=True)
-        os.chmod(self.dir, 0o700)
+        _private_dir(self.dir)
         key = ec.generate_private_key(ec.SECP256R1())
         cert = _ca_certificate(key, f"sirl {swarm} CA")
         _write(self.path(CA, "key"), _pem_key(key), 0o600)
@@ -281,7 +306,7 @@ class Credentials:
         """The routers' certificate, issued again (keeping the names it had) when it is missing
         or lacks one of `names` or the host's own name, or when asked `again`."""
         wanted = {n for n in names if n} | {socket.gethostname()}
-        if self.path(ROUTER, "crt").exists():
+        if self._has(ROUTER, "crt"):
             have = self.names(ROUTER)
             if wanted <= have and not again:
                 return self.identity(ROUTER)
@@ -291,21 +316,25 @@ class Credentials:
     def agent(self, agent: int) -> Identity:
         """Agent `agent`'s identity, minted if it has none yet (the launcher, as it starts it)."""
         subject = f"agent-{agent}"
-        if self.path(subject, "crt").exists() and self.path(subject, "key").exists():
+        if self._has(subject, "crt") and self._has(subject, "key"):
             return self.identity(subject)
         return self.issue(subject)
 
     def export(self, subjects: Iterable[str], to: str | os.PathLike[str]) -> Path:
         """Copy the CA certificate (not its key) and `subjects`' pairs into `to`, for a host that
-        only runs those members."""
+        only runs those members: all read and checked before the first is written, so a
+        missing or bad one leaves nothing behind."""
         out = Path(to).expanduser()
-        out.mkdir(parents=True, exist_ok=True)
-        os.chmod(out, 0o700)
-        shutil.copyfile(self.path(CA, "crt"), out / "ca.crt")
+        if out.resolve() == self.dir.resolve():
+            raise CredentialError(f"credentials: export to {out}: that is the credentials directory itself")
+        files = {"ca.crt": (self._read(self.path(CA, "crt")), 0o644)}
         for subject in subjects:
-            self.identity(subject)
-            _write(out / f"{subject}.key", self._read(self.path(subject, "key")), 0o600)
-            _write(out / f"{subject}.crt", self._read(self.path(subject, "crt")), 0o644)
+            me = self.identity(subject)
+            files[me.key.name] = (self._read(me.key), 0o600)
+            files[me.cert.name] = (self._read(me.cert), 0o644)
+        _private_dir(out)
+        for name, (data, mode) in files.items():
+            _write(out / name, data, mode)
         return out
 
 

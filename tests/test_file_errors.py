@@ -1,0 +1,169 @@
+"""Files and folders that are not what a command line expects (a file where a directory should
+be, a directory where a file should be, a directory with nothing in it, a JSON that is not a
+report): each refused with one line `error: ...` naming it, exit code 2, no traceback, and
+nothing written. Real processes, as a user runs them (tests/test_cli.py's rules).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import uuid
+from pathlib import Path
+
+import pytest
+
+from deploy.evaluate import evaluate
+from sim import samples as sample_set
+from step.config import SirlConfig
+from step.shapes import load_shape
+from transport.credentials import Credentials
+
+ROOT = Path(__file__).resolve().parents[1]
+PY = sys.executable
+ENV = {**os.environ, "COLUMNS": "40"}  # a line rich wrapped would show as several
+CRED = ["-m", "deploy.credentials", "--swarm", "fe"]
+PLOTS = ["-m", "deploy.plots"]
+SAMPLES = ["-m", "deploy.samples", "--runs", "1", "--steps", "2", "--every", "1"]
+NOT_A_REPORT = "error: {tmp}/{name}.json: not a report of deploy.evaluate: "
+
+# name -> (argv after `python`, the one line on stderr, whole or its start (ending in ...));
+# {tmp}: the scratch folder `scratch` makes
+REFUSED = {
+    "export into the credentials": (
+        CRED + ["--dir", "{tmp}/creds", "export", "--to", "{tmp}/creds/", "world"],
+        "error: credentials: export to {tmp}/creds: that is the credentials directory itself",
+    ),
+    "export with none": (
+        CRED + ["--dir", "{tmp}/empty", "export", "--to", "{tmp}/out", "world"],
+        "error: credentials: {tmp}/empty/ca.crt: missing",
+    ),
+    "export to a file": (
+        CRED + ["--dir", "{tmp}/creds", "export", "--to", "{tmp}/file.txt", "world"],
+        "error: credentials: {tmp}/file.txt: not a directory",
+    ),
+    "make in a file": (
+        CRED + ["--dir", "{tmp}/file.txt", "make"],
+        "error: credentials: {tmp}/file.txt: not a directory",
+    ),
+    "show none": (
+        CRED + ["--dir", "{tmp}/empty", "show"],
+        "error: credentials: {tmp}/empty: no certificates there (*.crt)",
+    ),
+    "run_swarm credentials in a file": (
+        ["deploy/run_swarm.py", "--quiet", "--method", "dc", "--shape", "1", "--steps", "2"]
+        + ["--swarm", f"fe{uuid.uuid4().hex[:8]}", "--credentials", "{tmp}/file.txt"],
+        "error: credentials: {tmp}/file.txt: not a directory",
+    ),
+    "samples into a directory": (
+        SAMPLES + ["--out", "{tmp}/empty"],
+        "error: --out {tmp}/empty: names a directory, not a file",
+    ),
+    "samples under a file": (
+        SAMPLES + ["--out", "{tmp}/file.txt/s.npz"],
+        "error: --out {tmp}/file.txt/s.npz: {tmp}/file.txt is a file, not a directory",
+    ),
+    "plots a list": (
+        PLOTS + ["{tmp}/list.json", "--out", "{tmp}/png"],
+        NOT_A_REPORT.format(tmp="{tmp}", name="list") + "its top level is not a JSON object",
+    ),
+    "plots no runs": (
+        PLOTS + ["{tmp}/report.json", "{tmp}/noruns.json", "--out", "{tmp}/png"],
+        NOT_A_REPORT.format(tmp="{tmp}", name="noruns") + "runs: List should have at least 1 item ...",
+    ),
+    "plots off the grid": (
+        PLOTS + ["{tmp}/offgrid.json", "--out", "{tmp}/png"],
+        NOT_A_REPORT.format(tmp="{tmp}", name="offgrid")
+        + "runs[0].final_positions: cell (28, 3) is off the 28x28 grid of target",
+    ),
+    "plots into a file": (
+        PLOTS + ["{tmp}/report.json", "--out", "{tmp}/file.txt"],
+        "error: --out {tmp}/file.txt: a file, not a directory",
+    ),
+}
+
+
+@pytest.fixture(scope="module")
+def scratch(tmp_path_factory) -> Path:
+    """A credentials directory, an empty one, a regular file, a report and three broken ones."""
+    tmp = tmp_path_factory.mktemp("files")
+    Credentials(tmp / "creds").make("fe")
+    (tmp / "empty").mkdir()
+    (tmp / "file.txt").write_text("a file\n")
+    report = evaluate("dc", load_shape("1"), 1, 4, 0, SirlConfig())
+    (tmp / "report.json").write_text(json.dumps(report))
+    (tmp / "list.json").write_text("[]")
+    (tmp / "noruns.json").write_text(json.dumps({**report, "runs": []}))
+    run = report["runs"][0]
+    off = {**run, "final_positions": [[28, 3], *run["final_positions"][1:]]}
+    (tmp / "offgrid.json").write_text(json.dumps({**report, "runs": [off]}))
+    return tmp
+
+
+def contents(where: Path) -> dict[str, bytes | None]:
+    return {str(p.relative_to(where)): p.read_bytes() if p.is_file() else None for p in sorted(where.rglob("*"))}
+
+
+@pytest.fixture(scope="module")
+def before(scratch) -> dict[str, bytes | None]:
+    """The scratch folder's contents before any case ran."""
+    return contents(scratch)
+
+
+@pytest.fixture(scope="module")
+def refused(scratch, before) -> dict[str, tuple[str, subprocess.CompletedProcess]]:
+    """Every case at once (they import numpy, matplotlib, torch: one after another is slow)."""
+    procs = {
+        name: subprocess.Popen(
+            [PY, *(a.format(tmp=scratch) for a in argv)],
+            cwd=ROOT,
+            env=ENV,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for name, (argv, _) in REFUSED.items()
+    }
+    out = {}
+    for name, p in procs.items():
+        stdout, stderr = p.communicate(timeout=120)
+        out[name] = (
+            REFUSED[name][1].format(tmp=scratch),
+            subprocess.CompletedProcess(p.args, p.returncode, stdout, stderr),
+        )
+    return out
+
+
+@pytest.mark.parametrize("name", list(REFUSED))
+def test_a_bad_file_is_one_error_line(refused, name):
+    expected, done = refused[name]
+    assert done.returncode == 2, (done.returncode, done.stderr)
+    lines = done.stderr.splitlines()
+    assert len(lines) == 1, done.stderr
+    if expected.endswith("..."):
+        assert lines[0].startswith(expected.removesuffix("...")), done.stderr
+    else:
+        assert lines[0] == expected
+    assert done.stdout == ""
+
+
+def test_nothing_is_written_when_refused(scratch, before, refused):
+    """No export folder, no PNG folder, no sample set, no file changed: the scratch folder as it was."""
+    assert len(refused) == len(REFUSED)
+    assert contents(scratch) == before
+
+
+@pytest.mark.parametrize("name", ["noext", "samples.npz"])
+def test_samples_are_written_by_exactly_the_name_given(tmp_path, name):
+    """numpy adds .npz to a name without it; deploy.samples writes (and says) the name given."""
+    out = tmp_path / "sub" / name
+    done = subprocess.run(
+        [PY, *SAMPLES, "--out", str(out)], cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.startswith(f"wrote {out}: 2 samples of ")
+    assert sorted(p.name for p in out.parent.iterdir()) == [name]
+    assert len(sample_set.load(out, SirlConfig())) == 2
