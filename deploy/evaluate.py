@@ -153,8 +153,8 @@ def parser() -> cli.Parser:
     ap.add_argument("--shape", default="4", help="4 | mnist:<index> | png:PATH | txt:PATH, [@K] [+RxC]")
     ap.add_argument("--mnist-dir", help="directory with the t10k IDX files, for mnist:<index> not shipped")
     ap.add_argument("--runs", type=cli.positive, default=5)
-    ap.add_argument("--steps", type=cli.positive, default=None, help="default: the config's steps (400)")
-    ap.add_argument("--seed", type=cli.natural, default=0)
+    ap.add_argument("--steps", type=cli.steps, default=None, help="default: the config's steps (400)")
+    ap.add_argument("--seed", type=cli.seed, default=0)
     ap.add_argument(
         "--then",
         action="append",

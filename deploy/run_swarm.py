@@ -524,6 +524,7 @@ def reach(cfg: RunConfig) -> None:
 
 def prepare(cfg: RunConfig, console: Console) -> Prepared:
     """Refuse a bad shape, config, method, checkpoint or sample set before anything starts."""
+    cli.writable(cfg.report, "--report")
     shape = load_shape(cfg.shape, cfg.mnist_dir)
     method = methods.get(cfg.method)
     method.agent_policy(NetConfig())  # refuses a method no single agent can run
@@ -544,6 +545,8 @@ def prepare(cfg: RunConfig, console: Console) -> Prepared:
         samples, fresh = training_files(cfg, sirl, shape, console)
         return Prepared(shape, sirl, agents, fresh, samples, creds)
     ckpt = cfg.checkpoint or method.checkpoint
+    if cfg.checkpoint and not method.learned:
+        raise MethodError(f"--method {cfg.method}: a {method.kind} method takes no --checkpoint")
     if method.learned:
         if ckpt is None:
             raise MethodError(f"--method {cfg.method}: no bundled checkpoint; pass --checkpoint FILE")
@@ -663,21 +666,25 @@ class Launcher:
                 auto_refresh=False,
                 transient=False,
             )
-        with self.live or contextlib.nullcontext():
-            while not self.run.done:
-                item = self.node.recv(timeout=JOIN_POLL_S if self.joining.waiting else SUPERVISE_S)
-                if time.monotonic() - self.supervised >= SUPERVISE_S:
-                    self.supervise()
-                self.fork_waiting()
-                if item is not None and item[0] == "add":
-                    self.on_add(*item[1])
-                elif item is not None and item[0] == "shape":
-                    self.on_shape(*item[1])
-                elif item is not None and item[0] == "event":
-                    ev = item[1]
-                    self.note(ev.kind, id=ev.id, at=ev.step, cell=[ev.row, ev.col])
-                elif item is not None:
-                    self.on_tick(item[1])
+        try:
+            with self.live or contextlib.nullcontext():
+                while not self.run.done:
+                    item = self.node.recv(timeout=JOIN_POLL_S if self.joining.waiting else SUPERVISE_S)
+                    if time.monotonic() - self.supervised >= SUPERVISE_S:
+                        self.supervise()
+                    self.fork_waiting()
+                    if item is not None and item[0] == "add":
+                        self.on_add(*item[1])
+                    elif item is not None and item[0] == "shape":
+                        self.on_shape(*item[1])
+                    elif item is not None and item[0] == "event":
+                        ev = item[1]
+                        self.note(ev.kind, id=ev.id, at=ev.step, cell=[ev.row, ev.col])
+                    elif item is not None:
+                        self.on_tick(item[1])
+        finally:  # rich ends its last frame without a newline where the output is not a terminal
+            if self.live is not None and not self.console.is_terminal:
+                self.console.print()
         if self.cfg.train:
             restarted = self.budgets["virtual_agent"].total > 0
             self.run.training["weights_version"] = final_weights(self.node, self.run.training["updates"], restarted)
@@ -870,8 +877,11 @@ def launch(cfg: RunConfig, console: Console) -> dict:
 
 def write_report(cfg: RunConfig, report: dict) -> Path:
     path = Path(cfg.report)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(report, indent=1))
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(report, indent=1))
+    except OSError as exc:  # checked before the run; gone or full since
+        cli.fail(f"--report {path}: cannot write ({exc.strerror or exc})")
     return path
 
 

@@ -132,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
                 status.append(f"no launcher of swarm {args.swarm!r} answered")
             for a in answers:
                 if a.error is not None:
-                    status.append(f"shape {args.spec}: {a.error}")
+                    status.append(a.error if args.spec in a.error else f"shape {args.spec}: {a.error}")
                 else:
                     print(f"target {a.shape} ({a.cells} cells) from step {a.step}")
         else:

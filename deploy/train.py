@@ -36,7 +36,7 @@ from transport import cli
 def parser() -> cli.Parser:
     ap = cli.Parser(prog="python -m deploy.train", description=__doc__.split("\n\n")[0])
     ap.add_argument("--method", default="sirl", choices=sorted(methods.learned()))
-    ap.add_argument("--seed", type=cli.natural, default=0)
+    ap.add_argument("--seed", type=cli.seed, default=0)
     ap.add_argument("--out", required=True, help="directory for log.jsonl and checkpoint.pt")
     ap.add_argument("--rounds", type=cli.positive, help="default: the config's train.rounds")
     ap.add_argument("--gamma2", type=float, help="override train.gamma2 (the Fig. 7 sweep)")

@@ -48,7 +48,7 @@ def schedule(base: Shape, specs: list[str] | None, steps: int | None = None, mni
     for c in changes:
         fits(base, c.shape)
         if c.step <= last:
-            raise ShapeError(f"--then {c.shape.name}@{c.step}: steps must increase, from 1 (after step {last})")
+            raise ShapeError(f"--then {c.shape.name}@{c.step}: steps must increase, from {last + 1} on")
         if steps is not None and c.step >= steps:
             raise ShapeError(f"--then {c.shape.name}@{c.step}: the run has steps 0..{steps - 1}")
         last = c.step

@@ -11,6 +11,7 @@ One `--shape` syntax everywhere:
                       260 agents): a larger swarm with the same neighbourhoods as the one
                       shape, where scaling up thickens its strokes
 The operators apply left to right: `4@2+2x2` tiles the scaled 4, `4+2x2@2` scales the tiling.
+No grid, however made, is larger than MAX_SIDE (224) each way.
 Every failure raises `ShapeError` with one line saying what and where.
 """
 
@@ -26,6 +27,7 @@ import numpy as np
 THRESHOLD = 128
 MAX_SCALE = 8  # `@K`: a 28 x 28 digit up to 224 x 224
 MAX_TILES = 8  # `+RxC`: up to 8 copies each way
+MAX_SIDE = 28 * MAX_SCALE  # rows and columns of any grid, however made (`1@8@8` would be 1,792)
 # digit -> t10k index of the paper's shape (docs/design.md §6)
 PAPER_SHAPES = {1: 265, 4: 1679, 2: 1381, 0: 6264, 6: 1458, 8: 7524}
 PAPER_ORDER = (1, 4, 2, 0, 6, 8)
@@ -181,13 +183,15 @@ def load_shape(spec: str, mnist_dir: str | Path | None = None) -> Shape:
 
 
 def validate(shape: Shape, agents: int | None = None) -> Shape:
-    """A usable shape has a labeled cell and room for its agents plus one free cell to move into."""
+    """A usable shape has a labeled cell, a grid of at most MAX_SIDE each way, and room for its
+    swarm (`agents`, default one per labeled cell) plus one free cell to move into."""
     count = shape.agents if agents is None else agents
-    cells = shape.labeled.size
+    (rows, cols), cells = shape.grid, shape.labeled.size
+    if max(rows, cols) > MAX_SIDE:
+        raise ShapeError(f"shape {shape.name}: a {rows}x{cols} grid; at most {MAX_SIDE} cells each way")
     if shape.agents == 0:
         raise ShapeError(f"shape {shape.name}: no labeled cell (nothing to form)")
     if count >= cells:
-        raise ShapeError(
-            f"shape {shape.name}: {count} agents do not fit a {shape.grid[0]}x{shape.grid[1]} grid with a free cell"
-        )
+        swarm = f"{count} agent{'s' if count != 1 else ''}" + (" (one per labeled cell)" if agents is None else "")
+        raise ShapeError(f"shape {shape.name}: {swarm} do not fit a {rows}x{cols} grid with a free cell")
     return shape

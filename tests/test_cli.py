@@ -42,8 +42,30 @@ REFUSED = {
         "error: checkpoint {tmp}/bad.pt: not a readable torch checkpoint (UnpicklingError: ",
     ),
     "run_swarm connect": (RUN + ["--connect", "garbage"], "error: --connect: a zenoh endpoint is <protocol>/"),
+    "run_swarm checkpoint of a hand-set method": (
+        RUN + ["--method", "dc", "--checkpoint", "{tmp}/bad.pt"],
+        "error: --method dc: a hand-set method takes no --checkpoint",
+    ),
     "run_swarm option": (RUN + ["--bogus", "1"], "error: unrecognized arguments: --bogus 1"),
     "run_swarm agents": (RUN + ["--agents", "5000"], "error: --agents 5000: the 28x28 grid of shape"),
+    "run_swarm no free cell": (
+        RUN + ["--agents", "784"],
+        "error: --agents 784: the 28x28 grid of shape 4 has 784 cells, and a swarm needs a free one",
+    ),
+    "run_swarm report dir": (RUN + ["--report", "{tmp}"], "error: --report {tmp}: names a directory, not a file"),
+    "run_swarm report under a file": (
+        RUN + ["--report", "{tmp}/bad.pt/r.json"],
+        "error: --report {tmp}/bad.pt/r.json: {tmp}/bad.pt is a file, not a directory",
+    ),
+    "run_swarm seed": (RUN + ["--seed", str(2**32)], "error: --seed: Input should be less than or equal to 4294967295"),
+    "evaluate seed": (
+        ["-m", "deploy.evaluate", "--method", "dc", "--seed", str(2**70)],
+        "error: argument --seed: must be <= 4294967295",
+    ),
+    "evaluate steps": (
+        ["-m", "deploy.evaluate", "--method", "dc", "--steps", str(10**12)],
+        "error: argument --steps: must be <= 1000000",
+    ),
     "run_swarm memory": (  # 224x224 cells hold them; no machine here has 488 GiB to spare
         RUN + ["--shape", "4@8", "--agents", "50000"],
         "error: --agents 50000: their processes need about 488.3 GiB (10 MB each), and ",
@@ -57,6 +79,10 @@ REFUSED = {
     ),
     "samples runs": (["-m", "deploy.samples", "--runs", "0"], "error: argument --runs: must be >= 1 (got 0)"),
     "swarmctl swarm": (["-m", "deploy.swarmctl", "--swarm", "a/b", "ls"], "error: --swarm: swarm name 'a/b'"),
+    "credentials swarm": (  # its directory would be ~/.sirl/.. : the user's home
+        ["-m", "deploy.credentials", "--swarm", "..", "make"],
+        "error: --swarm: swarm name '..': must be non-empty, not . or ..",
+    ),
     "swarmctl add": (["-m", "deploy.swarmctl", "add", "0"], "error: argument count: must be >= 1 (got 0)"),
     "swarmctl no swarm": (["-m", "deploy.swarmctl", "--swarm", SWARM, "ps"], f"error: swarm '{SWARM}': no --connect"),
     "load interval": (["-m", "deploy.load", "--interval", "0"], "error: --interval: Input should be greater than 0"),
@@ -268,3 +294,40 @@ def test_ps_lists_every_process_by_role(running):
         assert sum(p["state"] == "running" for p in again.values()) == 21
     finally:
         os.kill(frozen, signal.SIGCONT)
+
+
+def test_the_live_display_ends_its_last_frame_where_the_output_is_not_a_terminal(tmp_path):
+    """The README's command, its output piped: the summary starts a line of its own."""
+    out = subprocess.run(
+        [PY, "deploy/run_swarm.py", "--shape", "1", "--steps", "2", "--insecure", "--report", str(tmp_path / "r.json")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    final = [i for i, line in enumerate(lines) if line.startswith("final SI ")]
+    assert final and lines[final[0] - 1].startswith("step 2/2 "), lines[-4:]
+
+
+def test_a_garbled_endpoint_file_is_named_not_taken_for_a_connect_option():
+    name = f"t{uuid.uuid4().hex[:8]}"
+    path = endpoint_file(name)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        for text, why in (("garbage\n1\n", "a zenoh endpoint is"), ("tcp/127.0.0.1:9\nxx\n", "invalid literal")):
+            path.write_text(text)
+            out = subprocess.run(
+                [PY, "-m", "deploy.swarmctl", "--swarm", name, "ps"],
+                cwd=ROOT,
+                capture_output=True,
+                text=True,
+                timeout=60,
+            )
+            assert out.returncode == 2 and out.stderr.count("\n") == 1, out.stderr
+            assert out.stderr.startswith(
+                f"error: swarm '{name}': {path} is not an endpoint file of run_swarm.py ({why}"
+            )
+    finally:
+        path.unlink(missing_ok=True)

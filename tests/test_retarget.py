@@ -54,8 +54,10 @@ def test_the_schedule_is_checked():
         retarget.schedule(SMALL, ["1@5"], 40)
     with pytest.raises(ShapeError, match="expected SHAPE@STEP"):
         retarget.parse("1")
-    with pytest.raises(ShapeError, match="steps must increase"):
+    with pytest.raises(ShapeError, match="6@10: steps must increase, from 21 on"):
         retarget.schedule(retarget.parse("4@1").shape, ["1@20,6@10"], 40)
+    with pytest.raises(ShapeError, match="1@0: steps must increase, from 1 on"):
+        retarget.schedule(retarget.parse("4@1").shape, ["1@0"], 40)
     with pytest.raises(ShapeError, match="steps 0..39"):
         retarget.schedule(retarget.parse("4@1").shape, ["1@40"], 40)
     got = retarget.schedule(retarget.parse("4@1").shape, ["1@20,mnist:0@30", "6@35"], 40)

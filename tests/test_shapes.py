@@ -6,6 +6,7 @@ from __future__ import annotations
 import gzip
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -323,6 +324,16 @@ def test_a_shape_tiled_rows_by_columns():
     for bad in ("1+2", "1+0x2", "1+2x9", "1+x2", "1+2x", "1+", "1+2y2"):
         with pytest.raises(ShapeError, match="tiling after \\+ must be RxC"):
             load_shape(bad)
+
+
+def test_operators_chained_past_the_largest_grid_are_refused(tmp_path):
+    assert load_shape("1@4+2x2").labeled.shape == (224, 224)  # the largest grid, reached by chaining
+    for bad, grid in (("1@8@8", "1792x1792"), ("1+8x8+2x1", "448x224"), ("1@2@2@2@2", "448x448")):
+        with pytest.raises(ShapeError, match=f"shape {re.escape(bad)}: a {grid} grid; at most 224 cells each way"):
+            load_shape(bad)
+    (tmp_path / "wide.txt").write_text("#" + "." * 224 + "\n")  # a file too, not only the operators
+    with pytest.raises(ShapeError, match="a 1x225 grid"):
+        load_shape(f"txt:{tmp_path / 'wide.txt'}")
 
 
 def test_a_file_whose_name_holds_an_operator_is_read_whole(tmp_path):

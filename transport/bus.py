@@ -53,7 +53,7 @@ Item = tuple[Any, Any, Any, Any, Any]  # (tag, model, key class, payload, query)
 class BusConfig(BaseModel):
     """What every process needs to join a swarm."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
     connect: str | None = Field(
         None,
         description="zenoh endpoint of a router, e.g. tcp/10.0.0.1:7447 "
@@ -295,11 +295,16 @@ def read_endpoint(swarm: str) -> str:
     try:
         endpoint, _, pid = path.read_text().partition("\n")
         pid = pid.partition("\n")[0]
-    except OSError:
+    except (OSError, UnicodeDecodeError):
         raise ConnectError(f"swarm {swarm!r}: no --connect given and no {path} (is run_swarm.py running?)") from None
-    if pid.strip() and not alive(int(pid)):
+    try:
+        check_endpoint(endpoint.strip())
+        launcher = int(pid) if pid.strip() else None
+    except ValueError as exc:
+        raise ConnectError(f"swarm {swarm!r}: {path} is not an endpoint file of run_swarm.py ({exc})") from None
+    if launcher is not None and not alive(launcher):
         path.unlink(missing_ok=True)
-        raise ConnectError(f"swarm {swarm!r}: its launcher (pid {pid.strip()}) is gone; removed the stale {path}")
+        raise ConnectError(f"swarm {swarm!r}: its launcher (pid {launcher}) is gone; removed the stale {path}")
     return endpoint.strip()
 
 
@@ -704,7 +709,9 @@ def run_node(name: str, bus: BusConfig, body: Callable[[Node], None]) -> int:
     except (Stopped, KeyboardInterrupt):
         if node is None:
             return 130
-    finally:
+    finally:  # on its way out: a SIGTERM now (the launcher stopping everyone) would only
+        # interrupt Python's own exit with a traceback; the launcher's SIGKILL still ends it
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
         if node is not None:
             node.close()
     return 0

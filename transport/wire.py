@@ -21,6 +21,7 @@ import msgpack
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from step import rng
 from step.config import SirlConfig
 from step.sessions import Kind, Phase
 from step.shapes import Shape
@@ -28,12 +29,13 @@ from step.shapes import Shape
 log = logging.getLogger("sirl.wire")
 ROOT = "sirl"
 LOG_EVERY_S = 5.0
-SWARM_RULE = "must be non-empty, without / * $ ? #"
+SWARM_RULE = "must be non-empty, not . or .., without / * $ ? #"
 
 
 def check_swarm(swarm: str) -> str:
-    """`swarm` if it can name a swarm (one chunk of a key expression), else ValueError."""
-    if not swarm or any(c in swarm for c in "/*$?#"):
+    """`swarm` if it can name a swarm (one chunk of a key expression, and the name of its
+    directory of credentials, ~/.sirl/<swarm>), else ValueError."""
+    if swarm in ("", ".", "..") or any(c in swarm for c in "/*$?#"):
         raise ValueError(f"swarm name {swarm!r}: {SWARM_RULE}")
     return swarm
 
@@ -184,7 +186,7 @@ class Info(Message):
     rows: int = Field(gt=0, le=4096)
     cols: int = Field(gt=0, le=4096)
     labeled: bytes  # np.packbits of the (rows, cols) bool map
-    seed: int = Field(ge=0)
+    seed: int = Field(ge=0, le=rng.SEED_MAX)
     agents: int = Field(ge=0)  # initial swarm size: ids 0..agents-1 start at random_start
     steps: int = Field(ge=1)
     config: dict  # step.config.SirlConfig.model_dump()

@@ -12,8 +12,8 @@ from pydantic import Field
 from learning.learned import VARIANTS
 from learning.schedule import sessions
 from sim import samples as sample_set
-from step import retarget
-from step.config import ConfigError, SirlConfig
+from step import retarget, rng
+from step.config import STEPS_MAX, ConfigError, SirlConfig
 from step.shapes import Shape, ShapeError, load_shape
 from transport import bus, cli, wire
 from world.core import DEADLINE_S, Plan, World, WorldCore
@@ -24,8 +24,8 @@ class SwarmSpec(bus.BusConfig):
 
     shape: str = Field("4", description="4 | mnist:<index> | png:PATH | txt:PATH, [@K] [+RxC] (step.shapes)")
     mnist_dir: str | None = Field(None, description="directory of the t10k IDX files")
-    seed: int = Field(0, ge=0, description="run seed")
-    steps: int = Field(400, ge=1, description="steps to run")
+    seed: int = Field(0, ge=0, le=rng.SEED_MAX, description="run seed")
+    steps: int = Field(400, ge=1, le=STEPS_MAX, description="steps to run")
     agents: int | None = Field(None, ge=1, description="initial swarm size (default: the shape's cells)")
     config: str | None = Field(None, description="JSON file overriding step.config.SirlConfig")
     then: str | None = Field(
@@ -55,12 +55,14 @@ class WorldConfig(SwarmSpec):
 
 
 def swarm_size(cfg: SwarmSpec, shape: Shape) -> int:
-    """--agents, or the shape's cells; refused if the grid cannot hold them."""
+    """--agents, or the shape's cells; refused unless the grid holds them and a free cell to
+    move into (as step.shapes.validate asks of a shape's own swarm)."""
     agents = cfg.agents or shape.agents
-    if agents > shape.labeled.size:
+    if agents >= shape.labeled.size:
         rows, cols = shape.labeled.shape
         raise ShapeError(
-            f"--agents {agents}: the {rows}x{cols} grid of shape {shape.name} has {shape.labeled.size} cells"
+            f"--agents {agents}: the {rows}x{cols} grid of shape {shape.name} has {shape.labeled.size} cells,"
+            " and a swarm needs a free one"
         )
     return agents
 
