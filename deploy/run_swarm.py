@@ -530,6 +530,8 @@ def prepare(cfg: RunConfig, console: Console) -> Prepared:
     method.agent_policy(NetConfig())  # refuses a method no single agent can run
     sirl = SirlConfig.load(cfg.config)
     agents = swarm_size(cfg, shape)
+    if beyond := sorted(i for i in cfg.remote_ids if i >= agents):
+        raise ShapeError(f"--remote {cfg.remote}: the swarm starts with agents 0..{agents - 1}, not {beyond[0]}")
     if (free := available_mb()) is not None and agents * AGENT_MB > free:
         cli.fail(
             f"--agents {agents}: their processes need about {agents * AGENT_MB / 1024:.1f} GiB "

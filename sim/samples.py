@@ -87,7 +87,8 @@ def save(samples: Samples, path: str | Path, seed: int) -> Path:
 
 
 def load(path: str | Path, cfg: SirlConfig) -> Samples:
-    """The sample set at `path`, refused unless it was made under cfg's medium and sensing."""
+    """The sample set at `path`, refused unless it was made under cfg's medium and sensing and
+    holds a round's samples (cfg.train.runs, drawn without replacement)."""
     try:
         with np.load(path) as data:
             if int(data["format"]) != FORMAT:
@@ -106,6 +107,11 @@ def load(path: str | Path, cfg: SirlConfig) -> Samples:
         raise ValueError(
             f"sample set {path}: made with {samples.made_with}, this config has {made_with(cfg)} "
             f"(remake it: python -m deploy.samples --out {path})"
+        )
+    if len(samples) < cfg.train.runs:
+        raise ValueError(
+            f"sample set {path}: {len(samples)} samples; a round plays {cfg.train.runs} (train.runs), "
+            "each a different one"
         )
     return samples
 

@@ -18,7 +18,10 @@ STEPS_MAX = 10**6
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+    """Every value of its own type: a JSON `true` is not the integer 1 nor `"0.5"` a number,
+    and no number is infinite or NaN."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, strict=True)
 
 
 class MediumConfig(_Strict):

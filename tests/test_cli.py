@@ -57,6 +57,10 @@ REFUSED = {
         RUN + ["--report", "{tmp}/bad.pt/r.json"],
         "error: --report {tmp}/bad.pt/r.json: {tmp}/bad.pt is a file, not a directory",
     ),
+    "run_swarm remote": (
+        RUN + ["--shape", "1", "--remote", "3,65"],
+        "error: --remote 3,65: the swarm starts with agents 0..64, not 65",
+    ),
     "run_swarm seed": (RUN + ["--seed", str(2**32)], "error: --seed: Input should be less than or equal to 4294967295"),
     "evaluate seed": (
         ["-m", "deploy.evaluate", "--method", "dc", "--seed", str(2**70)],

@@ -17,7 +17,7 @@ from sim.methods import MethodError, make_policy
 from sim.simulator import Simulator
 from sim.training import Trainer
 from step import rules
-from step.config import NetConfig, SirlConfig
+from step.config import NetConfig, SirlConfig, TrainConfig
 from step.shapes import Shape, load_shape
 
 
@@ -269,3 +269,11 @@ def test_methods_need_a_checkpoint_for_unbundled_learned_ones(tmp_path):
     tr = small_trainer(tmp_path, "irl")
     save(tr, tmp_path / "irl.pt")
     assert make_policy("irl", tmp_path / "irl.pt").variant.name == "irl"
+
+
+def test_a_sample_set_smaller_than_a_round_is_refused_when_loaded(tmp_path):
+    cfg = SirlConfig()  # a round plays 16 samples
+    sample_set.save(sample_set.generate(0, cfg, shape="1", runs=1, steps=10, every=5), tmp_path / "two.npz", 0)
+    with pytest.raises(ValueError, match="two.npz: 2 samples; a round plays 16 \\(train.runs\\)"):
+        sample_set.load(tmp_path / "two.npz", cfg)
+    assert len(sample_set.load(tmp_path / "two.npz", cfg.model_copy(update={"train": TrainConfig(runs=2)}))) == 2

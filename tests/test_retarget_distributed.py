@@ -82,6 +82,6 @@ def test_a_change_onto_another_grid_is_refused(swarm, tmp_path):  # noqa: F811
         text=True,
         timeout=30,
     )
-    assert out.returncode == 1 and "shape 4: shape 4: a 28x28 grid; this swarm runs on 10x10" in out.stderr
+    assert out.returncode == 1 and out.stderr.startswith("shape 4: a 28x28 grid; this swarm runs on 10x10")
     report = s.interrupt(snapshot=False)
     assert report["changes"] == []

@@ -273,6 +273,22 @@ def test_cli_bad_config(tmp_path: Path) -> None:
     _one_line_error(_cli("--method", "dc", "--runs", "0"), "--runs")
 
 
+def test_a_config_value_of_the_wrong_type_or_not_finite_is_refused_not_converted(tmp_path: Path) -> None:
+    from step.config import ConfigError, SirlConfig
+
+    for bad, where in (
+        ({"steps": True}, "steps: Input should be a valid integer"),
+        ({"medium": {"a1": "1.0"}}, "medium.a1: Input should be a valid number"),
+        ({"medium": {"a1": float("inf")}}, "medium.a1: Input should be a finite number"),
+        ({"sensing": {"c1": float("nan")}}, "sensing.c1: Input should be a finite number"),
+    ):
+        (tmp_path / "c.json").write_text(json.dumps(bad))
+        with pytest.raises(ConfigError, match=re.escape(f"config {tmp_path / 'c.json'}: {where}")):
+            SirlConfig.load(tmp_path / "c.json")
+    (tmp_path / "c.json").write_text(json.dumps({"medium": {"a1": 2}, "steps": 7}))  # an integer is a number
+    assert SirlConfig.load(tmp_path / "c.json").medium.a1 == 2.0
+
+
 def test_cli_same_seed_same_json(tmp_path: Path) -> None:
     shape = tmp_path / "s.txt"
     shape.write_text("......\n.##...\n.##...\n..#...\n......\n")
