@@ -17,7 +17,7 @@ import pytest
 
 from deploy.evaluate import evaluate
 from sim import samples as sample_set
-from step.config import SirlConfig
+from step.config import SirlConfig, TrainConfig
 from step.shapes import load_shape
 from transport.credentials import Credentials
 
@@ -166,4 +166,4 @@ def test_samples_are_written_by_exactly_the_name_given(tmp_path, name):
     assert done.returncode == 0, done.stderr
     assert done.stdout.startswith(f"wrote {out}: 2 samples of ")
     assert sorted(p.name for p in out.parent.iterdir()) == [name]
-    assert len(sample_set.load(out, SirlConfig())) == 2
+    assert len(sample_set.load(out, SirlConfig(train=TrainConfig(runs=2)))) == 2  # a round of 2 at most
