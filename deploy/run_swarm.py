@@ -525,6 +525,8 @@ def reach(cfg: RunConfig) -> None:
 def prepare(cfg: RunConfig, console: Console) -> Prepared:
     """Refuse a bad shape, config, method, checkpoint or sample set before anything starts."""
     cli.writable(cfg.report, "--report")
+    if not cfg.connect and (pid := bus.running_launcher(cfg.swarm)) is not None:
+        cli.fail(f"--swarm {cfg.swarm}: already running on this host (launcher pid {pid}); choose another name")
     shape = load_shape(cfg.shape, cfg.mnist_dir)
     method = methods.get(cfg.method)
     method.agent_policy(NetConfig())  # refuses a method no single agent can run
@@ -574,7 +576,14 @@ class Launcher:
         ctx.set_forkserver_preload(
             (TRAINING_PRELOAD if cfg.train else []) + (WINDOW_PRELOAD if reads_window else []) + PRELOAD
         )
-        multiprocessing.forkserver.ensure_running()  # before any zenoh session exists in this process
+        # before any zenoh session exists in this process; with SIGINT ignored, which the
+        # forkserver and its children inherit: a Ctrl-C is the launcher's to handle (it stops
+        # them in order), not a traceback from a preload it cuts short
+        interrupt = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            multiprocessing.forkserver.ensure_running()
+        finally:
+            signal.signal(signal.SIGINT, interrupt)
         self.started, self.started_at = time.monotonic(), time.time()
         creds = prep.creds
         if cfg.connect:
@@ -819,7 +828,9 @@ class Launcher:
             "agent_load": load.per_agent_step(load.totals(agents), self.book.agent_steps, len(agents)),
             "refused": load.refused(loads),
             "memory": self.memory,
-            "cpu_ms_per_agent_step": 1000 * (total["agents"] or 0.0) / max(run.agent_steps, 1),
+            "cpu_ms_per_agent_step": 1000 * total["agents"] / run.agent_steps  # None: not known, or no step
+            if total["agents"] is not None and run.agent_steps
+            else None,
             "cpu_s": total,
             "agent_steps": run.agent_steps,
             "cpu_s_stepping": {  # from step 0 on: a process started later counts whole, one gone not at all
@@ -905,6 +916,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ShapeError, MethodError, ConfigError) as exc:
         Console(stderr=True).print(f"error: {exc}", style="bold red", highlight=False, markup=False, soft_wrap=True)
         return 2
+    except KeyboardInterrupt:  # before the launcher was up: nothing ran, nothing to report
+        print("interrupted while starting: no report", file=sys.stderr)
+        return 130
     path = write_report(cfg, report)
     labeled = load_shape(cfg.shape, cfg.mnist_dir).labeled
     if "final_target" in report:  # after a change of target

@@ -335,3 +335,46 @@ def test_a_garbled_endpoint_file_is_named_not_taken_for_a_connect_option():
             )
     finally:
         path.unlink(missing_ok=True)
+
+
+def test_a_second_launcher_of_a_running_swarm_is_refused_and_leaves_its_endpoint_alone(running):
+    s = running
+    s.wait_step(1)
+    before = endpoint_file(s.name).read_text()
+    out = subprocess.run(
+        [PY, "deploy/run_swarm.py", "--swarm", s.name, "--steps", "5", "--quiet", "--insecure"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 2 and out.stderr.count("\n") == 1, out.stderr
+    assert out.stderr.startswith(f"error: --swarm {s.name}: already running on this host (launcher pid {s.proc.pid})")
+    assert endpoint_file(s.name).read_text() == before
+    assert s.agents()  # the first one still answers swarmctl
+
+
+@pytest.mark.parametrize("after_s", [0.8, 1.6, 2.4])
+def test_ctrl_c_during_start_up_ends_every_process_without_a_traceback(tmp_path, after_s):
+    """Ctrl-C (SIGINT to the terminal's process group) while the launcher imports, forks its
+    forkserver or starts its children: exit code 130, no traceback, nothing left."""
+    proc = subprocess.Popen(
+        [PY, "deploy/run_swarm.py", "--shape", "1", "--steps", "50", "--quiet", "--insecure"]
+        + ["--swarm", f"t{uuid.uuid4().hex[:8]}", "--report", str(tmp_path / "r.json")],
+        cwd=ROOT,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    time.sleep(after_s)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    deadline = time.monotonic() + 10
+    while True:
+        try:
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            break
+        assert time.monotonic() < deadline, "processes of the swarm outlived its launcher"
+        time.sleep(0.1)

@@ -104,14 +104,16 @@ def test_lost_priorities_change_the_run_but_not_the_invariants():
 
 
 def test_a_step_deadline_paced_to_the_swarm_lets_slow_steps_through():
-    """Every delivery takes 0.6 s, so a step takes about 2.4 s: past the 1.5 s deadline, which
-    evicts the agents, and past the agents' own 0.5 s waits. Paced to the swarm (the world's
+    """Every delivery takes 0.6 s, so a step takes about 2.4 s: past the 1.5 s deadline and
+    past the agents' own 0.5 s waits. No intent comes in time, which the world takes for a
+    stall of its own (nobody is evicted), but nobody moves. Paced to the swarm (the world's
     deadline per agent placed, a third of it each agent's wait, in its tick), the same run
     equals the simulator step for step."""
     slow, steps = Faults(latency=0.6), 12
     traj = simulated(SMALL, "dc", 1, steps)
     flat = formation(SMALL, "dc", 1, steps, faults=slow)
-    assert len(flat.ticks[-1].arrays()[0]) < SMALL.agents  # evicted for missing the flat deadline
+    assert len(flat.ticks[-1].arrays()[0]) == SMALL.agents  # a stall: nobody evicted
+    assert all(np.array_equal(f, flat.frames[0]) for f in flat.frames)  # and nobody moved in time
     paced = formation(SMALL, "dc", 1, steps, faults=slow, deadline_per_agent=6.0 / SMALL.agents)
     assert_same_run(paced, traj)
 

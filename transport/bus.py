@@ -281,6 +281,15 @@ def write_endpoint(swarm: str, endpoint: str, creds: str | os.PathLike[str] | No
     path.write_text(f"{endpoint}\n{os.getpid()}\n{Path(creds).resolve() if creds else ''}\n")
 
 
+def running_launcher(swarm: str) -> int | None:
+    """The pid of the live launcher whose endpoint file names `swarm` on this host, if any."""
+    try:
+        pid = endpoint_file(swarm).read_text().split("\n")[1].strip()
+        return int(pid) if alive(int(pid)) else None
+    except (OSError, UnicodeDecodeError, IndexError, ValueError):
+        return None
+
+
 def read_endpoint_credentials(swarm: str) -> str | None:
     """The credentials directory the local run of `swarm` named in its endpoint file, if any."""
     try:
@@ -335,7 +344,8 @@ def watch_launcher(pid: int, grace_s: float = 3.0) -> None:
 
 
 def child(entry: str, argv: list[str], launcher: int) -> None:
-    """Body of a process the launcher forks: `entry` is "module:function" taking argv."""
+    """Body of a process the launcher forks: `entry` is "module:function" taking argv. It
+    ignores SIGINT as its forkserver does (run_swarm.Launcher): a Ctrl-C is the launcher's."""
     watch_launcher(launcher)
     gc.freeze()  # the forkserver's preloaded objects: never scanned, so never copied on write
     module, func = entry.split(":")

@@ -25,6 +25,7 @@ without acting (wire.Session).
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 
@@ -39,6 +40,7 @@ from step.sessions import Kind, Phase
 from step.view import random_start
 from transport import checks, events, wire
 
+log = logging.getLogger("sirl.world")
 RESUME_S = 2.0  # a restarted world: after the first announcement, time for the other members' ones
 DEADLINE_S = 1.5  # an agent's time for its intent: above its own sense + coordination timeouts
 WAITS_PER_DEADLINE = 3  # an agent's wait for its window and for a silent neighbour add up below the deadline
@@ -235,9 +237,19 @@ class World:
 
     def late(self) -> list[wire.Event]:
         """The step's deadline passed: every agent still owing its intent stays put this step;
-        one that missed `evict_after` deadlines running is removed (its cell freed)."""
+        one that missed `evict_after` deadlines running is removed (its cell freed). When not
+        one of several agents answered, the stall is the world's own (it, or its router, was
+        frozen or cut off: its intents are still on their way), and none of them is counted
+        late: a stalled bus must not evict the swarm. A member that stays silent alone is."""
+        owing = sorted(self.expected - set(self.intents)) if self.acting else []
+        stalled = len(owing) > 1 and not set(self.intents) & self.expected
+        if stalled:
+            log.warning("world: no intent at all by the deadline of step %d: a stall, nobody counted late", self.t)
         out = []
-        for agent in sorted(self.expected - set(self.intents)) if self.acting else []:
+        for agent in owing:
+            if stalled:
+                self.intents[agent] = wire.Intent(step=self.t, id=agent, action=rules.STOP, priority=0.0)
+                continue
             self.misses[agent] = self.misses.get(agent, 0) + 1
             r, c = self.pos[agent]
             out.append(wire.Event(kind="missed", id=agent, step=self.t, row=r, col=c))
