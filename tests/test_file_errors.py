@@ -9,11 +9,11 @@ from __future__ import annotations
 import json
 import os
 import subprocess
-import sys
 import uuid
 from pathlib import Path
 
 import pytest
+from test_distributed import PY, ROOT
 
 from deploy.evaluate import evaluate
 from sim import samples as sample_set
@@ -21,8 +21,6 @@ from step.config import SirlConfig, TrainConfig
 from step.shapes import load_shape
 from transport.credentials import Credentials
 
-ROOT = Path(__file__).resolve().parents[1]
-PY = sys.executable
 ENV = {**os.environ, "COLUMNS": "40"}  # a line rich wrapped would show as several
 CRED = ["-m", "deploy.credentials", "--swarm", "fe"]
 PLOTS = ["-m", "deploy.plots"]
