@@ -119,14 +119,18 @@ def refused(tmp_path_factory) -> dict[str, tuple[str, subprocess.CompletedProces
     """Every case at once (most import torch: one after another they take a minute)."""
     tmp = tmp_path_factory.mktemp("cli")
     (tmp / "bad.pt").write_bytes(random.Random(0).randbytes(300))  # the same bytes, the same error, every run
-    procs = {name: start([a.format(tmp=tmp) for a in argv]) for name, (argv, _) in REFUSED.items()}
+    return run_side_by_side(REFUSED, tmp)
+
+
+def run_side_by_side(
+    cases: dict[str, tuple[list[str], str]], tmp: Path
+) -> dict[str, tuple[str, subprocess.CompletedProcess]]:
+    """Every case's command at once, `{tmp}` filled in: name -> (its expected line, what it did)."""
+    procs = {name: start([a.format(tmp=tmp) for a in argv]) for name, (argv, _) in cases.items()}
     out = {}
     for name, p in procs.items():
         stdout, stderr = p.communicate(timeout=120)
-        out[name] = (
-            REFUSED[name][1].format(tmp=tmp),
-            subprocess.CompletedProcess(p.args, p.returncode, stdout, stderr),
-        )
+        out[name] = (cases[name][1].format(tmp=tmp), subprocess.CompletedProcess(p.args, p.returncode, stdout, stderr))
     return out
 
 

@@ -7,12 +7,12 @@ nothing written. Real processes, as a user runs them (tests/test_cli.py's rules)
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import uuid
 from pathlib import Path
 
 import pytest
+from test_cli import ENV, run_side_by_side
 from test_distributed import PY, ROOT
 
 from deploy.evaluate import evaluate
@@ -21,7 +21,6 @@ from step.config import SirlConfig, TrainConfig
 from step.shapes import load_shape
 from transport.credentials import Credentials
 
-ENV = {**os.environ, "COLUMNS": "40"}  # a line rich wrapped would show as several
 CRED = ["-m", "deploy.credentials", "--swarm", "fe"]
 PLOTS = ["-m", "deploy.plots"]
 SAMPLES = ["-m", "deploy.samples", "--runs", "1", "--steps", "2", "--every", "1"]
@@ -113,26 +112,7 @@ def before(scratch) -> dict[str, bytes | None]:
 @pytest.fixture(scope="module")
 def refused(scratch, before) -> dict[str, tuple[str, subprocess.CompletedProcess]]:
     """Every case at once (they import numpy, matplotlib, torch: one after another is slow)."""
-    procs = {
-        name: subprocess.Popen(
-            [PY, *(a.format(tmp=scratch) for a in argv)],
-            cwd=ROOT,
-            env=ENV,
-            stdin=subprocess.DEVNULL,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        for name, (argv, _) in REFUSED.items()
-    }
-    out = {}
-    for name, p in procs.items():
-        stdout, stderr = p.communicate(timeout=120)
-        out[name] = (
-            REFUSED[name][1].format(tmp=scratch),
-            subprocess.CompletedProcess(p.args, p.returncode, stdout, stderr),
-        )
-    return out
+    return run_side_by_side(REFUSED, scratch)
 
 
 @pytest.mark.parametrize("name", list(REFUSED))
