@@ -281,40 +281,45 @@ def write_endpoint(swarm: str, endpoint: str, creds: str | os.PathLike[str] | No
     path.write_text(f"{endpoint}\n{os.getpid()}\n{Path(creds).resolve() if creds else ''}\n")
 
 
+def _endpoint_fields(swarm: str) -> tuple[str, str, str]:
+    """(endpoint, launcher pid, credentials directory) as write_endpoint wrote them, stripped,
+    "" for a field the file lacks; OSError or UnicodeDecodeError if it cannot be read."""
+    lines = [line.strip() for line in endpoint_file(swarm).read_text().splitlines()] + ["", "", ""]
+    return lines[0], lines[1], lines[2]
+
+
 def running_launcher(swarm: str) -> int | None:
     """The pid of the live launcher whose endpoint file names `swarm` on this host, if any."""
     try:
-        pid = endpoint_file(swarm).read_text().split("\n")[1].strip()
-        return int(pid) if alive(int(pid)) else None
-    except (OSError, UnicodeDecodeError, IndexError, ValueError):
+        pid = int(_endpoint_fields(swarm)[1])
+    except (OSError, UnicodeDecodeError, ValueError):
         return None
+    return pid if alive(pid) else None
 
 
 def read_endpoint_credentials(swarm: str) -> str | None:
     """The credentials directory the local run of `swarm` named in its endpoint file, if any."""
     try:
-        lines = endpoint_file(swarm).read_text().splitlines()
-    except OSError:
+        return _endpoint_fields(swarm)[2] or None
+    except (OSError, UnicodeDecodeError):
         return None
-    return (lines[2].strip() or None) if len(lines) > 2 else None
 
 
 def read_endpoint(swarm: str) -> str:
     path = endpoint_file(swarm)
     try:
-        endpoint, _, pid = path.read_text().partition("\n")
-        pid = pid.partition("\n")[0]
+        endpoint, pid, _ = _endpoint_fields(swarm)
     except (OSError, UnicodeDecodeError):
         raise ConnectError(f"swarm {swarm!r}: no --connect given and no {path} (is run_swarm.py running?)") from None
     try:
-        check_endpoint(endpoint.strip())
-        launcher = int(pid) if pid.strip() else None
+        check_endpoint(endpoint)
+        launcher = int(pid) if pid else None
     except ValueError as exc:
         raise ConnectError(f"swarm {swarm!r}: {path} is not an endpoint file of run_swarm.py ({exc})") from None
     if launcher is not None and not alive(launcher):
         path.unlink(missing_ok=True)
         raise ConnectError(f"swarm {swarm!r}: its launcher (pid {launcher}) is gone; removed the stale {path}")
-    return endpoint.strip()
+    return endpoint
 
 
 def alive(pid: int) -> bool:
