@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import maximum_bipartite_matching
 
 
 def _costs(pos: np.ndarray, labeled: np.ndarray) -> np.ndarray:
@@ -27,14 +25,21 @@ def optimal_total_moves(pos: np.ndarray, labeled: np.ndarray) -> int:
 
 
 def optimal_makespan(pos: np.ndarray, labeled: np.ndarray) -> int:
+    """The least level T at which the smaller side can all be matched along distances <= T.
+
+    Each level is tested by a 0/1 assignment (cost 1 for a pair farther than T), which is
+    feasible when it costs 0: scipy's Hopcroft-Karp took 107 s for one level of a tiled
+    224 x 224 grid where this takes 0.3 s."""
     cost = _costs(pos, labeled)
-    need = min(cost.shape)
+    side = 1 if cost.shape[0] <= cost.shape[1] else 0  # each of the smaller side needs a partner
     levels = np.unique(cost)
+    levels = levels[levels >= cost.min(axis=side).max()]
     lo, hi = 0, len(levels) - 1
     while lo < hi:
         mid = (lo + hi) // 2
-        match = maximum_bipartite_matching(csr_matrix(cost <= levels[mid]), perm_type="column")
-        if (match >= 0).sum() >= need:
+        far = cost > levels[mid]
+        rows, cols = linear_sum_assignment(far)
+        if not far[rows, cols].any():
             hi = mid
         else:
             lo = mid + 1

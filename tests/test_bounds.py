@@ -7,6 +7,8 @@ import itertools
 
 import numpy as np
 import pytest
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import maximum_bipartite_matching
 
 from deploy.evaluate import evaluate
 from sim.bounds import lower_bounds, optimal_makespan, optimal_total_moves
@@ -51,20 +53,33 @@ def test_more_agents_than_cells() -> None:
     assert lower_bounds(pos, _labeled([(0, 0)])) == {"total_moves": 1, "makespan": 1}
 
 
-@pytest.mark.parametrize("seed", range(8))
+@pytest.mark.parametrize("seed", range(12))
 def test_brute_force(seed: int) -> None:
+    """Every plan of n cells filled by n of m >= n agents, against the two bounds."""
     gen = np.random.default_rng(seed)
     n = int(gen.integers(1, 6))
-    cells = gen.permutation(20)[:n]
+    m = n + int(gen.integers(0, 3)) if seed % 2 else n
     labeled = np.zeros(20, bool)
-    labeled[cells] = True
+    labeled[gen.permutation(20)[:n]] = True
     labeled = labeled.reshape(4, 5)
-    pos = np.stack(np.unravel_index(gen.permutation(20)[:n], (4, 5)), axis=-1)
-    targets = np.argwhere(labeled)
-    cost = np.abs(pos[:, None] - targets[None]).sum(-1)
-    plans = [cost[np.arange(n), list(p)] for p in itertools.permutations(range(n))]
+    pos = np.stack(np.unravel_index(gen.permutation(20)[:m], (4, 5)), axis=-1)
+    cost = np.abs(pos[:, None] - np.argwhere(labeled)[None]).sum(-1)
+    plans = [cost[list(p), np.arange(n)] for p in itertools.permutations(range(m), n)]
     assert optimal_total_moves(pos, labeled) == min(int(p.sum()) for p in plans)
     assert optimal_makespan(pos, labeled) == min(int(p.max()) for p in plans)
+
+
+def test_makespan_against_a_matching_on_larger_cases() -> None:
+    """The 0/1-assignment search agrees with a level-by-level maximum matching."""
+    gen = np.random.default_rng(0)
+    for _ in range(20):
+        labeled = gen.random((12, 12)) < 0.3
+        m = int(gen.integers(1, 60))
+        pos = np.stack(np.unravel_index(gen.permutation(144)[:m], (12, 12)), axis=-1)
+        cost = np.abs(pos[:, None] - np.argwhere(labeled)[None]).sum(-1)
+        need = min(cost.shape)
+        fits = [t for t in np.unique(cost) if (maximum_bipartite_matching(csr_matrix(cost <= t)) >= 0).sum() >= need]
+        assert optimal_makespan(pos, labeled) == fits[0]
 
 
 def test_runs_never_beat_the_bounds() -> None:
