@@ -294,7 +294,7 @@ class AgentCore:
                     return [events.Drop("coord", why, c.id)]
                 self._logic().hear(c, k.coord_cell(key))
             case events.Received(_, wire.Event() as ev) if ev.id == self.id:
-                if self._logic().pos not in (None, (ev.row, ev.col)):
+                if self._logic().pos != (ev.row, ev.col):  # not placed yet: its predecessor of that id left
                     return [events.Drop("event", "a departure from a cell it does not stand on", "world")]
                 log.warning("agent %d: evicted at step %d (deadlines missed): leaving", self.id, ev.step)
                 return [events.Exit()]

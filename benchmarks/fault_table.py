@@ -11,6 +11,7 @@ whether two agents ever shared a cell.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
@@ -34,8 +35,10 @@ FAULTS = [
     "virtual_agent_train",
     "launcher",
     "sigstop",
+    "world_sigstop",
     "blocked_observer",
 ]
+FROZEN_S = {"sigstop": 20, "world_sigstop": 15}  # both past zenoh's 10 s lease
 BLOCKED_TAP = """
 import sys, threading, time, zenoh
 from transport import bus
@@ -186,21 +189,23 @@ def one(fault: str, shape: str, steps: int, at: int) -> dict:
                 }
             if fault == "blocked_observer":
                 return blocked_observer(run, time.monotonic())
-            role, agent = {"agent": ("agent", 5), "sigstop": ("agent", 5)}.get(
+            role, agent = {"agent": ("agent", 5), "sigstop": ("agent", 5), "world_sigstop": ("world", None)}.get(
                 fault, (fault.replace("_train", ""), None)
             )
             pid = run.pid(role, agent)
             started, killed_at = time.monotonic(), time.time()
-            os.kill(pid, signal.SIGSTOP if fault == "sigstop" else signal.SIGKILL)
-            if fault == "sigstop":
-                time.sleep(20)
-                os.kill(pid, signal.SIGCONT)
+            os.kill(pid, signal.SIGSTOP if fault in FROZEN_S else signal.SIGKILL)
+            if fault in FROZEN_S:
+                time.sleep(FROZEN_S[fault])
+                with contextlib.suppress(ProcessLookupError):  # the run may have ended meanwhile
+                    os.kill(pid, signal.SIGCONT)
             code = run.proc.wait(600)
             report = json.loads(run.report.read_text())
         finally:
             run.kill_all()
     fault_t = killed_at - report["started_at"]  # the fault, on the report's clock (seconds since launch)
-    after = [e for e in report.get("timeline", []) if e["t"] >= fault_t and e["kind"] != "joined"]
+    since = [e for e in report.get("timeline", []) if e["t"] >= fault_t]
+    after = [e for e in since if e["kind"] != "joined"]
     lost, recovered = slow_steps(run.steps, started)
     cells_ok = all(len({(r, c) for _, r, c in s}) == len(s) for s in report.get("positions", []))
     return {
@@ -213,6 +218,7 @@ def one(fault: str, shape: str, steps: int, at: int) -> dict:
         "detect_s": round(after[0]["t"] - fault_t, 2) if after else None,
         "recover_s": None if recovered is None else round(recovered - started, 2),
         "timeline": [{k: e[k] for k in e if k != "cell"} for e in after][:6],
+        "joined_since": sum(e["kind"] == "joined" for e in since),
         "one_agent_per_cell": cells_ok,
     }
 

@@ -29,6 +29,8 @@ import numpy as np
 from transport import events, wire
 from transport.bus import ASK_TIMEOUT_S, Core
 
+LINK_NEWS_S = 0.01  # a lost link is reported after the tokens it took with it (zenoh: by a few ms)
+
 
 @dataclass(frozen=True)
 class Faults:
@@ -122,6 +124,8 @@ class Process:
     tokens: list[str] = field(default_factory=list)
     timers: dict[str, int] = field(default_factory=dict)  # name -> generation armed
     alive: bool = True
+    links: bool = False  # told of its own link (events.WatchLink)
+    cut: bool = False  # its link to the router is down (SimBus.cut)
 
 
 class SimBus:
@@ -157,6 +161,13 @@ class SimBus:
         for token in proc.tokens:
             self.at(self.now + self.lease, partial(self._presence, token, False))
         self._forget(proc)
+
+    def cut(self, name: str, seconds: float) -> None:
+        """`name`'s link to the router goes for `seconds`, as a zenoh session's does when its
+        lease runs out: what it puts and what is put for it meanwhile is lost, it sees every
+        other token go and the others see its tokens go, then all come back."""
+        self._link(self.procs[name], False)
+        self.at(self.now + seconds, partial(self._link, self.procs[name], True))
 
     def at(self, time: float, action: Callable[[], None]) -> None:
         """Run `action` at virtual time `time` (not before now)."""
@@ -198,10 +209,11 @@ class SimBus:
                     proc.serves[key] = model
                 case events.Watch(key):
                     proc.watches.append(key)
-                    for other in self.procs.values():
-                        for token in other.tokens if other.alive else ():
-                            if intersects(key, token):
-                                self._deliver(proc, events.Presence(token, True))
+                    for token in self._tokens_seen_by(proc):
+                        if intersects(key, token):
+                            self._deliver(proc, events.Presence(token, True))
+                case events.WatchLink():
+                    proc.links = True
                 case events.Token(key):
                     proc.tokens.append(key)
                     self._presence(key, True)
@@ -238,20 +250,43 @@ class SimBus:
         copies = 2 if f.duplicate and self.draw.random() < f.duplicate else 1
         return [f.latency + (self.draw.random() * f.delay if f.delay else 0.0) for _ in range(copies)]
 
+    def _tokens_seen_by(self, proc: Process) -> list[str]:
+        return [] if proc.cut else [t for p in self.procs.values() if p.alive and not p.cut for t in p.tokens]
+
+    def _link(self, proc: Process, up: bool) -> None:
+        """`proc`'s link goes or comes back; zenoh reports the tokens before a lost link (by
+        LINK_NEWS_S) and after one that came back."""
+        if not proc.alive:
+            return
+        proc.cut = False
+        others = [t for t in self._tokens_seen_by(proc) if t not in proc.tokens]
+        proc.cut = not up
+        if up and proc.links:
+            self._deliver(proc, events.Link(True))
+        for token in others:
+            if any(intersects(w, token) for w in proc.watches):
+                self._deliver(proc, events.Presence(token, up))
+        for token in proc.tokens:
+            self._presence(token, up)
+        if not up and proc.links:
+            self._deliver(proc, events.Link(False), self.faults.latency + LINK_NEWS_S)
+
     def _put(self, sender: Process | None, key: str, payload: bytes) -> None:
+        if sender is not None and sender.cut:
+            return
         for proc, sub in self._subs.match(key):
             for delay in self._delays(wire.key_class(key)):
                 self.at(self.now + delay, partial(self._receive, proc, sub, key, payload))
 
     def _receive(self, proc: Process, sub: str, key: str, payload: bytes) -> None:
         """Decoded by the receiver, as a node does: a bad payload is counted and dropped there."""
-        model = proc.subs.get(sub) if proc.alive else None
+        model = proc.subs.get(sub) if proc.alive and not proc.cut else None
         if model is not None and (msg := wire.decode(model, payload, wire.key_class(key), proc.counters)) is not None:
             self._handle(proc, events.Received(key, msg))
 
     def _presence(self, token: str, alive: bool) -> None:
         for proc in self.procs.values():
-            for watch in proc.watches if proc.alive else ():
+            for watch in proc.watches if proc.alive and not proc.cut else ():
                 if intersects(watch, token):
                     self._deliver(proc, events.Presence(token, alive))
 
@@ -262,7 +297,7 @@ class SimBus:
         servers = [
             (p, model_in)
             for p in self.procs.values()
-            if p.alive
+            if p.alive and not p.cut and not asker.cut
             for served, model_in in p.serves.items()
             if intersects(served, key)
         ]

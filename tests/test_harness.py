@@ -13,6 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from small import SMALL
 
+from agent.core import AgentCore
 from harness.simbus import Faults, Process, SimBus, Subscriptions, intersects
 from harness.swarm import build, formation, training
 from learning.learned import VARIANTS
@@ -141,6 +142,56 @@ def test_a_dead_agent_leaves_and_a_joiner_takes_part():
     assert_one_agent_per_cell(rec)
     moved = {tuple(f[last.index(40)]) for f, t in zip(rec.frames, rec.ticks) if 40 in t.arrays()[0]}
     assert len(moved) > 1  # the joiner acts
+
+
+def _membership_events(swarm) -> list[tuple[str, int]]:
+    """(kind, id) of every membership event put from now on."""
+    seen: list[tuple[str, int]] = []
+    swarm.bus.observers.append(lambda _, __, m: seen.append((m.kind, m.id)) if isinstance(m, wire.Event) else None)
+    return seen
+
+
+@pytest.mark.parametrize("seconds", [0.05, 4.0])
+def test_the_worlds_own_lost_link_is_not_the_swarm_leaving(seconds: float):
+    """The world's link goes (a world frozen past its zenoh lease, then reconnecting at once,
+    or its router gone for 4 s): it sees every member's token go and come back. Nobody
+    leaves, joins again or is counted late, and every member is in the last tick."""
+    swarm = build(SMALL, "dc", 0, 40)
+    swarm.bus.run(lambda: len(swarm.tap.ticks) > 10)
+    seen = _membership_events(swarm)
+    swarm.bus.cut("world", seconds)
+    rec = swarm.run()
+    assert rec.done and seen == []
+    assert rec.ticks[-1].arrays()[0].tolist() == list(range(SMALL.agents))
+    assert_one_agent_per_cell(rec)
+
+
+def test_a_member_cut_off_past_the_grace_leaves_and_comes_back():
+    """An agent's own link goes for 4 s: the world frees its cell after the grace, and places
+    it again when its token is back (every message 50 ms on its way: the run outlasts the cut)."""
+    swarm = build(SMALL, "dc", 0, 60, faults=Faults(latency=0.05))
+    swarm.bus.run(lambda: len(swarm.tap.ticks) > 10)
+    seen = _membership_events(swarm)
+    swarm.bus.cut("agent-3", 4.0)
+    rec = swarm.run()
+    assert rec.done and [e for e in seen if e[1] == 3 and e[0] != "missed"] == [("left", 3), ("joined", 3)]
+    assert {i for _, i in seen} == {3}
+    assert 3 in rec.ticks[-1].arrays()[0].tolist()
+    assert_one_agent_per_cell(rec)
+
+
+def test_a_member_restarted_within_the_grace_is_a_new_member():
+    """Agent 3 dies and a new process of id 3 (another pid) is up before the grace ends: the
+    old one leaves at once and the new one is placed."""
+    swarm = build(SMALL, "dc", 0, 40)
+    swarm.bus.run(lambda: len(swarm.tap.ticks) > 10)
+    seen = _membership_events(swarm)
+    swarm.bus.kill("agent-3")
+    swarm.bus.add("agent-3", AgentCore(3, "dc", 777, swarm.bus.keys))
+    rec = swarm.run()
+    assert rec.done and seen == [("left", 3), ("joined", 3)]
+    assert 3 in rec.ticks[-1].arrays()[0].tolist()
+    assert_one_agent_per_cell(rec)
 
 
 def test_training_over_the_bus_equals_the_in_process_trainer():

@@ -444,6 +444,15 @@ class Node:
             key, zenoh.handlers.Callback(on_change, indirect=False), history=True
         )
 
+    def on_link(self, callback: Callable[[bool], None]) -> Any:
+        """`callback(up)` when this session's transport to a router closes or opens, in zenoh's thread."""
+
+        def on_change(ev: zenoh.TransportEvent) -> None:
+            if ev.transport.whatami == zenoh.WhatAmI.ROUTER:
+                callback(ev.kind == zenoh.SampleKind.PUT)
+
+        return self.session.info.declare_transport_events_listener(zenoh.handlers.Callback(on_change, indirect=False))
+
     def token(self, key: str) -> zenoh.LivelinessToken:
         return self.session.liveliness().declare_token(key)
 
@@ -566,6 +575,7 @@ def drive(node: Node, core: Core, state: Path | None = None) -> None:
     ended: list[BaseException | None] = []  # [None] once the core exits, [exc] once something ends the drive
     subs: dict[str, zenoh.Subscriber] = {}
     tokens: list[zenoh.LivelinessToken] = []
+    listeners: list[Any] = []  # link listeners (WatchLink), held for the drive's life
 
     def end(why: BaseException | None) -> None:
         with wake:
@@ -587,6 +597,8 @@ def drive(node: Node, core: Core, state: Path | None = None) -> None:
                     node.serve(key, ("asked", key), model)
                 case events.Watch(key):
                     node.watch(key, ("presence", key))
+                case events.WatchLink():
+                    listeners.append(node.on_link(lambda up: deliver(events.Link(up))))
                 case events.Token(key):
                     tokens.append(node.token(key))
                 case events.Answer(query, key, msg):
@@ -635,7 +647,7 @@ def drive(node: Node, core: Core, state: Path | None = None) -> None:
             finally:
                 lock.release()
 
-    def deliver(item: Item) -> None:
+    def deliver(item: Item | events.Event) -> None:
         waiting.append(item)
         pump()
 

@@ -59,7 +59,16 @@ class Presence:
     alive: bool
 
 
-Event = Received | Asked | Answered | Fired | Presence
+@dataclass(frozen=True)
+class Link:
+    """This process's own link to its router went (up False) or came back (True), for a core
+    that asked (WatchLink). zenoh reports every remote token gone just before a lost link,
+    and back just after it returns: a core that counts tokens tells the two apart by this."""
+
+    up: bool
+
+
+Event = Received | Asked | Answered | Fired | Presence | Link
 
 # ---------------------------------------------------------------- effects (core -> driver)
 
@@ -88,6 +97,11 @@ class Watch:
     """Liveliness of tokens matching `key`, those already there included (`Presence`)."""
 
     key: str
+
+
+@dataclass(frozen=True)
+class WatchLink:
+    """Tell the core (Link) when this process's link to its router goes and comes back."""
 
 
 @dataclass(frozen=True)
@@ -156,7 +170,9 @@ class Exit:
     """The process ends (after the effects before this one)."""
 
 
-Effect = Subscribe | Unsubscribe | Serve | Watch | Token | Put | Answer | Ask | Arm | Disarm | Drop | Save | Exit
+Effect = (
+    Subscribe | Unsubscribe | Serve | Watch | WatchLink | Token | Put | Answer | Ask | Arm | Disarm | Drop | Save | Exit
+)
 
 RETRY_S = 0.2  # a query that found nobody to answer returns at once: ask again after this pause
 

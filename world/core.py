@@ -7,8 +7,12 @@ member its own part of it on `tick/<id>` (wire.AgentTick: its cell, block and wi
 occupancy; what it needs does not grow with the swarm); each agent answers with one `intent`
 of step t; when the intents of every agent of the tick that is still alive are in, the world resolves
 all moves at once (step.rules.resolve_moves over arrays ordered by agent id), computes SI
-and publishes tick t + 1. It never waits on an agent whose liveliness token is gone: that
-agent is removed at once, its cell freed and a `left` event published.
+and publishes tick t + 1. It never waits long on an agent whose liveliness token is gone: that
+agent is removed once its token has stayed gone for GRACE_S (its cell freed, a `left` event
+published). The grace tells a member's departure from the world's own lost link: zenoh
+reports every remote token gone just before the world's session finds its link to the router
+closed (a world frozen past its lease), and back just after it reconnects; while the link is
+down nobody is removed, and once it is back the tokens have RELINK_S to come back.
 
 Membership: ids 0..N-1 present at the start stand at sim.simulator.random_start; any other
 agent (added later, or late) is placed at the next tick on the first free cell of a
@@ -45,6 +49,8 @@ RESUME_S = 2.0  # a restarted world: after the first announcement, time for the 
 DEADLINE_S = 1.5  # an agent's time for its intent: above its own sense + coordination timeouts
 WAITS_PER_DEADLINE = 3  # an agent's wait for its window and for a silent neighbour add up below the deadline
 WAITED = ("pheromone_server", "virtual_agent")  # the services the first tick waits for
+GRACE_S = 0.25  # a gone token's time before its agent leaves: zenoh reports a lost link just after its tokens
+RELINK_S = 2.0  # the tokens' time to come back once the world's own link is back (its router resends them)
 
 
 @dataclass
@@ -351,6 +357,8 @@ class WorldCore:
         self.clock = int(clock) if clock is not None and clock.strip().isdigit() else -1
         self.announced: dict[int, tuple[int, tuple[int, int]]] = {}  # agent -> (step, cell)
         self.tokens: dict[int, int] = {}  # member -> the pid of its token: only that token counts
+        self.going: dict[int, int] = {}  # member -> the pid of its token that went, within the grace
+        self.linked = True  # the world's own link to its router (events.Link)
         self.gathering = False
         # the services whose tokens are up (each declares its token after its subscriptions): the
         # first tick waits for both, or step 0 would have no windows, and a short hand-set run
@@ -368,6 +376,7 @@ class WorldCore:
             events.Serve(k.target(), wire.Target),
             events.Subscribe(k.intent(), wire.Intent),
             events.Subscribe(k.announce(), wire.Announce),
+            events.WatchLink(),
             events.Watch(k.alive_agents()),
             *(events.Watch(key) for key in self.services),
             events.Token(k.alive_service("world")),
@@ -386,6 +395,11 @@ class WorldCore:
                 self.services[key] = alive
             case events.Presence(key, alive):
                 out += self._presence(key, alive)
+            case events.Link(up):
+                self.linked = up
+                out += [events.Arm("going", RELINK_S)] if up and self.going else []
+            case events.Fired("going") if self.linked:
+                out += self._depart(list(self.going))
             case events.Received(key, wire.Intent() as intent):
                 if (why := checks.said(self.keys, key, intent.id, intent.priority)) is not None:
                     return [events.Drop("intent", why, intent.id)]
@@ -434,20 +448,37 @@ class WorldCore:
 
     def _presence(self, key: str, alive: bool) -> list[events.Effect]:
         """A member is the first token of its id; another token of that id (a forgery, or a
-        process started twice) is refused, and only the member's own token leaving frees its cell."""
+        process started twice) is refused. Only the member's own token leaving frees its
+        cell, once it has stayed gone for the grace; a new token of a member whose token went
+        (the agent restarted) ends the old one's grace at once."""
         who = self.keys.agent_of_token(key)
         if who is None:
             return []
         agent, pid = who
+        out: list[events.Effect] = []
+        if alive and self.going.get(agent, pid) != pid:
+            out += self._depart([agent])
         if self.tokens.get(agent, pid) != pid:
-            return [events.Drop("alive", "a second token for a member", agent)]
+            return [*out, events.Drop("alive", "a second token for a member", agent)]
         if alive:
+            self.going.pop(agent, None)
             self.tokens[agent] = pid
             self.world.join(agent)
-            return []
-        self.tokens.pop(agent, None)
-        ev = self.world.leave(agent)
-        return [] if ev is None else [events.Put(self.keys.event(ev.kind), ev)]
+            return out
+        if not self.going:
+            out.append(events.Arm("going", GRACE_S))
+        self.going[agent] = pid
+        return out
+
+    def _depart(self, agents: list[int]) -> list[events.Effect]:
+        """The members whose tokens stayed gone leave: their cells freed, `left` published."""
+        out: list[events.Effect] = []
+        for agent in agents:
+            del self.going[agent]
+            self.tokens.pop(agent, None)
+            if (ev := self.world.leave(agent)) is not None:
+                out.append(events.Put(self.keys.event(ev.kind), ev))
+        return out
 
     def _resume(self) -> list[events.Effect]:
         self.world.resume(self.announced, self.clock)
