@@ -701,12 +701,18 @@ class Launcher:
             self.run.training["weights_version"] = final_weights(self.node, self.run.training["updates"], restarted)
         self.book.update(load.collect(self.node), self.run.agent_steps)
 
+    def note_exits(self) -> list[tuple[str, multiprocessing.Process]]:
+        """Every child that ended since the last look, noted in the timeline."""
+        ended = self.children.exited()
+        for name, proc in ended:
+            self.note("exited", process=name, pid=proc.pid, code=proc.exitcode)
+        return ended
+
     def supervise(self) -> None:
         """Note every child that ended; restart a service that died, within its restart budget
         (deploy.supervise: a service that cannot stay up ends the run)."""
         self.supervised = time.monotonic()
-        for name, proc in self.children.exited():
-            self.note("exited", process=name, pid=proc.pid, code=proc.exitcode)
+        for name, proc in self.note_exits():
             if name not in SERVICES:
                 continue
             why = f"the {name} process exited (code {proc.exitcode})"
@@ -878,6 +884,7 @@ def launch(cfg: RunConfig, console: Console) -> dict:
         return launcher.hand_over(launcher.report(interrupted=False))
     except KeyboardInterrupt as stop:  # the report of what was seen, with the last load figures taken
         console.print("interrupted: stopping every process", style="bold yellow")
+        launcher.note_exits()  # a child that died since the last supervision (SUPERVISE_S) is in the report
         return launcher.hand_over(launcher.report(interrupted=True, ended=str(stop) or "SIGINT"))
     except RunError as exc:
         launcher.hand_over(exc.report)

@@ -43,15 +43,34 @@ def alive(pid: int) -> bool:
 def test_a_killed_service_is_restarted_and_the_swarm_goes_on(swarm, service):  # noqa: F811
     s = swarm(100000, "--record", every=5)
     s.wait_step(15)
-    os.kill(pids(s)[service, None], signal.SIGKILL)
-    after = s.step
-    s.wait_step(after + 30, timeout=60)
+    killed = pids(s)[service, None]
+    os.kill(killed, signal.SIGKILL)
+    deadline = time.monotonic() + 30
+    while pids(s).get((service, None)) in (killed, None):  # a swarm of 18 makes 30 steps before a restart
+        assert time.monotonic() < deadline, f"{service} not restarted within 30 s"
+        time.sleep(0.2)
+    s.wait_step(s.step + 30, timeout=60)
     report = s.interrupt(snapshot=False)
     kinds = [(e["kind"], e.get("process")) for e in report["timeline"]]
     assert ("exited", service) in kinds and ("restarted", service) in kinds
     assert report["restarts"][service] == 1 and one_agent_per_cell(report)
     ids = [sorted(i for i, _, _ in step) for step in report["positions"]]
     assert ids[-1] == list(range(18))  # nobody forgotten, nobody twice
+
+
+def test_a_death_just_before_ctrl_c_is_in_the_report(swarm):  # noqa: F811
+    """The launcher looks for ended children every half second, and once more as it stops."""
+    s = swarm(100000, every=5)
+    s.wait_step(10)
+    killed = pids(s)["agent", 5]
+    os.kill(killed, signal.SIGKILL)
+    while os.path.exists(f"/proc/{killed}"):  # until its parent, the forkserver, has reaped it
+        time.sleep(0.01)
+    time.sleep(0.1)  # and told the launcher: still well within the launcher's half second
+    report = s.interrupt(snapshot=False)
+    assert {"process": "agent-5", "pid": killed, "code": -9}.items() <= next(
+        e for e in report["timeline"] if e["kind"] == "exited"
+    ).items()
 
 
 def test_nothing_outlives_a_killed_launcher(swarm):  # noqa: F811
