@@ -51,6 +51,11 @@ WAITS_PER_DEADLINE = 3  # an agent's wait for its window and for a silent neighb
 WAITED = ("pheromone_server", "virtual_agent")  # the services the first tick waits for
 GRACE_S = 0.25  # a gone token's time before its agent leaves: zenoh reports a lost link just after its tokens
 RELINK_S = 2.0  # the tokens' time to come back once the world's own link is back (its router resends them)
+GOING = "going/"  # the timer of a member's grace: going/<id>
+
+
+def _going(agent: int) -> str:
+    return f"{GOING}{agent}"
 
 
 @dataclass
@@ -397,9 +402,9 @@ class WorldCore:
                 out += self._presence(key, alive)
             case events.Link(up):
                 self.linked = up
-                out += [events.Arm("going", RELINK_S)] if up and self.going else []
-            case events.Fired("going") if self.linked:
-                out += self._depart(list(self.going))
+                out += [events.Arm(_going(agent), RELINK_S) for agent in self.going] if up else []
+            case events.Fired(timer) if timer.startswith(GOING) and self.linked:
+                out += self._depart(int(timer.removeprefix(GOING)))
             case events.Received(key, wire.Intent() as intent):
                 if (why := checks.said(self.keys, key, intent.id, intent.priority)) is not None:
                     return [events.Drop("intent", why, intent.id)]
@@ -457,28 +462,25 @@ class WorldCore:
         agent, pid = who
         out: list[events.Effect] = []
         if alive and self.going.get(agent, pid) != pid:
-            out += self._depart([agent])
+            out += self._depart(agent)
         if self.tokens.get(agent, pid) != pid:
             return [*out, events.Drop("alive", "a second token for a member", agent)]
         if alive:
-            self.going.pop(agent, None)
+            if self.going.pop(agent, None) is not None:
+                out.append(events.Disarm(_going(agent)))
             self.tokens[agent] = pid
             self.world.join(agent)
             return out
-        if not self.going:
-            out.append(events.Arm("going", GRACE_S))
         self.going[agent] = pid
-        return out
+        return [*out, events.Arm(_going(agent), GRACE_S)]
 
-    def _depart(self, agents: list[int]) -> list[events.Effect]:
-        """The members whose tokens stayed gone leave: their cells freed, `left` published."""
-        out: list[events.Effect] = []
-        for agent in agents:
-            del self.going[agent]
-            self.tokens.pop(agent, None)
-            if (ev := self.world.leave(agent)) is not None:
-                out.append(events.Put(self.keys.event(ev.kind), ev))
-        return out
+    def _depart(self, agent: int) -> list[events.Effect]:
+        """A member whose token stayed gone leaves: its cell freed, `left` published."""
+        if self.going.pop(agent, None) is None:
+            return []
+        self.tokens.pop(agent, None)
+        ev = self.world.leave(agent)
+        return [events.Disarm(_going(agent)), *([] if ev is None else [events.Put(self.keys.event(ev.kind), ev)])]
 
     def _resume(self) -> list[events.Effect]:
         self.world.resume(self.announced, self.clock)
