@@ -90,8 +90,11 @@ class PheromoneCore:
                 return [
                     *self._restore(),
                     events.Subscribe(k.tick(), wire.Tick),
+                    events.Watch(k.alive_service("world")),
                     events.Token(k.alive_service("pheromone_server")),
                 ]
+            case events.Presence(_, True):  # the world's token came (back): after this server's
+                self.clock.reopen()  # own lost link, or the world's restart, its next tick however far ahead
             case events.Received(_, wire.Tick() as tick) if self.map is not None:
                 why = checks.tick(tick, self.map.labeled.shape)
                 taken = self.clock.take(tick.step) if why is None else why

@@ -166,6 +166,17 @@ def test_the_worlds_own_lost_link_is_not_the_swarm_leaving(seconds: float):
     assert_one_agent_per_cell(rec)
 
 
+def test_a_pheromone_server_cut_off_takes_the_next_tick_however_far_ahead():
+    """Cut off for 15 s (the world runs on meanwhile, more steps ahead than a receiver takes),
+    the server takes the first tick it hears once the world's token is back: none refused."""
+    swarm = build(SMALL, "dc", 0, 200, faults=Faults(latency=0.05))
+    swarm.bus.run(lambda: len(swarm.tap.ticks) > 10)
+    swarm.bus.cut("pheromone_server", 15.0)
+    assert swarm.run().done
+    server = swarm.bus.procs["pheromone_server"]
+    assert server.counters.table["tick"][wire.DROPPED] == 0 and not server.counters.refused
+
+
 def test_a_member_cut_off_past_the_grace_leaves_and_comes_back():
     """An agent's own link goes for 4 s: the world frees its cell after the grace, and places
     it again when its token is back (every message 50 ms on its way: the run outlasts the cut)."""
