@@ -16,7 +16,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import msgpack
 import numpy as np
@@ -207,7 +207,8 @@ def forgery(on: Aim = HARNESS) -> st.SearchStrategy[tuple[str, wire.Message]]:
     return st.one_of(*(make(on) for make in FORGERIES))
 
 
-attack = st.lists(st.tuples(st.floats(0.0, RUN_S), st.one_of(forgery(), garbage())), min_size=1, max_size=25)
+def attack(on: Aim) -> st.SearchStrategy[list]:
+    return st.lists(st.tuples(st.floats(0.0, RUN_S), st.one_of(forgery(on), garbage())), min_size=1, max_size=25)
 
 
 def run(method: str, seed: int, attacks=(), duplicate_token: float | None = None):
@@ -233,9 +234,17 @@ def base(method: str):
     return run(method, 3)[0]
 
 
+def cell_in(run) -> Callable[[int, int], tuple[int, int]]:
+    """Where each agent stands at each step of `run`."""
+    return lambda step, agent: (int(run.frames[step][agent][0]), int(run.frames[step][agent][1]))
+
+
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(attacks=attack, method=st.sampled_from(["dc", "sirl"]), token=st.one_of(st.none(), st.floats(RUN_S / 4, RUN_S)))
-def test_forged_and_garbage_messages_change_nothing(attacks, method, token):
+@given(data=st.data(), method=st.sampled_from(["dc", "sirl"]), token=st.one_of(st.none(), st.floats(RUN_S / 4, RUN_S)))
+def test_forged_and_garbage_messages_change_nothing(data, method, token):
+    """Forgeries never claim the cell their agent stands on in the undisturbed run: on the
+    harness, with no access-control policy, such a priority would be the agent's own."""
+    attacks = data.draw(attack(replace(HARNESS, stands=cell_in(base(method)))), label="attacks")
     rec, bus = run(method, 3, attacks, token)
     check(rec.ticks, TINY.labeled)
     want_run = base(method)
