@@ -90,11 +90,12 @@ class PheromoneCore:
                 return [
                     *self._restore(),
                     events.Subscribe(k.tick(), wire.Tick),
+                    events.WatchLink(),
                     events.Watch(k.alive_service("world")),
                     events.Token(k.alive_service("pheromone_server")),
                 ]
-            case events.Presence(_, True):  # the world's token came (back): after this server's
-                self.clock.reopen()  # own lost link, or the world's restart, its next tick however far ahead
+            case events.Presence(_, True) | events.Link(True):  # the world's token came (back), or this
+                self.clock.reopen()  # server's own link did: the next tick however far ahead
             case events.Received(_, wire.Tick() as tick) if self.map is not None:
                 why = checks.tick(tick, self.map.labeled.shape)
                 taken = self.clock.take(tick.step) if why is None else why
