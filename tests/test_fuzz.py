@@ -234,9 +234,9 @@ def base(method: str):
     return run(method, 3)[0]
 
 
-def cell_in(run) -> Callable[[int, int], tuple[int, int]]:
-    """Where each agent stands at each step of `run`."""
-    return lambda step, agent: (int(run.frames[step][agent][0]), int(run.frames[step][agent][1]))
+def cell_in(rec) -> Callable[[int, int], tuple[int, int]]:
+    """Where each agent stands at each step of the recorded run `rec`."""
+    return lambda step, agent: (int(rec.frames[step][agent][0]), int(rec.frames[step][agent][1]))
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
