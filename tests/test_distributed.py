@@ -175,8 +175,9 @@ def test_conformance_with_the_simulator(swarm, method):
     assert report["agent_steps"] == 40 * report["agents"]
     whole, stepping = report["cpu_s"], report["cpu_s_stepping"]  # the start-up left out of the second
     assert set(whole) == set(stepping) == {"agents", "launcher", "world", "pheromone_server", "virtual_agent"}
-    # (a service's start-up may take less than the clock's tick of 10 ms: equal, then)
-    assert all(0 <= stepping[p] <= whole[p] for p in whole) and 0 < stepping["agents"] < whole["agents"], (
+    # (a process's start-up may take less than the clock's tick of 10 ms: equal, then; seen for
+    # the agents' sum too, on a fast hour of the 2-core VM: 0.53 s both)
+    assert all(0 <= stepping[p] <= whole[p] for p in whole) and stepping["agents"] > 0, (
         whole,
         stepping,
     )
