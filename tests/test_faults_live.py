@@ -28,6 +28,14 @@ def pids(s) -> dict:
     return {(p["role"], p.get("id")): p["pid"] for p in json.loads(s.ctl("ps", "--json"))}
 
 
+def restarted(s, service: str, killed: int, timeout: float) -> None:
+    """Until swarmctl ps shows `service` again under a pid other than `killed`."""
+    deadline = time.monotonic() + timeout
+    while pids(s).get((service, None)) in (None, killed):
+        assert time.monotonic() < deadline and s.proc.poll() is None, f"{service} not restarted within {timeout} s"
+        time.sleep(0.2)
+
+
 def one_agent_per_cell(report: dict) -> bool:
     return all(len({(r, c) for _, r, c in step}) == len(step) for step in report["positions"])
 
@@ -45,10 +53,7 @@ def test_a_killed_service_is_restarted_and_the_swarm_goes_on(swarm, service):  #
     s.wait_step(15)
     killed = pids(s)[service, None]
     os.kill(killed, signal.SIGKILL)
-    deadline = time.monotonic() + 30
-    while pids(s).get((service, None)) in (killed, None):  # a swarm of 18 makes 30 steps before a restart
-        assert time.monotonic() < deadline, f"{service} not restarted within 30 s"
-        time.sleep(0.2)
+    restarted(s, service, killed, 30)  # a swarm of 18 makes 30 steps before the restart
     s.wait_step(s.step + 30, timeout=60)
     report = s.interrupt(snapshot=False)
     kinds = [(e["kind"], e.get("process")) for e in report["timeline"]]
@@ -130,10 +135,8 @@ def test_a_service_that_cannot_stay_up_ends_the_run_with_its_report(swarm):  # n
     for restarts in range(4):  # the 4th death within a minute of the 3rd restart is one too many
         pid = pids(s)["pheromone_server", None]
         os.kill(pid, signal.SIGKILL)
-        deadline = time.monotonic() + 20
-        while restarts < 3 and pids(s).get(("pheromone_server", None)) in (None, pid):
-            assert time.monotonic() < deadline and s.proc.poll() is None
-            time.sleep(0.2)
+        if restarts < 3:
+            restarted(s, "pheromone_server", pid, 20)
     assert s.proc.wait(30) == 2
     report = json.loads(s.report.read_text())
     assert report["restarts"]["pheromone_server"] == 3 and "4th death within 60 s" in report["ended"], report["ended"]

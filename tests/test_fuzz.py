@@ -234,9 +234,9 @@ def base(method: str):
     return run(method, 3)[0]
 
 
-def cell_in(rec) -> Callable[[int, int], tuple[int, int]]:
-    """Where each agent stands at each step of the recorded run `rec`."""
-    return lambda step, agent: (int(rec.frames[step][agent][0]), int(rec.frames[step][agent][1]))
+def cell_in(frames) -> Callable[[int, int], tuple[int, int]]:
+    """Where each agent stands at each step of a run, from its frames (step -> (id, 2) cells)."""
+    return lambda step, agent: (int(frames[step][agent][0]), int(frames[step][agent][1]))
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -244,7 +244,7 @@ def cell_in(rec) -> Callable[[int, int], tuple[int, int]]:
 def test_forged_and_garbage_messages_change_nothing(data, method, token):
     """Forgeries never claim the cell their agent stands on in the undisturbed run: on the
     harness, with no access-control policy, such a priority would be the agent's own."""
-    attacks = data.draw(attack(replace(HARNESS, stands=cell_in(base(method)))), label="attacks")
+    attacks = data.draw(attack(replace(HARNESS, stands=cell_in(base(method).frames))), label="attacks")
     rec, bus = run(method, 3, attacks, token)
     check(rec.ticks, TINY.labeled)
     want_run = base(method)

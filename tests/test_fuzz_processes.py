@@ -42,7 +42,7 @@ from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 from small import SMALL_MAP, SMALL_TEXT
 from test_distributed import PY, ROOT, Swarm, frames_of, simulated
-from test_fuzz import FORGERIES, SIDE, Aim, garbage
+from test_fuzz import FORGERIES, SIDE, Aim, cell_in, garbage
 
 from step.config import SirlConfig
 from transport import checks, wire
@@ -227,12 +227,7 @@ def test_forged_and_garbage_messages_change_nothing_in_a_real_swarm(tmp_path_fac
     tmp = tmp_path_factory.mktemp("fuzz")
     (tmp / "small.txt").write_text(SMALL_TEXT)
     traj = simulated(f"txt:{tmp / 'small.txt'}", SEED, STEPS, method)
-
-    def stands(step: int, agent: int) -> tuple[int, int]:
-        r, c = traj.frames[0, step, agent]
-        return int(r), int(c)
-
-    aim = Aim(DRAWN, SMALL_MAP.shape, AGENTS, (FIRST, LAST), SIDE, stands)
+    aim = Aim(DRAWN, SMALL_MAP.shape, AGENTS, (FIRST, LAST), SIDE, cell_in(traj.frames[0]))
     items = data.draw(batch(aim), label="attack")
     tokens = data.draw(second_tokens(aim), label="second tokens")
 
