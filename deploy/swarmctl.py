@@ -15,6 +15,7 @@ that did not answer (frozen, or swamped). `--connect` defaults to the local run'
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import sys
@@ -71,6 +72,14 @@ def ps_table(procs: list[dict], now: float) -> str:
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows)
 
 
+def shape_request(spec: str) -> wire.ShapeRequest:
+    """An argparse type: the request as it goes on the wire, refused here if it could not go."""
+    try:
+        return wire.ShapeRequest(spec=spec)
+    except ValidationError as exc:
+        raise argparse.ArgumentTypeError(cli.validation_line(exc)) from None
+
+
 def parser() -> cli.Parser:
     ap = cli.Parser(prog="python -m deploy.swarmctl", description=__doc__.split("\n\n")[0])
     ap.add_argument("--swarm", default="swarm")
@@ -91,7 +100,11 @@ def parser() -> cli.Parser:
     add = sub.add_parser("add", help="add agents")
     add.add_argument("count", type=cli.positive)
     shape = sub.add_parser("shape", help="change the target shape (same grid) from the next step on")
-    shape.add_argument("spec", help="4 | mnist:<index> | png:PATH | txt:PATH, [@K] [+RxC], read on the launcher's host")
+    shape.add_argument(
+        "spec",
+        type=shape_request,
+        help="4 | mnist:<index> | png:PATH | txt:PATH, [@K] [+RxC], read on the launcher's host",
+    )
     kill = sub.add_parser("kill", help="stop agents by id")
     kill.add_argument("ids", type=cli.natural, nargs="+")
     return ap
@@ -127,12 +140,13 @@ def main(argv: list[str] | None = None) -> int:
                 if len(r.ids) < args.count:
                     status.append(f"add: {args.count - len(r.ids)} not added: the grid has no free cell for them")
         elif args.op == "shape":
-            answers = node.get(node.keys.shape(), wire.ShapeRequest(spec=args.spec), wire.Retargeted, timeout=10.0)
+            spec = args.spec.spec
+            answers = node.get(node.keys.shape(), args.spec, wire.Retargeted, timeout=10.0)
             if not answers:
                 status.append(f"no launcher of swarm {args.swarm!r} answered")
             for a in answers:
                 if a.error is not None:
-                    status.append(a.error if args.spec in a.error else f"shape {args.spec}: {a.error}")
+                    status.append(a.error if spec in a.error else f"shape {spec}: {a.error}")
                 else:
                     print(f"target {a.shape} ({a.cells} cells) from step {a.step}")
         else:

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from step.digits import natural
 from step.shapes import Shape, ShapeError, load_shape
 
 
@@ -28,9 +29,10 @@ class Change:
 def parse(spec: str, mnist_dir: str | Path | None = None) -> Change:
     """One `--then SPEC@STEP`; ShapeError with one line if it is not one."""
     shape_spec, at, step = str(spec).strip().rpartition("@")
-    if not at or not shape_spec or not step.isdigit():
+    at_step = natural(step)
+    if not at or not shape_spec or at_step is None:
         raise ShapeError(f"--then {spec!r}: expected SHAPE@STEP, e.g. 1@200")
-    return Change(int(step), load_shape(shape_spec, mnist_dir))
+    return Change(at_step, load_shape(shape_spec, mnist_dir))
 
 
 def fits(base: Shape, new: Shape) -> None:

@@ -18,11 +18,14 @@ Every failure raises `ShapeError` with one line saying what and where.
 from __future__ import annotations
 
 import gzip
+import math
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
+
+from step.digits import natural
 
 THRESHOLD = 128
 MAX_SCALE = 8  # `@K`: a 28 x 28 digit up to 224 x 224
@@ -69,8 +72,9 @@ def read_idx(path: str | Path) -> np.ndarray:
     if ndim == 0 or len(raw) < header:
         raise ShapeError(f"{path}: truncated IDX header")
     dims = tuple(int.from_bytes(raw[4 + 4 * i : 8 + 4 * i], "big") for i in range(ndim))
-    if len(raw) - header != int(np.prod(dims)):
-        raise ShapeError(f"{path}: IDX body holds {len(raw) - header} bytes, dims {dims} need {int(np.prod(dims))}")
+    need = math.prod(dims)  # Python ints: np.prod wraps round past 2**63
+    if len(raw) - header != need:
+        raise ShapeError(f"{path}: IDX body holds {len(raw) - header} bytes, dims {dims} need {need}")
     return np.frombuffer(raw, dtype=np.uint8, offset=header).reshape(dims)
 
 
@@ -118,13 +122,24 @@ def _mnist(index: int, mnist_dir: str | Path | None) -> np.ndarray:
 
 
 def _png(path: Path) -> np.ndarray:
-    from PIL import Image, UnidentifiedImageError
+    """A pixel is labeled when its grey level, times its opacity, is at least THRESHOLD of 255
+    (16-bit greys scaled, not clipped; a transparent pixel is free). The size is checked from
+    the header before any pixel is decoded."""
+    from PIL import Image
 
     try:
         with Image.open(path) as img:
-            return binarise(np.asarray(img.convert("L")))
-    except (OSError, UnidentifiedImageError) as exc:
-        raise ShapeError(f"png:{path}: cannot read image ({exc})") from exc
+            if max(img.size) > MAX_SIDE:
+                w, h = img.size
+                raise ShapeError(f"png:{path}: a {w}x{h} image; at most {MAX_SIDE} pixels each way")
+            if img.mode.startswith("I"):  # 16-bit grey (PNG's deepest)
+                return np.asarray(img).astype(np.int64) * 255 >= THRESHOLD * 65535
+            grey_alpha = np.asarray(img.convert("LA")).astype(np.int64)
+            return grey_alpha[..., 0] * grey_alpha[..., 1] >= THRESHOLD * 255
+    except ShapeError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - PIL's decoders raise many kinds on a bad file
+        raise ShapeError(f"png:{path}: cannot read image ({type(exc).__name__}: {exc})") from exc
 
 
 def _text(path: Path) -> np.ndarray:
@@ -152,27 +167,28 @@ def load_shape(spec: str, mnist_dir: str | Path | None = None) -> Shape:
     if cut >= 0:
         base, op, arg = spec[:cut], spec[cut], spec[cut + 1 :]
         if op == "@":
-            if not arg.isdigit() or not 1 <= int(arg) <= MAX_SCALE:
+            k = natural(arg)
+            if k is None or not 1 <= k <= MAX_SCALE:
                 raise ShapeError(f"--shape {spec!r}: the scale after @ must be an integer from 1 to {MAX_SCALE}")
-            k = int(arg)
             return validate(Shape(spec, np.kron(load_shape(base, mnist_dir).labeled, np.ones((k, k), dtype=bool))))
-        rows, x, cols = arg.partition("x")
-        if not (
-            x and rows.isdigit() and cols.isdigit() and 1 <= int(rows) <= MAX_TILES and 1 <= int(cols) <= MAX_TILES
-        ):
+        rows_, x, cols_ = arg.partition("x")
+        rows, cols = natural(rows_), natural(cols_)
+        if not (x and rows is not None and cols is not None and 1 <= rows <= MAX_TILES and 1 <= cols <= MAX_TILES):
             raise ShapeError(f"--shape {spec!r}: the tiling after + must be RxC, each from 1 to {MAX_TILES}")
-        return validate(Shape(spec, np.tile(load_shape(base, mnist_dir).labeled, (int(rows), int(cols)))))
+        return validate(Shape(spec, np.tile(load_shape(base, mnist_dir).labeled, (rows, cols))))
     kind, _, arg = spec.partition(":")
     if not arg:
-        if not spec.isdigit() or int(spec) not in PAPER_SHAPES:
+        digit = natural(spec)
+        if digit not in PAPER_SHAPES:
             raise ShapeError(
                 f"--shape {spec!r}: expected a paper digit {sorted(PAPER_SHAPES)}, mnist:<index>, png:PATH or txt:PATH"
             )
-        labeled, name = _mnist(PAPER_SHAPES[int(spec)], None), spec
+        labeled, name = _mnist(PAPER_SHAPES[digit], None), spec
     elif kind == "mnist":
-        if not arg.isdigit():
+        index = natural(arg)
+        if index is None:
             raise ShapeError(f"--shape {spec!r}: the t10k index must be a non-negative integer")
-        labeled, name = _mnist(int(arg), mnist_dir), spec
+        labeled, name = _mnist(index, mnist_dir), spec
     elif kind == "png":
         labeled, name = _png(Path(arg)), spec
     elif kind == "txt":

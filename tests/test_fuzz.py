@@ -34,10 +34,10 @@ from virtual_agent.core import GradientLedger, VirtualAgentCore, WeightStore
 STEPS = 8
 RUN_S = 0.003  # the virtual seconds an undisturbed run of STEPS takes (3.5 ms): attacks fall within it
 SIDE = 2 * SirlConfig().sensing.radius + 1  # the candidate window of the default sensing radius
-# By then every agent has taken its first tick (at 0.4 ms with dc, 0.6 ms with sirl). Before
-# it, the world's token has just appeared, and an agent believes its next tick however far
-# ahead (checks.Clock.reopen): a lie on the world's key, which only the access-control
-# policy stops, so the harness sends no far-ahead tick/<id> before it.
+# By then every agent and the pheromone server have taken their first tick (at 0.4 ms with dc,
+# 0.6 ms with sirl). Before it, the world's token has just appeared, and each believes its next
+# tick however far ahead (checks.Clock.reopen): a lie on the world's keys, which only the
+# access-control policy stops, so the harness sends no far-ahead tick or tick/<id> before it.
 TICKED_S = 0.001
 
 bad_floats = st.sampled_from([math.nan, math.inf, -math.inf])
@@ -216,7 +216,7 @@ def run(method: str, seed: int, attacks=(), duplicate_token: float | None = None
     bus = swarm.bus
     assert bus.keys.base == HARNESS.keys.base  # the keys the forgeries are drawn on
     for at, (key, msg) in attacks:
-        if isinstance(msg, wire.AgentTick) and msg.step > STEPS:
+        if isinstance(msg, (wire.AgentTick, wire.Tick)) and msg.step > STEPS:
             at = max(at, TICKED_S)
         payload = msg if isinstance(msg, bytes) else wire.encode(msg)
         bus.at(at, lambda key=key, payload=payload: bus.inject(key, payload))

@@ -16,6 +16,7 @@ import pytest
 from PIL import Image
 
 from step.shapes import (
+    MAX_SIDE,
     PAPER_ORDER,
     PAPER_SHAPES,
     Shape,
@@ -154,6 +155,12 @@ def test_mnist_dir_real() -> None:
         ("mnist:-1", "non-negative integer"),
         ("mnist:x", "non-negative integer"),
         ("jpg:/x.jpg", "unknown kind 'jpg'"),
+        ("\u00b2", "expected a paper digit"),  # '²' passes str.isdigit, not int()
+        ("mnist:\u00b2", "non-negative integer"),
+        ("4@\u00b2", "the scale after @"),
+        ("4@\u0663", "the scale after @"),  # int() would read the Arabic-Indic 3
+        ("4+\u00b2x1", "the tiling after +"),
+        ("4@ 3", "the scale after @"),
     ],
 )
 def test_bad_specs(spec: str, words: str) -> None:
@@ -209,6 +216,30 @@ def test_png_shape(tmp_path: Path) -> None:
     rgb[2, 2] = 255
     Image.fromarray(rgb).save(tmp_path / "c.png")
     assert np.argwhere(load_shape(f"png:{tmp_path / 'c.png'}").labeled).tolist() == [[2, 2]]
+
+
+def test_png_16_bit_grey_is_scaled_and_a_transparent_pixel_is_free(tmp_path: Path) -> None:
+    deep = np.full((4, 5), 20000, np.uint16)  # 31 % grey: free, though convert("L") clips it to white
+    deep[1, 1], deep[2, 3], deep[3, 4] = 60000, 32896, 32895  # 128/255 of 65535 is 32896
+    Image.fromarray(deep).save(tmp_path / "d.png")
+    assert np.argwhere(load_shape(f"png:{tmp_path / 'd.png'}").labeled).tolist() == [[1, 1], [2, 3]]
+    rgba = np.zeros((4, 4, 4), np.uint8)
+    rgba[..., :3] = 255  # white everywhere, opaque only at (2, 1)
+    rgba[2, 1, 3] = 255
+    Image.fromarray(rgba, "RGBA").save(tmp_path / "a.png")
+    assert np.argwhere(load_shape(f"png:{tmp_path / 'a.png'}").labeled).tolist() == [[2, 1]]
+
+
+def test_a_huge_or_corrupt_image_is_refused_in_one_line(tmp_path: Path) -> None:
+    Image.new("1", (MAX_SIDE + 1, 3)).save(tmp_path / "wide.png")
+    with pytest.raises(ShapeError, match=f"a {MAX_SIDE + 1}x3 image; at most {MAX_SIDE}"):
+        load_shape(f"png:{tmp_path / 'wide.png'}")
+    Image.new("1", (20000, 20000)).save(tmp_path / "bomb.png")  # 48 kB, 400 M pixels
+    with pytest.raises(ShapeError, match="cannot read image .DecompressionBombError"):
+        load_shape(f"png:{tmp_path / 'bomb.png'}")
+    (tmp_path / "p.png").write_bytes("P6\n2 2\n\u00b2\n".encode())  # a PPM header PIL reads with int()
+    with pytest.raises(ShapeError, match="cannot read image .ValueError"):
+        load_shape(f"png:{tmp_path / 'p.png'}")
 
 
 def test_png_errors(tmp_path: Path) -> None:

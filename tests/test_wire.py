@@ -43,6 +43,12 @@ def test_keys_are_spatial_and_namespaced():
     assert wire.key_class(k.coord(3, 4)) == "coord" and wire.key_class(k.tick()) == "tick"
     assert k.agent_of_token(k.alive_agent(17, 4242)) == (17, 4242)
     assert k.agent_of_token("sirl/s1/alive/agent/x/1") is None
+    for odd in ("\u00b2", "\u0663", "1_0", " 7"):  # digits int() or isdigit alone would take
+        assert k.speaker(f"sirl/s1/intent/{odd}") is None and k.coord_cell(f"sirl/s1/coord/{odd}/1/2") is None
+        assert k.agent_of_token(f"sirl/s1/alive/agent/{odd}/1") is None and wire.role_of(f"agent-{odd}") == (
+            f"agent-{odd}",
+            None,
+        )
     with pytest.raises(ValueError):
         wire.Keys("a/b")
 
@@ -70,6 +76,32 @@ def test_garbage_is_dropped_and_counted(model):
         assert wire.decode(model, raw, "x", c) is None or model is wire.Empty
     assert c.table["x"][wire.DROPPED] >= len(GARBAGE) - 3
     assert c.table["x"][wire.RECV_MSGS] == len(GARBAGE) - (model is wire.Empty)
+
+
+def test_garbage_costs_a_receiver_little_whatever_its_size(caplog):
+    """A member's garbage on its own keys: refused unread past the class's size, msgpack's
+    counts bounded, one validation error named for a million, the reason one short line."""
+    intent = {"v": 1, "step": 0, "id": 5, "action": 0, "priority": 0.5}
+    nils = {
+        "v": 1,
+        "step": 0,
+        "id": 5,
+        "version": 0,
+        "acted": True,
+        "params": {"a": {"shape": [None] * 60_000, "data": b""}},
+    }
+    cases = [
+        (wire.Intent, msgpack.packb({**intent, "pad": "x" * wire.SMALL_BYTES}), "more than a Intent holds"),
+        (wire.Grad, msgpack.packb({str(i): 0 for i in range(70_000)}), "exceeds max_map_len"),  # 0.5 MB
+        (wire.Grad, msgpack.packb(nils), "params.a.shape: List should have at most 8 items"),
+        (wire.Grad, msgpack.packb({**nils, "params": {"a": {"shape": [None] * 10**6}}}), "exceeds max_array_len"),
+        (wire.Intent, msgpack.packb({k: [None] for k in "abcdefgh"}), "(and 11 more)"),  # 8 unknown fields, 4 missing
+    ]
+    for model, raw, words in cases:
+        caplog.clear()
+        assert wire.decode(model, raw, "x", wire.Counters("p")) is None
+        (line,) = [r.getMessage() for r in caplog.records]
+        assert words in line and len(line) < 400, line
 
 
 def test_messages_round_trip_with_versions():

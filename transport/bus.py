@@ -45,6 +45,7 @@ from transport.credentials import Identity
 log = logging.getLogger("sirl.bus")
 BLOCK = zenoh.CongestionControl.BLOCK
 CONNECT_TIMEOUT_S = 10.0  # how long a command line waits for its router by default
+CONNECT_TIMEOUT_MAX_S = 86400.0  # a day: beyond it a wait is a mistake (and zenoh cannot count it in ms)
 HOST = socket.gethostname()
 Tag = str | tuple[str, str]  # what an inbox item is for: a name, or drive's (kind, key)
 Item = tuple[Any, Any, Any, Any, Any]  # (tag, model, key class, payload, query) as a callback hands it over
@@ -61,7 +62,10 @@ class BusConfig(BaseModel):
     )
     swarm: str = Field("swarm", description="swarm name: the key namespace sirl/<swarm>/...")
     connect_timeout: float = Field(
-        CONNECT_TIMEOUT_S, ge=0, description="seconds to wait for the router before giving up (0: wait forever)"
+        CONNECT_TIMEOUT_S,
+        ge=0,
+        le=CONNECT_TIMEOUT_MAX_S,
+        description="seconds to wait for the router before giving up (0: wait forever)",
     )
     credentials: str | None = Field(
         None,

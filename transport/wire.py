@@ -15,14 +15,15 @@ import threading
 import time
 from collections import defaultdict
 from functools import cached_property
-from typing import Literal, TypeVar
+from typing import Annotated, ClassVar, Literal, TypeVar
 
 import msgpack
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from step import rng
 from step.config import SirlConfig
+from step.digits import natural
 from step.sessions import Kind, Phase
 from step.shapes import Shape
 
@@ -133,24 +134,22 @@ class Keys:
     def coord_cell(self, key: str) -> tuple[int, int] | None:
         """The cell of a coord key, None if it is not one."""
         parts = str(key)[len(self.base) + 1 :].split("/")
-        if len(parts) != 4 or parts[0] != "coord" or not (parts[1].isdigit() and parts[2].isdigit()):
+        if len(parts) != 4 or parts[0] != "coord":
             return None
-        return int(parts[1]), int(parts[2])
+        row, col = natural(parts[1]), natural(parts[2])
+        return None if row is None or col is None else (row, col)
 
     def speaker(self, key: str) -> int | None:
         """The agent id a per-agent key (coord, announce, intent, grad) is under, None if none."""
-        last = str(key).rsplit("/", 1)[-1]
-        return int(last) if last.isdigit() else None
+        return natural(str(key).rsplit("/", 1)[-1])
 
     def agent_of_token(self, key: str) -> tuple[int, int] | None:
         """(id, pid) of an agent liveliness key, None if it is not one."""
         parts = str(key).split("/")
         if len(parts) != 6 or "/".join(parts[:4]) != f"{self.base}/alive/agent":
             return None
-        try:
-            return int(parts[4]), int(parts[5])
-        except ValueError:
-            return None
+        agent, pid = natural(parts[4]), natural(parts[5])
+        return None if agent is None or pid is None else (agent, pid)
 
 
 def key_class(key: str) -> str:
@@ -161,9 +160,23 @@ def key_class(key: str) -> str:
 
 # ---------------------------------------------------------------- schemas
 
+SMALL_BYTES = 1 << 16  # priorities, intents, events, requests: tens of bytes
+SENSED_BYTES = 1 << 20  # an agent's tick and window: its sensing window's cells
+LARGE_BYTES = 1 << 26  # the swarm's info and ticks, weights and gradients, counters
+UNPACK_LIMITS = {  # msgpack's own defaults follow the payload's size: a 4 MB map holds 500,000 keys
+    "max_str_len": 1 << 16,
+    "max_array_len": 1 << 16,
+    "max_map_len": 1 << 16,
+    "max_bin_len": LARGE_BYTES,
+}
+
 
 class Message(BaseModel):
+    """A versioned schema of the wire. `max_bytes`: the largest payload `decode` reads as one,
+    refused unread beyond it, so that a member's garbage costs a receiver no more than that."""
+
     model_config = ConfigDict(extra="forbid", frozen=True)
+    max_bytes: ClassVar[int] = SMALL_BYTES
 
 
 def array_bytes(a: np.ndarray, dtype) -> bytes:
@@ -181,6 +194,7 @@ class Info(Message):
     change of target its shape is from (None: the run's first shape), which agents ask for
     when their tick names a newer one."""
 
+    max_bytes: ClassVar[int] = LARGE_BYTES
     v: Literal[2] = 2
     shape: str
     rows: int = Field(gt=0, le=4096)
@@ -254,6 +268,7 @@ class Tick(Message):
     labeled map the step is decided on, and its shape's name; docs/retarget.md): a receiver
     whose map differs takes it, so one lost tick delays nobody's change for more than a step."""
 
+    max_bytes: ClassVar[int] = LARGE_BYTES
     v: Literal[3] = 3
     step: int = Field(ge=0)
     ids: bytes  # int32, ascending
@@ -298,6 +313,7 @@ class Window(Message):
     candidate (`mask`, np.packbits of side x side) and their float32 values in order: most of
     a window is zeros (docs/scaling.md), and the values stay exact."""
 
+    max_bytes: ClassVar[int] = SENSED_BYTES
     v: Literal[3] = 3
     step: int = Field(ge=0)
     id: int = Field(ge=0)
@@ -349,6 +365,7 @@ class AgentTick(Message):
     step for its window and for a silent neighbour (a third of the world's step deadline,
     which grows with the swarm)."""
 
+    max_bytes: ClassVar[int] = SENSED_BYTES
     v: Literal[2] = 2
     step: int = Field(ge=0)
     id: int = Field(ge=0)
@@ -424,6 +441,7 @@ class MediumSnapshot(Message):
     """The pheromone map after the tick of `step`, float64 row-major: what a restarted
     pheromone server starts from (kept in its state directory, never sent on the bus)."""
 
+    max_bytes: ClassVar[int] = LARGE_BYTES
     v: Literal[1] = 1
     step: int = Field(ge=0)
     rows: int = Field(gt=0, le=4096)
@@ -440,7 +458,7 @@ class MediumSnapshot(Message):
 
 
 class Tensor(Message):
-    shape: list[int]
+    shape: list[Annotated[int, Field(ge=0)]] = Field(max_length=8)
     data: bytes  # float32, C order
 
     @model_validator(mode="after")
@@ -452,6 +470,7 @@ class Tensor(Message):
 class Weights(Message):
     """The virtual agent's parameters, versioned: broadcast on change, served to joiners."""
 
+    max_bytes: ClassVar[int] = LARGE_BYTES
     v: Literal[1] = 1
     version: int = Field(ge=0)
     params: dict[str, Tensor]
@@ -481,6 +500,7 @@ class Grad(Message):
     agent that did not act sends `acted` False and no tensors (the virtual agent averages over
     the agents that acted and steps every training step, as in process)."""
 
+    max_bytes: ClassVar[int] = LARGE_BYTES
     v: Literal[1] = 1
     step: int = Field(ge=0)
     id: int = Field(ge=0)
@@ -513,7 +533,7 @@ class AddRequest(Message):
 
 class Added(Message):
     v: Literal[1] = 1
-    ids: list[int]
+    ids: list[int] = Field(max_length=1000)  # AddRequest's bound
 
 
 class ShapeRequest(Message):
@@ -572,8 +592,8 @@ def role_of(process: str) -> tuple[str, int | None]:
     """(role, agent id) of a process by its node name: `agent-17` is ("agent", 17),
     `tap-launcher` the launcher, other `tap-*` observers (swarmctl, the load tap) are taps."""
     kind, _, rest = process.partition("-")
-    if kind == "agent" and rest.isdigit():
-        return "agent", int(rest)
+    if kind == "agent" and (agent := natural(rest)) is not None:
+        return "agent", agent
     if process == "tap-launcher":
         return "launcher", None
     return ("tap" if kind == "tap" else process), None
@@ -598,6 +618,7 @@ class Load(Message):
     """One process's counters: class -> [sent msgs, sent bytes, received msgs, received bytes,
     dropped]. v2: `refused`, the well-formed messages it refused, "class|sender|reason" -> count."""
 
+    max_bytes: ClassVar[int] = LARGE_BYTES
     v: Literal[2] = 2
     process: str
     counters: dict[str, list[int]]
@@ -672,15 +693,25 @@ class Counters:
         return Load(process=self.process, counters={k: list(v) for k, v in list(self.table.items())}, refused=refused)
 
 
+REASON_CHARS = 300  # of a dropped message's reason, as counted and logged
+
+
 def decode(model: type[M], raw: bytes | None, cls: str, counters: Counters) -> M | None:
     """The message in `raw`, or None (dropped, counted, logged) if it is not a valid `model`."""
     raw = raw or b""
     counters.received(cls, len(raw))
     try:
-        data = msgpack.unpackb(raw, raw=False)
+        if len(raw) > model.max_bytes:
+            raise ValueError(f"{len(raw)} bytes, more than a {model.__name__} holds ({model.max_bytes})")
+        data = msgpack.unpackb(raw, raw=False, **UNPACK_LIMITS)
         if not isinstance(data, dict):
             raise ValueError(f"payload is a {type(data).__name__}, not a map")
         return model.model_validate(data)
+    except ValidationError as exc:  # its text names every wrong item: garbage can hold millions
+        first = exc.errors()[0]
+        where = ".".join(map(str, first["loc"]))
+        more = f" (and {exc.error_count() - 1} more)" if exc.error_count() > 1 else ""
+        counters.dropped(cls, f"ValidationError: {where}: {first['msg']}{more}"[:REASON_CHARS])
     except Exception as exc:  # noqa: BLE001 - garbage of any kind is dropped, never raised
-        counters.dropped(cls, f"{type(exc).__name__}: {exc}")
-        return None
+        counters.dropped(cls, f"{type(exc).__name__}: {exc}"[:REASON_CHARS])
+    return None
