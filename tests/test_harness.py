@@ -24,6 +24,7 @@ from sim.training import Trainer
 from step.config import SirlConfig
 from step.shapes import Shape, load_shape
 from transport import events, wire
+from world.core import World
 
 
 def simulated(shape: Shape, method: str, seed: int, steps: int):
@@ -286,6 +287,35 @@ def test_a_restarted_pheromone_server_goes_on_from_its_saved_map():
     bus.run(lambda: False)  # the last tick reaches every subscriber
     restarted = bus.procs["pheromone_server"].core
     assert restarted.map is not None and restarted.map.step == 40  # it took every tick since
+
+
+@pytest.mark.parametrize("lie", [10**12, 2**64 - 1])
+def test_a_restarted_world_believes_no_announcement_from_after_its_last_step(lie):
+    """Agent 5's process replaced by one that announces, on agent 5's own key, a step far
+    ahead as the world restarts: believed, it took the swarm's clock there (the run jumped to
+    its end; past 2**63 the world died packing its tick, at every restart). Refused now, named."""
+    swarm = build(SMALL, "dc", 1, 40)
+    bus = swarm.bus
+    bus.run(lambda: len(swarm.tap.ticks) > 15)
+    bus.kill("agent-5")
+    bus.kill("world")
+
+    def restart_and_lie() -> None:
+        swarm.restart("world")
+        bus.inject(bus.keys.announce(5), wire.encode(wire.Announce(id=5, step=lie, row=0, col=0)))
+
+    bus.at(bus.now + 0.3, restart_and_lie)
+    rec = swarm.run(timeout=bus.now + 60)
+    steps = [t.step for t in rec.ticks]
+    assert rec.done and steps[-1] == 40 and steps == list(range(steps[0], 41))
+    assert bus.procs["world"].counters.refused == {f"announce|5|step {lie} is after the world's last": 1}
+
+
+def test_with_no_saved_clock_a_restarted_world_believes_the_median_announcement_and_the_step_after():
+    said = {1: (15, (0, 0)), 2: (15, (0, 1)), 3: (14, (0, 2)), 4: (10**12, (0, 3)), 5: (16, (0, 4))}
+    assert sorted(World.credible(said)) == [1, 2, 3, 5]
+    assert sorted(World.credible(said, clock=14)) == [1, 2, 3]  # the saved clock rules when there is one
+    assert World.credible({}) == {}
 
 
 class WeightsSeen:

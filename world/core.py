@@ -144,6 +144,18 @@ class World:
     def ready_to_start(self) -> bool:
         return set(range(self.agents)) <= self.waiting
 
+    @staticmethod
+    def credible(
+        cells: dict[int, tuple[int, tuple[int, int]]], clock: int = -1
+    ) -> dict[int, tuple[int, tuple[int, int]]]:
+        """The announcements a restarted world may believe: none from after the step it saved
+        (`clock`: the last step it published; the next one, if it died between publishing and
+        saving), or, with nothing saved, none more than a step after the median announcement.
+        An agent speaks only for itself, but a step far ahead would move the whole swarm's clock."""
+        steps = sorted(step for step, _ in cells.values())
+        newest = clock + 1 if clock >= 0 else steps[len(steps) // 2] + 1 if steps else -1
+        return {agent: said for agent, said in cells.items() if said[0] <= newest}
+
     def resume(self, cells: dict[int, tuple[int, tuple[int, int]]], clock: int = -1) -> None:
         """A restarted world takes over from the members' own cells (agent -> (step of its last
         tick, cell)) and its clock goes on after the newest step (or the step it saved, `clock`,
@@ -483,8 +495,14 @@ class WorldCore:
         return [events.Disarm(_going(agent)), *([] if ev is None else [events.Put(self.keys.event(ev.kind), ev)])]
 
     def _resume(self) -> list[events.Effect]:
-        self.world.resume(self.announced, self.clock)
-        return [events.Disarm("gather"), *self._publish()]
+        believed = World.credible(self.announced, self.clock)
+        drops: list[events.Effect] = [
+            events.Drop("announce", f"step {step} is after the world's last", agent)
+            for agent, (step, _) in sorted(self.announced.items())
+            if agent not in believed
+        ]
+        self.world.resume(believed, self.clock)
+        return [*drops, events.Disarm("gather"), *self._publish()]
 
     def _publish(self) -> list[events.Effect]:
         """The next tick and its events; after a learn-only tick (nobody acts), the one after it at once."""
