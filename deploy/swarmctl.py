@@ -21,7 +21,6 @@ import os
 import sys
 import time
 
-import zenoh
 from pydantic import ValidationError
 
 from transport import bus, cli, wire
@@ -43,13 +42,10 @@ def processes(node: bus.Node, timeout: float = PS_TIMEOUT_S) -> list[dict]:
     """Every process of the swarm that answers on `proc/*` (this one left out), and every agent
     whose token is up but that did not answer (state `silent`), sorted by role, then id."""
     out = []
-    for reply in node.session.get(
-        node.keys.proc_all(), timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE
-    ):  # no consolidation: two processes of one name (taps, routers) both answer
-        if reply.ok is None:
-            continue
-        m = wire.decode(wire.Proc, reply.ok.payload.to_bytes(), "proc", node.counters)
-        if m is not None and not (m.pid == os.getpid() and m.host == bus.HOST):
+    for key, m in node.answers(node.keys.proc_all(), wire.Empty(), wire.Proc, timeout=timeout, every=True):
+        if key != node.keys.proc(m.process):  # a process may speak for itself only
+            node.counters.dropped("proc", f"an answer for {m.process[:64]!r}", key.rsplit("/", 1)[-1])
+        elif not (m.pid == os.getpid() and m.host == bus.HOST):
             out.append(m.model_dump(exclude={"v"}))
     answered = {(p["id"], p["pid"]) for p in out if p["role"] == "agent"}
     for agent, pid in alive(node):

@@ -26,12 +26,12 @@ import pytest
 import zenoh
 from small import SMALL_TEXT as SMALL
 
-from deploy import run_swarm
+from deploy import load, run_swarm, swarmctl
 from sim.methods import make_policy
 from sim.simulator import Simulator
 from step.config import SirlConfig
 from step.shapes import load_shape
-from transport import bus
+from transport import bus, wire
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
@@ -406,3 +406,24 @@ def test_agents_asked_for_are_forked_only_as_joiners_make_room():
                 time.sleep(0.02)
             token.undeclare()
         assert handed == [7] and not joining.waiting and joining.due() == []
+
+
+def test_an_answer_on_load_or_proc_counts_only_for_the_process_whose_key_it_came_on():
+    """The access-control policy lets agent 30 answer on its own load/ and proc/ keys only, but
+    what it answers named any process: the launcher's report then showed the virtual agent
+    refusing 777 NaN gradients, and swarmctl ps a world of pid 1. Each answer now counts for the
+    process its key names, or not at all."""
+    endpoint = f"tcp/127.0.0.1:{bus.free_port()}"
+    with zenoh.open(bus.router_config([endpoint])) as router, zenoh.open(bus.client_config(endpoint, 10)) as liar:
+        keys = wire.Keys("answers")
+        forged_load = wire.Load(process="virtual_agent", counters={}, refused={"grad|12|NaN or infinite values": 777})
+        forged_proc = wire.Proc(process="world", role="world", pid=1, host="h", started=0.0, seen=0.0)
+        for key, msg in ((keys.load("agent-30"), forged_load), (keys.proc("agent-30"), forged_proc)):
+            liar.declare_queryable(key, lambda q, key=key, msg=msg: q.reply(key, wire.encode(msg)))
+        tap = bus.Node("tap-launcher", "answers", session=router)
+        loads, procs = load.collect(tap, timeout=2.0), swarmctl.processes(tap, timeout=2.0)
+        assert "virtual_agent" not in {m.process for m in loads} and "world" not in {p["process"] for p in procs}
+        assert tap.counters.refused == {
+            "load|agent-30|an answer for 'virtual_agent'": 1,
+            "proc|agent-30|an answer for 'world'": 1,
+        }

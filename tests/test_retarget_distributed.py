@@ -4,15 +4,19 @@ moves as the simulator across the change, step for step (tests/test_distributed.
 
 from __future__ import annotations
 
+import os
 import re
+import signal
 
 import numpy as np
 import pytest
 from test_distributed import frames_of, swarm  # noqa: F401 - the fixture
+from test_faults_live import pids, restarted
 from test_retarget import SEVEN
 
 from sim.methods import make_policy
 from sim.simulator import Simulator
+from step import rules
 from step.config import SirlConfig
 from step.retarget import Change
 from step.shapes import load_shape
@@ -66,6 +70,27 @@ def test_a_live_change_equals_the_simulator(swarm, tmp_path):  # noqa: F811
         np.testing.assert_array_equal(f, traj.frames[0, t], err_msg=f"step {t} (change at {step})")
     assert report["changes"] == [{"step": step, "shape": seven, "cells": 14}]
     assert any(e["kind"] == "retarget" and e["at"] == step for e in report["timeline"])
+
+
+def test_a_restarted_world_keeps_a_live_change(swarm, tmp_path):  # noqa: F811
+    """The world saves a live change (and its clock) in its state directory: killed after it,
+    the restarted world scores the new target. Before, a world process saved nothing, and its
+    successor scored the old shape while the agents formed the new one."""
+    seven = seven_file(tmp_path)
+    s = swarm(100000, "--record", "--seed", "3", every=5)
+    s.wait_step(10)
+    m = re.match(r"target \S+ \(14 cells\) from step (\d+)", said := s.ctl("shape", seven))
+    assert m is not None, said
+    s.wait_step(int(m.group(1)) + 5)
+    killed = pids(s)["world", None]
+    os.kill(killed, signal.SIGKILL)
+    restarted(s, "world", killed, 30)
+    s.wait_step(s.step + 10, timeout=60)
+    report = s.interrupt(snapshot=False)
+    assert report["restarts"]["world"] == 1
+    final = np.array([p[1:] for p in report["final_positions"]])[None]  # the last tick's: its SI scores them
+    seven_si = rules.similarity(SEVEN.labeled, final, np.ones(final.shape[:2], bool))[0]
+    assert report["final_si"] == pytest.approx(seven_si, abs=1e-4), (report["final_si"], seven_si)
 
 
 def test_a_change_onto_another_grid_is_refused(swarm, tmp_path):  # noqa: F811

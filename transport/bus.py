@@ -500,15 +500,26 @@ class Node:
 
     def get(self, key: str, msg: wire.Message, model: type[M], timeout: float = 5.0) -> list[M]:
         """Every valid reply to a query on `key` carrying `msg`."""
+        return [m for _, m in self.answers(key, msg, model, timeout)]
+
+    def answers(
+        self, key: str, msg: wire.Message, model: type[M], timeout: float = 5.0, every: bool = False
+    ) -> list[tuple[str, M]]:
+        """Every valid reply to a query on `key` carrying `msg`, with the key it answered on
+        (the access-control policy lets each process answer on its own keys only); `every`: no
+        consolidation, so that two processes of one name (taps, routers) both answer."""
         payload = wire.encode(msg)
         cls = wire.key_class(key)
         self.counters.sent(cls, len(payload))
+        mode = zenoh.ConsolidationMode.NONE if every else zenoh.ConsolidationMode.AUTO
         out = []
-        for reply in self.session.get(key, payload=payload, timeout=timeout, congestion_control=BLOCK):
+        for reply in self.session.get(
+            key, payload=payload, timeout=timeout, congestion_control=BLOCK, consolidation=mode
+        ):
             if reply.ok is not None:
                 m = wire.decode(model, reply.ok.payload.to_bytes(), cls, self.counters)
                 if m is not None:
-                    out.append(m)
+                    out.append((str(reply.ok.key_expr), m))
         return out
 
     def get_until(

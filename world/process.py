@@ -80,6 +80,11 @@ def load_plan(cfg: WorldConfig, sirl: SirlConfig, labeled: np.ndarray, agents: i
     return Plan(samples, sessions(VARIANTS[cfg.train], cfg.rounds), cfg.seed, sirl.train.t_max)
 
 
+def state_dir(cfg: WorldConfig) -> Path | None:
+    """Where the world keeps its clock and a live change of target (a restart reads them)."""
+    return Path(cfg.state_dir) if cfg.state_dir else None
+
+
 def make_core(cfg: WorldConfig, keys: wire.Keys) -> WorldCore:
     shape = load_shape(cfg.shape, cfg.mnist_dir)
     sirl = SirlConfig.load(cfg.config)
@@ -90,7 +95,7 @@ def make_core(cfg: WorldConfig, keys: wire.Keys) -> WorldCore:
         raise ValueError("--then: a training run keeps its shape")
     world = World(shape.labeled, cfg.seed, agents, cfg.steps, plan, cfg.evict_after, then)
     info = wire.Info.of(shape, cfg.seed, agents, cfg.steps, sirl)
-    state = Path(cfg.state_dir) if cfg.state_dir else None
+    state = state_dir(cfg)
     clock, target = (
         (state / name).read_bytes() if state and (state / name).is_file() else None for name in ("clock", "target")
     )
@@ -105,4 +110,4 @@ def main(argv: list[str] | None = None) -> int:
         core = make_core(cfg, wire.Keys(cfg.swarm))
     except (ShapeError, ConfigError, ValueError) as exc:
         cli.fail(str(exc))
-    return bus.run_node("world", cfg, lambda node: bus.drive(node, core))
+    return bus.run_node("world", cfg, lambda node: bus.drive(node, core, state_dir(cfg)))
