@@ -26,6 +26,7 @@ from __future__ import annotations
 import collections
 import contextlib
 import json
+import math
 import multiprocessing
 import multiprocessing.connection
 import multiprocessing.forkserver
@@ -145,13 +146,14 @@ class Joining:
         with self.changed:
             self.pending[agent] = (time.monotonic(), proc)
 
-    def wait_for_room(self) -> None:
-        """Until fewer than `limit` agents are joining."""
+    def wait_for_room(self, timeout: float | None = None) -> None:
+        """Until fewer than `limit` agents are joining, or `timeout` seconds have passed."""
+        end = math.inf if timeout is None else time.monotonic() + timeout
         with self.changed:
-            while self._room() <= 0:
+            while self._room() <= 0 and (left := end - time.monotonic()) > 0:
                 oldest = min(t for t, _ in self.pending.values())
                 wait = max(0.0, oldest + JOIN_WAIT_S - time.monotonic())
-                self.changed.wait(min(SUPERVISE_S, wait))  # an exit notifies nobody
+                self.changed.wait(min(SUPERVISE_S, wait, left))  # an exit notifies nobody
 
     def _room(self) -> int:
         now = time.monotonic()
@@ -646,9 +648,11 @@ class Launcher:
         va = ["--method", cfg.method.lower()] + (["--checkpoint", str(prep.checkpoint)] if prep.checkpoint else [])
         self.children.start("virtual_agent", SERVICES["virtual_agent"], va)
         self.joining.ask(sorted(set(range(prep.agents)) - cfg.remote_ids))
-        while self.joining.waiting:
-            self.joining.wait_for_room()
-            self.fork_waiting()
+        while self.joining.waiting:  # forked as joiners make room; meanwhile a death is seen, swarmctl answered
+            self.joining.wait_for_room(SUPERVISE_S)
+            while (item := self.node.recv(timeout=0)) is not None:
+                self.tend(item)
+            self.tend(None)
 
     def fork_waiting(self) -> None:
         """Fork as many of the agents asked for as there is room for among the joiners (Joining)."""
@@ -680,19 +684,7 @@ class Launcher:
         try:
             with self.live or contextlib.nullcontext():
                 while not self.run.done:
-                    item = self.node.recv(timeout=JOIN_POLL_S if self.joining.waiting else SUPERVISE_S)
-                    if time.monotonic() - self.supervised >= SUPERVISE_S:
-                        self.supervise()
-                    self.fork_waiting()
-                    if item is not None and item[0] == "add":
-                        self.on_add(*item[1])
-                    elif item is not None and item[0] == "shape":
-                        self.on_shape(*item[1])
-                    elif item is not None and item[0] == "event":
-                        ev = item[1]
-                        self.note(ev.kind, id=ev.id, at=ev.step, cell=[ev.row, ev.col])
-                    elif item is not None:
-                        self.on_tick(item[1])
+                    self.tend(self.node.recv(timeout=JOIN_POLL_S if self.joining.waiting else SUPERVISE_S))
         finally:  # rich ends its last frame without a newline where the output is not a terminal
             if self.live is not None and not self.console.is_terminal:
                 self.console.print()
@@ -700,6 +692,22 @@ class Launcher:
             restarted = self.budgets["virtual_agent"].total > 0
             self.run.training["weights_version"] = final_weights(self.node, self.run.training["updates"], restarted)
         self.book.update(load.collect(self.node), self.run.agent_steps)
+
+    def tend(self, item) -> None:
+        """One look after the run: the children (every SUPERVISE_S), the agents waiting to be
+        forked, and `item` from the inbox, if any: a tick, an event, or a swarmctl request."""
+        if time.monotonic() - self.supervised >= SUPERVISE_S:
+            self.supervise()
+        self.fork_waiting()
+        if item is not None and item[0] == "add":
+            self.on_add(*item[1])
+        elif item is not None and item[0] == "shape":
+            self.on_shape(*item[1])
+        elif item is not None and item[0] == "event":
+            ev = item[1]
+            self.note(ev.kind, id=ev.id, at=ev.step, cell=[ev.row, ev.col])
+        elif item is not None:
+            self.on_tick(item[1])
 
     def note_exits(self) -> list[tuple[str, multiprocessing.Process]]:
         """Every child that ended since the last look, noted in the timeline."""

@@ -13,6 +13,8 @@ import time
 import pytest
 from test_distributed import PY, ROOT, swarm  # noqa: F401 - the fixture
 
+from deploy import run_swarm
+
 BLOCKED_TAP = """
 import sys, threading, time
 from transport import bus
@@ -34,6 +36,24 @@ def restarted(s, service: str, killed: int, timeout: float) -> None:
     while pids(s).get((service, None)) in (None, killed):
         assert time.monotonic() < deadline and s.proc.poll() is None, f"{service} not restarted within {timeout} s"
         time.sleep(0.2)
+
+
+def descendant(pid: int, title: str) -> int | None:
+    """The pid of a process titled `title` whose parent or grandparent (the forkserver) is `pid`."""
+    parents = {}
+    for entry in os.listdir("/proc"):
+        try:
+            parents[int(entry)] = int(open(f"/proc/{entry}/stat").read().rsplit(")", 1)[1].split()[1])
+        except (ValueError, OSError):
+            continue
+    for child, parent in parents.items():
+        try:
+            named = open(f"/proc/{child}/cmdline", "rb").read().split(b"\0")[0].decode(errors="replace") == title
+        except OSError:
+            continue
+        if named and pid in (parent, parents.get(parent)):
+            return child
+    return None
 
 
 def one_agent_per_cell(report: dict) -> bool:
@@ -61,6 +81,25 @@ def test_a_killed_service_is_restarted_and_the_swarm_goes_on(swarm, service):  #
     assert report["restarts"][service] == 1 and one_agent_per_cell(report)
     ids = [sorted(i for i, _, _ in step) for step in report["positions"]]
     assert ids[-1] == list(range(18))  # nobody forgotten, nobody twice
+
+
+@pytest.mark.parametrize("service", ["world", "virtual_agent"])
+def test_a_service_killed_during_the_start_up_is_restarted_at_once(swarm, service):  # noqa: F811
+    """Killed while the agents are forked: the launcher supervised only once they all were, so
+    each batch of joiners waited JOIN_WAIT_S for the swarm's info (or weights) first, and
+    swarmctl went unanswered meanwhile."""
+    s = swarm(100000, "--record", "--method", "sirl", every=5)  # a sirl agent needs both to join
+    while (killed := descendant(s.proc.pid, f"sirl-{service}")) is None:  # swarmctl ps would come too late
+        assert s.proc.poll() is None
+        time.sleep(0.01)
+    os.kill(killed, signal.SIGKILL)
+    t0 = time.monotonic()
+    assert s.ctl("add", "1").startswith("added 18")
+    restarted(s, service, killed, 30)
+    assert time.monotonic() - t0 < run_swarm.JOIN_WAIT_S / 2  # before: after JOIN_WAIT_S for each batch of joiners
+    s.wait_step(10, timeout=60)
+    report = s.interrupt(snapshot=False)
+    assert report["restarts"][service] == 1 and report["final_agents"] == 19
 
 
 def test_a_death_just_before_ctrl_c_is_in_the_report(swarm):  # noqa: F811
