@@ -263,16 +263,33 @@ def test_federal_takes_owed_gradients_only_and_updates_when_all_are_in(tmp_path)
     assert fed.grad(wire.Grad.of(4, 0, 0, {"policy.0.bias": torch.ones(3)})) is not None  # wrong shape
     assert fed.grad(wire.Grad.of(4, 0, 0, ones)) is None
     assert fed.grad(wire.Grad.of(4, 0, 0, ones)) is not None  # twice
-    assert fed.grad(wire.Grad.of(4, 1, 0, {"v_b.0.bias": torch.ones(64)})) is not None  # other modules
-    assert fed.grad(wire.Grad.of(4, 1, 0, None)) is None  # did not act
-    assert fed.ready() == []  # agent 2 still owes
-    fed.leave(2)
+    assert fed.grad(wire.Grad.of(4, 0, 0, {})) is not None  # acted, and no tensor
+    assert fed.grad(wire.Grad.of(4, 1, 0, {"v_b.0.bias": torch.ones(64)})) is None  # other modules: see ready()
+    assert fed.grad(wire.Grad.of(4, 2, 0, None)) is None  # did not act
     before = {k: v.clone() for k, v in store.va.params.items()}
-    (weights,) = fed.ready()
-    assert weights.version == 1 and fed.owed == {}
+    (weights,), odd = fed.ready()  # one against one: the larger set (agent 0's) is the step's
+    assert weights.version == 1 and fed.owed == {} and odd == [1]
     for k, v in store.va.params.items():  # the mean over the agent that acted: lr * 1 on policy
         expect = before[k] - store.cfg.train.lr if k in ones else before[k]
         torch.testing.assert_close(v, expect)
+
+
+def test_the_first_gradient_of_a_step_does_not_set_its_parameters_for_the_others():
+    """Agent 0 sends first a gradient of one parameter: the honest ones of agents 1 and 2, of
+    every parameter, were refused for differing from it, and the update was agent 0's alone."""
+    unclipped = SirlConfig().train.model_copy(update={"max_grad_norm": None})
+    store = WeightStore(SirlConfig(train=unclipped), "sirl", 0, None)
+    fed = GradientLedger(store)
+    ids, pos = wire.array_bytes([0, 1, 2], wire.IDS), wire.array_bytes([[1, 1], [1, 2], [1, 3]], wire.POS)
+    fed.tick(wire.Tick(step=4, ids=ids, pos=pos, session=wire.Session(kind="behavior", phase="act", round=0, seed=1)))
+    every = {k: torch.ones_like(v) for k, v in store.va.params.items()}
+    one = dict(list(every.items())[:1])
+    assert all(fed.grad(wire.Grad.of(4, agent, 0, g)) is None for agent, g in [(0, one), (1, every), (2, every)])
+    before = {k: v.clone() for k, v in store.va.params.items()}
+    (weights,), odd = fed.ready()
+    assert odd == [0] and weights.version == 1
+    for k, v in store.va.params.items():  # the mean of agents 1 and 2: lr * 1 everywhere
+        torch.testing.assert_close(v, before[k] - store.cfg.train.lr)
 
 
 def test_an_agent_back_from_a_cut_believes_the_first_tick_after_the_world_s_token():

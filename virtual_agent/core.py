@@ -19,6 +19,7 @@ online updates step for step. Target nets are copied when a round starts, as in 
 
 from __future__ import annotations
 
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -126,9 +127,8 @@ class GradientLedger:
             return "a parameter that does not fit the nets"
         if not all(np.isfinite(np.frombuffer(t.data, np.float32)).all() for t in g.params.values()):
             return "NaN or infinite values"
-        others = next(iter(self.grads[step].values()), None)
-        if g.acted and (not g.params or (others is not None and set(others) != set(g.params))):
-            return "parameters that differ from the other agents'"
+        if g.acted and not g.params:
+            return "no tensors from an agent that acted"
         self.owed[step].discard(g.id)
         if g.acted:
             self.grads[step][g.id] = g.tensors()
@@ -140,9 +140,11 @@ class GradientLedger:
         late, self.owed[step] = sorted(self.owed[step]), set()
         return step, late
 
-    def ready(self) -> list[wire.Weights]:
-        """The updates of every step whose gradients are all in, oldest first."""
-        out = []
+    def ready(self) -> tuple[list[wire.Weights], list[int]]:
+        """The updates of every step whose gradients are all in, oldest first, and the agents
+        whose gradient was refused in them for holding other parameters than most agents' (one
+        step's loss gives every agent the same ones: whoever came first must not set them)."""
+        out, odd = [], []
         while self.owed and not self.owed[min(self.owed)]:
             step = min(self.owed)
             del self.owed[step]
@@ -151,9 +153,12 @@ class GradientLedger:
                 self.store.sync_targets()
                 self.synced = round
             grads = self.grads.pop(step)  # by agent id: the same sum whatever order they came in
-            out.append(self.store.update([grads[i] for i in sorted(grads)], round))
+            names = Counter(frozenset(g) for g in grads.values())
+            most = max(names, key=lambda n: (names[n], len(n), sorted(n)), default=frozenset())
+            odd += sorted(i for i, g in grads.items() if frozenset(g) != most)
+            out.append(self.store.update([grads[i] for i in sorted(grads) if frozenset(grads[i]) == most], round))
             self.updates += 1
-        return out
+        return out, odd
 
 
 class VirtualAgentCore:
@@ -204,7 +209,9 @@ class VirtualAgentCore:
                 self.timed = None
                 out += [events.Drop("grad", "no gradient in time", agent) for agent in late]
         if self.ledger is not None:
-            for weights in self.ledger.ready():
+            updates, odd = self.ledger.ready()
+            out += [events.Drop("grad", "parameters that differ from most agents'", agent) for agent in odd]
+            for weights in updates:
                 self.latest = weights
                 out.append(events.Put(k.weights(), weights))
             out += self._deadline()
