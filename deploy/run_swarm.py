@@ -543,7 +543,7 @@ def prepare(cfg: RunConfig, console: Console) -> Prepared:
         )
     if cfg.then and cfg.train:
         raise ShapeError("--then: a training run keeps its shape")
-    retarget.schedule(shape, [cfg.then] if cfg.then else [], cfg.steps, cfg.mnist_dir)
+    retarget.schedule(shape, cfg.then, cfg.steps, cfg.mnist_dir)
     creds = secure(cfg, agents)
     if cfg.connect:
         reach(cfg)
@@ -637,7 +637,7 @@ class Launcher:
         world = ["--shape", cfg.shape, "--seed", str(cfg.seed), "--steps", str(cfg.steps), "--agents", str(prep.agents)]
         world += ["--mnist-dir", cfg.mnist_dir] if cfg.mnist_dir else []
         world += ["--config", cfg.config] if cfg.config else []
-        world += ["--then", cfg.then] if cfg.then else []
+        world += [arg for then in cfg.then for arg in ("--then", then)]
         world += ["--state-dir", str(self.state / "world"), "--deadline-per-agent", f"{deadline_per_agent():g}"]
         if cfg.train:
             world += ["--train", cfg.method.lower(), "--rounds", str(cfg.rounds), "--samples", str(prep.samples)]

@@ -13,6 +13,7 @@ from small import SMALL
 from test_harness import assert_same_run
 
 from deploy import evaluate
+from deploy.run_swarm import RunConfig
 from harness.swarm import Retargeter, build, formation
 from sim.methods import make_policy
 from sim.simulator import Simulator
@@ -20,7 +21,8 @@ from step import medium, retarget, rules
 from step.config import SirlConfig
 from step.retarget import Change
 from step.shapes import Shape, ShapeError
-from transport import checks, wire
+from transport import bus, checks, wire
+from world.process import WorldConfig, make_core
 
 # a 10 x 10 "7": 14 cells, fewer than SMALL's 18, partly on SMALL's cells
 SEVEN = Shape(
@@ -62,6 +64,16 @@ def test_the_schedule_is_checked():
         retarget.schedule(retarget.parse("4@1").shape, ["1@40"], 40)
     got = retarget.schedule(retarget.parse("4@1").shape, ["1@20,mnist:0@30", "6@35"], 40)
     assert [(c.step, c.shape.name) for c in got] == [(20, "1"), (30, "mnist:0"), (35, "6")]
+
+
+def test_repeated_then_options_all_count_in_run_swarm_and_the_world():
+    """docs/retarget.md: several changes comma-separated or in repeated options; run_swarm and
+    the world kept only the last repeated one, where evaluate took them all."""
+    cfg = bus.parse_config(RunConfig, ["--shape", "1", "--then", "4@5", "--then", "0@10,2@15"], "run_swarm", "")
+    assert cfg.then == ["4@5", "0@10,2@15"]
+    world = bus.parse_config(WorldConfig, ["--shape", "1", "--then", "4@5", "--then", "0@10,2@15"], "world", "")
+    changes = make_core(world, wire.Keys("t")).world.changes
+    assert [(step, name) for step, (_, name) in sorted(changes.items())] == [(5, "4"), (10, "0"), (15, "2")]
 
 
 def test_the_simulator_restarts_the_medium_and_scores_the_new_target():

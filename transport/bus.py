@@ -30,6 +30,7 @@ import sys
 import tempfile
 import threading
 import time
+import typing
 from collections import deque
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -710,6 +711,8 @@ def parse_config(model: type[C], argv: list[str] | None, prog: str, doc: str) ->
         flag = "--" + name.replace("_", "-")
         if field.annotation is bool:
             ap.add_argument(flag, action="store_true", help=field.description)
+        elif typing.get_origin(field.annotation) is list:  # repeatable
+            ap.add_argument(flag, action="append", default=None, help=f"{field.description or ''} (repeatable)")
         else:
             default = None if field.is_required() else field.default
             ap.add_argument(

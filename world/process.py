@@ -28,8 +28,9 @@ class SwarmSpec(bus.BusConfig):
     steps: int = Field(400, ge=1, le=STEPS_MAX, description="steps to run")
     agents: int | None = Field(None, ge=1, description="initial swarm size (default: the shape's cells)")
     config: str | None = Field(None, description="JSON file overriding step.config.SirlConfig")
-    then: str | None = Field(
-        None, description="changes of target, SHAPE@STEP[,SHAPE@STEP...]: the shape from that step on (same grid)"
+    then: list[str] = Field(
+        [],
+        description="changes of target, SHAPE@STEP[,SHAPE@STEP...], repeatable: the shape from that step on (same grid)",
     )
 
 
@@ -90,7 +91,7 @@ def make_core(cfg: WorldConfig, keys: wire.Keys) -> WorldCore:
     sirl = SirlConfig.load(cfg.config)
     agents = swarm_size(cfg, shape)
     plan = load_plan(cfg, sirl, shape.labeled, agents) if cfg.train else None
-    then = retarget.schedule(shape, [cfg.then] if cfg.then else [], cfg.steps, cfg.mnist_dir)
+    then = retarget.schedule(shape, cfg.then, cfg.steps, cfg.mnist_dir)
     if then and plan is not None:
         raise ValueError("--then: a training run keeps its shape")
     world = World(shape.labeled, cfg.seed, agents, cfg.steps, plan, cfg.evict_after, then)
