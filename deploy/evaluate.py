@@ -176,13 +176,13 @@ def main(argv: list[str] | None = None) -> int:
         make_policy(args.method, args.checkpoint, cfg)
         steps = args.steps or cfg.steps
         then = retarget.schedule(shape, args.then, steps, args.mnist_dir)
-        outputs = {"--json": Path(args.json).parent if args.json else None, "--plot": args.plot}
-        for option, folder in outputs.items():  # refused before the runs, not after them
-            try:
-                if folder:
-                    Path(folder).mkdir(parents=True, exist_ok=True)
-            except OSError as exc:
-                raise ValueError(f"{option}: {exc}") from None
+        if args.json:  # refused before the runs, not after them
+            cli.writable(args.json, "--json")
+        try:
+            if args.plot:
+                Path(args.plot).mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ValueError(f"--plot {args.plot}: {exc.strerror}") from None
         t0 = time.perf_counter()
         report = evaluate(args.method, shape, args.runs, steps, args.seed, cfg, args.checkpoint, then)
         wall = time.perf_counter() - t0

@@ -65,6 +65,10 @@ def configure(args) -> SirlConfig:
 def train(args, console: Console) -> Path:
     cfg = configure(args)
     out = Path(args.out)
+    try:  # refused before any work, not after the sample set
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"--out {out}: {exc.strerror} (a directory for log.jsonl and checkpoint.pt)") from None
     ckpt, log_path = out / "checkpoint.pt", out / "log.jsonl"
     resumed = checkpoint.resume(ckpt, args.method, cfg, args.seed) if args.resume else None  # before any work
     samples = sample_set.ensure(args.samples, cfg, "4", console.print)
@@ -76,7 +80,6 @@ def train(args, console: Console) -> Path:
         kept = [ln for ln in log_path.read_text().splitlines() if json.loads(ln)["round"] < trainer.round]
         log_path.write_text("".join(ln + "\n" for ln in kept))
     else:
-        out.mkdir(parents=True, exist_ok=True)
         log_path.write_text("")
     command = "python -m deploy.train " + shlex.join(sys.argv[1:])
     start, rounds = time.perf_counter(), cfg.train.rounds

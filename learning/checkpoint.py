@@ -91,7 +91,7 @@ def read(path: str | Path) -> dict:
         raise CheckpointError(f"checkpoint {path}: not a SIRL checkpoint (missing {', '.join(missing)})")
     if data["format"] != FORMAT:
         raise CheckpointError(f"checkpoint {path}: format {data['format']}, this version reads {FORMAT}")
-    if data["method"] not in VARIANTS:
+    if not isinstance(data["method"], str) or data["method"] not in VARIANTS:
         raise CheckpointError(f"checkpoint {path}: unknown method {data['method']!r}")
     try:
         data["config"] = SirlConfig.model_validate(json.loads(data["config"]))
@@ -126,7 +126,7 @@ def restore(path: str | Path, method: str | None = None, deployed: bool = True) 
                 raise KeyError(f"the weight average does not fit at {wrong[0]!r}")
         if deployed and average["count"]:
             brain.load_trainable(average["params"])
-    except (RuntimeError, KeyError) as exc:
+    except (RuntimeError, KeyError, TypeError, AttributeError, ValueError) as exc:  # a dict of anything in `brain`
         raise CheckpointError(
             f"checkpoint {path}: nets do not fit {variant.name} with {data['config'].net} ({_one_line(exc)})"
         ) from exc

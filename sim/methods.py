@@ -70,7 +70,9 @@ class Method:
                 raise MethodError(f"--method {self.name}: a {self.kind} method takes no --checkpoint")
             assert self.make is not None  # __post_init__: any method but a learned one has a make
             return self.make()
-        path = checkpoint_path or self.checkpoint
+        if checkpoint_path is not None and not str(checkpoint_path).strip():
+            raise MethodError(f"--method {self.name}: --checkpoint is an empty path")
+        path = self.checkpoint if checkpoint_path is None else checkpoint_path
         if path is None:
             raise MethodError(
                 f"--method {self.name}: no bundled checkpoint; train one (python -m deploy.train "

@@ -113,6 +113,8 @@ class SirlConfig(_Strict):
             data = json.loads(Path(path).read_text())
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise ConfigError(f"config {path}: {exc}") from exc
+        except RecursionError:
+            raise ConfigError(f"config {path}: nested too deep to be a config") from None
         try:
             return cls.model_validate(data)
         except ValidationError as exc:  # one line per config, one clause per wrong field

@@ -12,10 +12,12 @@ import uuid
 from pathlib import Path
 
 import pytest
+import torch
 from test_cli import ENV, run_side_by_side
 from test_distributed import PY, ROOT
 
 from deploy.evaluate import evaluate
+from sim import methods
 from sim import samples as sample_set
 from step.config import SirlConfig, TrainConfig
 from step.shapes import load_shape
@@ -24,6 +26,7 @@ from transport.credentials import Credentials
 CRED = ["-m", "deploy.credentials", "--swarm", "fe"]
 PLOTS = ["-m", "deploy.plots"]
 SAMPLES = ["-m", "deploy.samples", "--runs", "1", "--steps", "2", "--every", "1"]
+EVALUATE = ["-m", "deploy.evaluate", "--method", "dc", "--shape", "1", "--runs", "1", "--steps", "3"]
 NOT_A_REPORT = "error: {tmp}/{name}.json: not a report of deploy.evaluate: "
 
 # name -> (argv after `python`, the one line on stderr, whole or its start (ending in ...));
@@ -79,6 +82,44 @@ REFUSED = {
         PLOTS + ["{tmp}/report.json", "--out", "{tmp}/file.txt"],
         "error: --out {tmp}/file.txt: a file, not a directory",
     ),
+    "evaluate into a directory": (  # before the runs: no table on stdout
+        EVALUATE + ["--json", "{tmp}/empty"],
+        "error: --json {tmp}/empty: names a directory, not a file",
+    ),
+    "evaluate a config nested too deep": (
+        EVALUATE + ["--config", "{tmp}/deep.json"],
+        "error: config {tmp}/deep.json: nested too deep to be a config",
+    ),
+    "evaluate a checkpoint whose method is a list": (
+        ["-m", "deploy.evaluate", "--method", "sirl", "--shape", "1", "--runs", "1", "--steps", "3"]
+        + ["--checkpoint", "{tmp}/listmethod.pt"],
+        "error: checkpoint {tmp}/listmethod.pt: unknown method ['sirl']",
+    ),
+    "evaluate an empty checkpoint path": (
+        [
+            "-m",
+            "deploy.evaluate",
+            "--method",
+            "sirl",
+            "--shape",
+            "1",
+            "--runs",
+            "1",
+            "--steps",
+            "3",
+            "--checkpoint",
+            "",
+        ],
+        "error: --method sirl: --checkpoint is an empty path",
+    ),
+    "train into a file": (
+        ["-m", "deploy.train", "--method", "sirl", "--rounds", "1", "--out", "{tmp}/file.txt"],
+        "error: --out {tmp}/file.txt: File exists (a directory for log.jsonl and checkpoint.pt)",
+    ),
+    "reproduce no steps": (
+        ["-m", "deploy.reproduce", "--steps", "0", "--out", "{tmp}/repro", "--train-dir", "{tmp}/repro-runs"],
+        "error: argument --steps: must be >= 1 (got 0)",
+    ),
 }
 
 
@@ -96,6 +137,9 @@ def scratch(tmp_path_factory) -> Path:
     run = report["runs"][0]
     off = {**run, "final_positions": [[28, 3], *run["final_positions"][1:]]}
     (tmp / "offgrid.json").write_text(json.dumps({**report, "runs": [off]}))
+    (tmp / "deep.json").write_text("[" * 100_000 + "]" * 100_000)
+    bundled = torch.load(methods.get("sirl").checkpoint, weights_only=True)
+    torch.save({**bundled, "method": ["sirl"]}, tmp / "listmethod.pt")
     return tmp
 
 
