@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import queue
 import shlex
 import socket
 import statistics
@@ -104,6 +105,13 @@ def dashboard_of(launcher: int) -> int | None:
     return None
 
 
+def printed_url(lines: queue.Queue[str]) -> str:
+    """The dashboard's URL, its secret included, from the launcher's `dashboard: URL` line."""
+    while not (line := lines.get(timeout=60)).startswith("dashboard: "):
+        pass
+    return line.split(": ", 1)[1].strip()
+
+
 def dashboard_cpu(proc: subprocess.Popen, used: list[float]) -> None:
     """The CPU seconds of the run's dashboard, read every 0.5 s until the run ends."""
     pid = None
@@ -118,12 +126,19 @@ def run(args: argparse.Namespace, mode: str, out: Path, screenshot: str | None) 
     report, port = out / f"dashboard_cost_{MODES.index(mode)}.json", free_port()
     cmd = command(args, mode, report, port)
     print(f"{mode}: {shlex.join(cmd)}", flush=True)
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    lines: queue.Queue[str] = queue.Queue()  # the launcher's, read as they come (a full pipe would stop it)
+
+    def read() -> None:
+        for line in proc.stderr or ():
+            lines.put(line)
+
+    threading.Thread(target=read, daemon=True).start()
     used: list[float] = []
     sampler = threading.Thread(target=dashboard_cpu, args=(proc, used), daemon=True)
     sampler.start()
     if mode == MODES[2]:
-        watch(f"http://127.0.0.1:{port}/", proc, args.steps, screenshot)
+        watch(printed_url(lines), proc, args.steps, screenshot)
     assert proc.wait(600) == 0, f"{mode}: run_swarm exited {proc.returncode}"
     sampler.join()
     r = json.loads(report.read_text())

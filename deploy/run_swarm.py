@@ -631,9 +631,13 @@ class Launcher:
         self.node.serve(self.keys.add(), "add", wire.AddRequest)
         self.node.serve(self.keys.shape(), "shape", wire.ShapeRequest)
         self.dashboard_port = None if cfg.dashboard is None else cfg.dashboard or bus.free_port()
+        self.dashboard_token = dashboard.token()
         if self.dashboard_port is not None:  # first, to see every tick; not restarted: the swarm never needs it
-            self.children.start("dashboard", dashboard.ENTRY, ["--port", str(self.dashboard_port)])
-            self.console.print(f"dashboard: {dashboard.url(self.dashboard_port)}", highlight=False)
+            argv = ["--port", str(self.dashboard_port), "--token", self.dashboard_token]  # forked: in no cmdline
+            self.children.start("dashboard", dashboard.ENTRY, argv)
+            self.console.print(
+                f"dashboard: {dashboard.url(self.dashboard_port, self.dashboard_token)}", highlight=False
+            )
         world = ["--shape", cfg.shape, "--seed", str(cfg.seed), "--steps", str(cfg.steps), "--agents", str(prep.agents)]
         world += ["--mnist-dir", cfg.mnist_dir] if cfg.mnist_dir else []
         world += ["--config", cfg.config] if cfg.config else []
@@ -662,7 +666,7 @@ class Launcher:
     def hand_over(self, report: dict) -> dict:
         """The report to the dashboard, if one runs, before close stops it: its pages keep it."""
         if self.dashboard_port is not None:
-            dashboard.hand_over(self.dashboard_port, self.cfg.report, report)
+            dashboard.hand_over(self.dashboard_port, self.dashboard_token, self.cfg.report, report)
         return report
 
     def add_agent(self, agent: int) -> multiprocessing.Process:

@@ -18,6 +18,8 @@ import signal
 import socket
 import subprocess
 import time
+import urllib.error
+import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -110,6 +112,30 @@ def open_page(browser, url: str, timeout: float = 60.0):
             time.sleep(0.5)
 
 
+def printed_url(swarm: Swarm, timeout: float = 30.0) -> str:
+    """The dashboard's URL, secret included, as the launcher prints it."""
+    deadline = time.monotonic() + timeout
+    while not (found := [ln.split(": ", 1)[1].strip() for ln in swarm.lines if ln.startswith("dashboard: ")]):
+        assert time.monotonic() < deadline and swarm.proc.poll() is None, "".join(swarm.lines[-8:])
+        time.sleep(0.05)
+    return found[0]
+
+
+def refused_without_the_secret(url: str) -> None:
+    """Another process of the host, without the URL's token: no page, no report, no websocket
+    (it would kill agents), and the same with a wrong token."""
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    bare = url.split("?", 1)[0]
+    for path in ("", "?token=" + "x" * 24, "report.json"):
+        with pytest.raises(urllib.error.HTTPError) as err:
+            urllib.request.build_opener(urllib.request.ProxyHandler({})).open(bare + path, timeout=10)
+        assert err.value.code == 403
+    with pytest.raises(InvalidStatus), connect(bare.replace("http://", "ws://") + "ws", open_timeout=10):
+        pass
+
+
 def until(page, swarm: Swarm, condition: str, timeout_s: float) -> None:
     """Wait for `condition` in the page; on a timeout, fail with what the page and the swarm showed."""
     from playwright.sync_api import TimeoutError as PageTimeout
@@ -132,7 +158,10 @@ def test_the_dashboard_in_a_browser(tmp_path):
     try:
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=str(CHROMIUM), args=ARGS, headless=True)
-            page = open_page(browser, f"http://127.0.0.1:{port}/")
+            url = printed_url(swarm)
+            assert url.startswith(f"http://127.0.0.1:{port}/?token=")
+            page = open_page(browser, url)
+            refused_without_the_secret(url)
             page.evaluate(CLICK_CLOCK)
             t0 = time.monotonic()
             until(page, swarm, "document.querySelectorAll('#grid circle.agent').length === 18", 60)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import secrets
 import urllib.request
 from pathlib import Path
 
@@ -23,8 +24,14 @@ ENTRY = "deploy.dashboard.__main__:main"  # what the launcher forks
 HAND_OVER_S = 3.0
 
 
-def url(port: int) -> str:
-    return f"http://{HOST}:{port}/"
+def token() -> str:
+    """A dashboard's secret: whoever opens its URL (printed where it starts) may use it, no other
+    process of the host: the page can kill agents, and the swarm's credentials are its operator's."""
+    return secrets.token_urlsafe(18)
+
+
+def url(port: int, secret: str) -> str:
+    return f"http://{HOST}:{port}/?token={secret}"
 
 
 def with_port(argv: list[str]) -> list[str]:
@@ -38,11 +45,13 @@ def with_port(argv: list[str]) -> list[str]:
     return out
 
 
-def hand_over(port: int, path: str | Path, report: dict) -> None:
+def hand_over(port: int, secret: str, path: str | Path, report: dict) -> None:
     """The launcher's report to its dashboard just before it stops it: the page keeps the
     report and its JSON after the dashboard has gone. A dashboard gone or stuck costs the
     launcher at most HAND_OVER_S, never the report (no proxy: it is this host)."""
     body = json.dumps({"path": str(path), "report": report}).encode()
-    req = urllib.request.Request(url(port) + "report", data=body, headers={"Content-Type": "application/json"})
+    req = urllib.request.Request(
+        f"http://{HOST}:{port}/report?token={secret}", data=body, headers={"Content-Type": "application/json"}
+    )
     with contextlib.suppress(OSError):
         urllib.request.build_opener(urllib.request.ProxyHandler({})).open(req, timeout=HAND_OVER_S).close()

@@ -15,7 +15,7 @@ import sys
 import uvicorn
 from pydantic import Field
 
-from deploy.dashboard import DEFAULT_PORT, HOST
+from deploy.dashboard import DEFAULT_PORT, HOST, token, url
 from deploy.dashboard.app import Dashboard
 from deploy.dashboard.feed import NAME, Feed
 from transport import bus, cli
@@ -23,6 +23,9 @@ from transport import bus, cli
 
 class DashboardConfig(bus.BusConfig):
     port: int = Field(DEFAULT_PORT, ge=0, le=65535, description=f"port on {HOST} (0: a free one)")
+    token: str | None = Field(
+        None, min_length=16, description="the secret of its URL (default: a fresh one; run_swarm passes its own)"
+    )
 
 
 def bind(port: int) -> socket.socket:
@@ -36,10 +39,11 @@ def bind(port: int) -> socket.socket:
     return sock
 
 
-def serve(node: bus.Node, sock: socket.socket, swarm: str) -> None:
-    print(f"dashboard of swarm {swarm!r}: http://{HOST}:{sock.getsockname()[1]}/", file=sys.stderr, flush=True)
+def serve(node: bus.Node, sock: socket.socket, swarm: str, secret: str) -> None:
+    port = sock.getsockname()[1]
+    print(f"dashboard of swarm {swarm!r}: {url(port, secret)}", file=sys.stderr, flush=True)
     config = uvicorn.Config(
-        Dashboard(Feed(node)).app(), log_level="warning", access_log=False, timeout_graceful_shutdown=1
+        Dashboard(Feed(node), secret, port).app(), log_level="warning", access_log=False, timeout_graceful_shutdown=1
     )
     uvicorn.Server(config).run(sockets=[sock])
 
@@ -47,7 +51,8 @@ def serve(node: bus.Node, sock: socket.socket, swarm: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     cfg = bus.parse_config(DashboardConfig, argv, "python -m deploy.dashboard", __doc__.split("\n\n")[0])
     sock = bind(cfg.port)
-    return bus.run_node(NAME, cfg, lambda node: serve(node, sock, cfg.swarm))
+    secret = cfg.token or token()
+    return bus.run_node(NAME, cfg, lambda node: serve(node, sock, cfg.swarm, secret))
 
 
 if __name__ == "__main__":

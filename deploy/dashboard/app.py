@@ -3,8 +3,9 @@ the package and streams the feed to each page over a websocket.
 
 Each page gets deltas (feed.Cursor) when the feed changes, at most one frame every FRAME_S:
 a swarm stepping faster than that has its ticks coalesced, a slow page gets fewer frames, and
-neither waits on the other. Only this host may ask (the page kills agents): requests must name
-127.0.0.1 or localhost as their Host (no DNS rebinding) and come from the page's own origin.
+neither waits on the other. Only the dashboard's operator may ask (the page kills agents):
+requests must name 127.0.0.1 or localhost as their Host (no DNS rebinding), come from the
+page's own origin, and hold the dashboard's secret (the token of the URL it printed).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import contextlib
 import json
 import logging
 import math
+import secrets
 import threading
 from collections.abc import AsyncIterator
 from pathlib import Path
@@ -25,7 +27,7 @@ from starlette.applications import Starlette
 from starlette.datastructures import Headers
 from starlette.middleware import Middleware
 from starlette.middleware.trustedhost import TrustedHostMiddleware
-from starlette.requests import Request
+from starlette.requests import HTTPConnection, Request
 from starlette.responses import FileResponse, JSONResponse, PlainTextResponse, Response
 from starlette.routing import Mount, Route, WebSocketRoute
 from starlette.staticfiles import StaticFiles
@@ -39,6 +41,7 @@ STATIC = Path(__file__).parent / "static"
 FRAME_S = 0.05  # at most 20 frames a second to a page
 REPORT_MAX = 64 << 20  # bytes of a report (a --record run's positions included)
 DELIVER_S = 2.0  # how long the launcher's report waits for the pages to have it
+DENIED = "no or a wrong token: open the URL the dashboard printed as it started (it holds ?token=...)"
 
 
 class Hub:
@@ -92,10 +95,13 @@ def same_origin(headers: Headers) -> bool:
 
 
 class Dashboard:
-    """The routes, the pages connected (their cursors) and the bus thread's lifetime."""
+    """The routes, the pages connected (their cursors) and the bus thread's lifetime. Every
+    route but the static assets wants the dashboard's secret: in the URL's `token` (the page
+    opened from the printed URL; the launcher's report), or the cookie that page then holds."""
 
-    def __init__(self, feed: Feed):
-        self.feed = feed
+    def __init__(self, feed: Feed, secret: str, port: int):
+        self.feed, self.secret = feed, secret
+        self.cookie = f"sirl-dashboard-{port}"  # cookies go by host, not port: one per dashboard
         self.pages: dict[int, Cursor] = {}
         self.hub: Hub | None = None
 
@@ -111,10 +117,21 @@ class Dashboard:
             self.feed.stopping.set()
             thread.join(3.0)
 
+    def allowed(self, conn: HTTPConnection) -> bool:
+        given = conn.query_params.get("token") or conn.cookies.get(self.cookie) or ""
+        return secrets.compare_digest(given.encode(), self.secret.encode())
+
+    async def page(self, request: Request) -> Response:
+        if not self.allowed(request):
+            return PlainTextResponse(DENIED, 403)
+        response = FileResponse(STATIC / "index.html")
+        response.set_cookie(self.cookie, self.secret, httponly=True, samesite="strict")
+        return response
+
     def app(self) -> Starlette:
         return Starlette(
             routes=[
-                Route("/", lambda request: FileResponse(STATIC / "index.html")),
+                Route("/", self.page),
                 Route("/report.json", self.report_json),
                 Route("/report", self.take_report, methods=["POST"]),
                 WebSocketRoute("/ws", self.stream),
@@ -125,7 +142,7 @@ class Dashboard:
         )
 
     async def stream(self, ws: WebSocket) -> None:
-        if not same_origin(ws.headers):
+        if not (same_origin(ws.headers) and self.allowed(ws)):
             await ws.close(code=1008)
             return
         assert self.hub is not None
@@ -165,6 +182,8 @@ class Dashboard:
                     self.feed.requests.put(req)
 
     async def report_json(self, request: Request) -> Response:
+        if not self.allowed(request):
+            return PlainTextResponse(DENIED, 403)
         if self.feed.report is None:
             return PlainTextResponse("no report yet: the launcher sends it when the run ends", 404)
         return JSONResponse(self.feed.report.report)
@@ -174,6 +193,8 @@ class Dashboard:
         launcher stops the dashboard right after), or after DELIVER_S."""
         if not same_origin(request.headers):
             return PlainTextResponse("cross-origin", 403)
+        if not self.allowed(request):
+            return PlainTextResponse(DENIED, 403)
         body = b""
         async for chunk in request.stream():
             body += chunk
