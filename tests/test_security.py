@@ -15,6 +15,7 @@ import os
 import stat
 import subprocess
 import sys
+import tempfile
 import time
 import uuid
 from pathlib import Path
@@ -22,7 +23,7 @@ from pathlib import Path
 import pytest
 from small import SMALL_TEXT as SMALL
 
-from transport import acl, credentials
+from transport import acl, bus, credentials
 from transport.credentials import CredentialError, Credentials
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -311,7 +312,7 @@ def test_a_member_without_credentials_is_refused_by_a_running_swarm(tmp_path):
         start_new_session=True,
     )
     try:
-        endpoint_file = Path("/tmp/sirl") / f"{name}.endpoint"
+        endpoint_file = bus.endpoint_file(name)
         deadline = time.monotonic() + 60
         while not endpoint_file.exists():
             assert swarm.poll() is None and time.monotonic() < deadline
@@ -348,3 +349,28 @@ def test_no_open_router_beyond_loopback(tmp_path, extra, says):
     (tmp_path / "small.txt").write_text(SMALL)
     out = run_swarm(tmp_path, f"s{uuid.uuid4().hex[:8]}", "--credentials", str(tmp_path / "c"), *extra, timeout=60)
     assert out.returncode == 2 and says in out.stderr, out.stderr
+
+
+def test_an_endpoint_directory_of_another_user_or_that_others_may_write_is_refused(tmp_path, monkeypatch):
+    """Endpoint files name the router and the credentials directory swarmctl, the load tap and
+    the dashboard use: the shared /tmp/sirl let any local user plant one (or a symlink the
+    launcher wrote through). Each user has a 0700 directory of their own, checked."""
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    where = bus.endpoint_dir()
+    assert where == tmp_path / f"sirl-{os.getuid()}" and stat.S_IMODE(where.stat().st_mode) == 0o700
+    bus.write_endpoint("s", "tcp/127.0.0.1:7447")
+    assert bus.read_endpoint("s") == "tcp/127.0.0.1:7447"
+    where.chmod(0o777)
+    with pytest.raises(bus.ConnectError, match="not this user's own directory .* mode 0o777"):
+        bus.read_endpoint("s")
+    where.chmod(0o700)
+    if os.getuid() == 0:
+        os.chown(where, 4242, -1)
+        with pytest.raises(bus.ConnectError, match="uid 4242"):
+            bus.endpoint_file("s")
+        os.chown(where, 0, -1)
+    (where / "s.endpoint").unlink()
+    (where / "s.endpoint").symlink_to(tmp_path / "victim")
+    with pytest.raises(OSError):  # never written through a link
+        bus.write_endpoint("s", "tcp/127.0.0.1:7447")
+    assert not (tmp_path / "victim").exists()

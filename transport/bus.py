@@ -26,6 +26,7 @@ import resource
 import select
 import signal
 import socket
+import stat
 import sys
 import tempfile
 import threading
@@ -261,7 +262,7 @@ def client_config(endpoint: str, timeout: float | None = None, tls: credentials.
 def local_identity(endpoint: str, process: str = "tap-ctl") -> credentials.Identity:
     """The identity `process` takes for `endpoint` from the credentials of the local run whose
     endpoint file names it, else ConnectError."""
-    for path in sorted(endpoint_file("*").parent.glob("*.endpoint")):
+    for path in sorted(endpoint_dir().glob("*.endpoint")):
         lines = path.read_text().splitlines()
         if lines and lines[0].strip() == endpoint and len(lines) > 2 and lines[2].strip():
             return identity(lines[2].strip(), process)
@@ -274,16 +275,32 @@ def free_port(host: str = "127.0.0.1") -> int:
         return s.getsockname()[1]
 
 
+def endpoint_dir() -> Path:
+    """Where this user's local runs leave their endpoint files: `$TMPDIR/sirl-<uid>`, made 0700.
+    One that another user owns, that others may write, or that is no directory is refused: its
+    files could point this user's tools (and credentials) at someone else's router."""
+    where = Path(tempfile.gettempdir()) / f"sirl-{os.getuid()}"
+    try:
+        where.mkdir(mode=0o700, exist_ok=True)
+        st = os.lstat(where)
+    except OSError as exc:
+        raise ConnectError(f"{where}: {exc.strerror}") from None
+    if not stat.S_ISDIR(st.st_mode) or st.st_uid != os.getuid() or st.st_mode & 0o022:
+        mode = oct(stat.S_IMODE(st.st_mode))
+        raise ConnectError(f"{where}: not this user's own directory (uid {st.st_uid}, mode {mode}); remove it")
+    return where
+
+
 def endpoint_file(swarm: str) -> Path:
-    return Path(tempfile.gettempdir()) / "sirl" / f"{swarm}.endpoint"
+    return endpoint_dir() / f"{swarm}.endpoint"
 
 
 def write_endpoint(swarm: str, endpoint: str, creds: str | os.PathLike[str] | None = None) -> None:
     """The endpoint of a local swarm, with the launcher's pid (a file left by a killed launcher
     is known stale by its dead pid) and the directory of its credentials, if it has them."""
-    path = endpoint_file(swarm)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(f"{endpoint}\n{os.getpid()}\n{Path(creds).resolve() if creds else ''}\n")
+    fd = os.open(endpoint_file(swarm), os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, 0o600)
+    with os.fdopen(fd, "w") as out:
+        out.write(f"{endpoint}\n{os.getpid()}\n{Path(creds).resolve() if creds else ''}\n")
 
 
 def _endpoint_fields(swarm: str) -> tuple[str, str, str]:
