@@ -91,6 +91,7 @@ JOIN_POLL_S = 0.05  # how often the launcher looks for room while agents wait to
 JOIN_WAIT_S = 10.0  # the longest the launcher waits for a joiner before it forks the next anyway
 CHILD_CONNECT_TIMEOUT_S = 60.0  # a forked child's router is known to be up: only a swamped machine makes it wait
 SUPERVISE_S = 0.5  # how often the launcher looks for children that ended
+EXIT_CODE_WAIT_S = 0.5  # how long an ended child's exit code may take to come through the forkserver
 SETTLE_S = 5.0  # training with a restarted virtual agent: how long its last version may take
 
 
@@ -230,7 +231,9 @@ class RunConfig(SwarmSpec):
 
 
 class Children:
-    """The processes this launcher forked (through the forkserver), by name."""
+    """The processes this launcher forked (through the forkserver), by name. Each is watched
+    through a pidfd of its own: the forkserver's pipe says a child ended also when the forkserver
+    itself died, leaving every child running (taken for dead, every service started twice)."""
 
     def __init__(self, ctx, endpoint: str, swarm: str, creds: Path | None = None):
         self.ctx = ctx
@@ -238,6 +241,7 @@ class Children:
         self.common += ["--credentials", str(creds)] if creds is not None else []
         self.procs: dict[str, multiprocessing.Process] = {}
         self.args: dict[str, tuple[str, list[str]]] = {}
+        self.fds: dict[str, int] = {}  # name -> pidfd, readable once that process has ended
         self.ended: set[str] = set()  # exits already seen
 
     def start(self, name: str, entry: str, argv: list[str]) -> int:
@@ -247,6 +251,10 @@ class Children:
         # each: half a million polls for a thousand agents, a quarter of a start-up's launcher
         # CPU. This launcher reaps its own (exited, stop), and its children end with it.
         vars(multiprocessing.process)["_children"].discard(p)  # (a private set, so not in typeshed)
+        if name in self.fds:
+            os.close(self.fds.pop(name))
+        with contextlib.suppress(ProcessLookupError):  # gone already: its sentinel says so
+            self.fds[name] = os.pidfd_open(p.pid or 0)
         self.procs[name], self.args[name] = p, (entry, argv)
         self.ended.discard(name)
         return p.pid or 0
@@ -257,29 +265,46 @@ class Children:
         return self.start(name, entry, argv + [a for a in extra if a not in argv])
 
     def exited(self) -> list[tuple[str, multiprocessing.Process]]:
-        """Children that ended since the last call: one poll over the sentinels of those not
-        yet seen to end (is_alive on each would make a selector of its own, every SUPERVISE_S)."""
-        running = {p.sentinel: (n, p) for n, p in self.procs.items() if n not in self.ended}
-        ready = multiprocessing.connection.wait(list(running), timeout=0)
-        out = [running[s] for s in ready if isinstance(s, int) and not running[s][1].is_alive()]
+        """Children that ended since the last call: one poll over the pidfds of those not yet
+        seen to end (is_alive on each would make a selector of its own, every SUPERVISE_S). An
+        exit code the forkserver could not pass on (it died first) reads 255, as multiprocessing
+        gives it."""
+        running = {self.fds.get(n, p.sentinel): (n, p) for n, p in self.procs.items() if n not in self.ended}
+        out = [running[fd] for fd in multiprocessing.connection.wait(list(running), timeout=0) if isinstance(fd, int)]
+        for _, p in out:
+            p.join(EXIT_CODE_WAIT_S)  # the forkserver reaps it, then passes its exit code on
         self.ended |= {n for n, _ in out}
         return out
+
+    def running(self, name: str) -> bool:
+        fd = self.fds.get(name)
+        if fd is None:
+            return self.procs[name].is_alive()
+        return not multiprocessing.connection.wait([fd], timeout=0)
 
     def agents(self) -> dict[str, multiprocessing.Process]:
         return {k: p for k, p in self.procs.items() if k.startswith("agent-")}
 
     def stop(self) -> None:
         """SIGTERM whoever is left, wait a little, SIGKILL the rest, reap all."""
-        deadline = time.monotonic() + GRACE_S
-        for p in self.procs.values():
-            if p.is_alive():
-                p.terminate()
-        for p in self.procs.values():
-            p.join(max(0.0, deadline - time.monotonic()))
-        for p in self.procs.values():
-            if p.is_alive():
-                p.kill()
-                p.join(1.0)
+        left = [n for n in self.procs if self.running(n)]
+        for name in left:
+            with contextlib.suppress(ProcessLookupError):
+                self.procs[name].terminate()
+        self._wait(left, GRACE_S)
+        for name in [n for n in left if self.running(n)]:
+            with contextlib.suppress(ProcessLookupError):
+                self.procs[name].kill()
+        self._wait(left, 1.0)
+        for name, p in self.procs.items():
+            p.join(0)
+            if name in self.fds:
+                os.close(self.fds.pop(name))
+
+    def _wait(self, names: list[str], seconds: float) -> None:
+        deadline = time.monotonic() + seconds
+        while (waiting := [n for n in names if self.running(n)]) and (left := deadline - time.monotonic()) > 0:
+            multiprocessing.connection.wait([self.fds.get(n, self.procs[n].sentinel) for n in waiting], left)
 
 
 def pss_mb(pid: int | None) -> float | None:
@@ -740,7 +765,7 @@ class Launcher:
     def on_add(self, query, req: wire.AddRequest) -> None:
         """Fresh ids for `req.count` agents, no more than the grid has free cells for, answered
         at once; they are forked a few at a time (Joining), as at the start."""
-        alive = sum(p.is_alive() for p in self.children.agents().values()) + len(self.joining.waiting)
+        alive = sum(self.children.running(n) for n in self.children.agents()) + len(self.joining.waiting)
         count = max(0, min(req.count, self.prep.shape.labeled.size - alive))
         if self.prep.creds is not None:  # the router's policy admits ids below --max-agents only
             count = max(0, min(count, self.cfg.max_agents - self.next_id))

@@ -56,6 +56,18 @@ def descendant(pid: int, title: str) -> int | None:
     return None
 
 
+def forkserver_of(launcher: int) -> int:
+    """The pid of the launcher's forkserver: its child running multiprocessing.forkserver."""
+    for entry in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            parent = int(open(f"/proc/{entry}/stat").read().rsplit(")", 1)[1].split()[1])
+            if parent == launcher and b"forkserver" in open(f"/proc/{entry}/cmdline", "rb").read():
+                return int(entry)
+        except (OSError, ValueError):
+            continue
+    raise AssertionError(f"no forkserver under launcher {launcher}")
+
+
 def one_agent_per_cell(report: dict) -> bool:
     return all(len({(r, c) for _, r, c in step}) == len(step) for step in report["positions"])
 
@@ -100,6 +112,28 @@ def test_a_service_killed_during_the_start_up_is_restarted_at_once(swarm, servic
     s.wait_step(10, timeout=60)
     report = s.interrupt(snapshot=False)
     assert report["restarts"][service] == 1 and report["final_agents"] == 19
+
+
+def test_a_killed_forkserver_kills_nobody_and_the_launcher_still_forks(swarm):  # noqa: F811
+    """Every child's exit reached the launcher through the forkserver's pipe: killed, it made
+    every running child look dead, and each service was started twice. The launcher watches each
+    child through a pidfd: nobody is taken for dead, and multiprocessing starts a new forkserver
+    for the next agent."""
+    s = swarm(100000, "--record", every=5)
+    s.wait_step(10)
+    forkserver = forkserver_of(s.proc.pid)
+    os.kill(forkserver, signal.SIGKILL)
+    s.wait_step(s.step + 10)
+    os.kill(pids(s)["agent", 3], signal.SIGKILL)
+    assert s.ctl("add", "1").startswith("added 18")
+    deadline = time.monotonic() + 60
+    while ("agent", 18) not in pids(s):
+        assert time.monotonic() < deadline, "agent 18 not forked by a new forkserver"
+        time.sleep(0.2)
+    s.wait_step(s.step + 10)
+    report = s.interrupt(snapshot=False)
+    exited = [e["process"] for e in report["timeline"] if e["kind"] == "exited"]
+    assert exited == ["agent-3"] and sum(report["restarts"].values()) == 0 and report["final_agents"] == 18
 
 
 def test_a_death_just_before_ctrl_c_is_in_the_report(swarm):  # noqa: F811
