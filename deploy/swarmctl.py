@@ -9,8 +9,8 @@
 `add` and `shape` ask the launcher that runs the swarm (run_swarm.py; `shape` reads SPEC on
 the launcher's host, which asks the world: docs/retarget.md); `kill` asks the agent itself, so
 it works for agents on any machine; `ps` asks every process (each answers `proc/<name>`
-itself, transport.wire.Proc) and lists, as `silent`, agents whose liveliness token is up but
-that did not answer (frozen, or swamped). `--connect` defaults to the local run's endpoint file.
+itself, transport.wire.Proc) and lists, as `silent`, agents and services whose liveliness
+token is up but that did not answer (frozen, or swamped). `--connect` defaults to the local run's endpoint file.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from pydantic import ValidationError
 from transport import bus, cli, wire
 
 PS_TIMEOUT_S = 2.0
-SILENT = {"host": None, "state": "silent", "started": None, "seen": None}  # an agent that did not answer
+SILENT = {"host": None, "state": "silent", "started": None, "seen": None}  # up, yet it did not answer
 
 
 def alive(node: bus.Node) -> list[tuple[int, int]]:
@@ -38,9 +38,16 @@ def alive(node: bus.Node) -> list[tuple[int, int]]:
     return sorted(out)
 
 
+def services_up(node: bus.Node) -> list[str]:
+    """The services whose liveliness token is up (world, pheromone_server, virtual_agent)."""
+    replies = node.session.liveliness().get(node.keys.alive_service("*"), timeout=3.0)
+    return sorted(str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None)
+
+
 def processes(node: bus.Node, timeout: float = PS_TIMEOUT_S) -> list[dict]:
     """Every process of the swarm that answers on `proc/*` (this one left out), and every agent
-    whose token is up but that did not answer (state `silent`), sorted by role, then id."""
+    or service whose token is up but that did not answer (state `silent`: frozen, or swamped),
+    sorted by role, then id."""
     out = []
     for key, m in node.answers(node.keys.proc_all(), wire.Empty(), wire.Proc, timeout=timeout, every=True):
         if key != node.keys.proc(m.process):  # a process may speak for itself only
@@ -51,8 +58,14 @@ def processes(node: bus.Node, timeout: float = PS_TIMEOUT_S) -> list[dict]:
     for agent, pid in alive(node):
         if (agent, pid) not in answered:
             out.append({"process": f"agent-{agent}", "role": "agent", "id": agent, "pid": pid} | SILENT)
+    answering = {p["process"] for p in out}
+    for name in services_up(node):
+        if name not in answering:
+            out.append({"process": name, "role": wire.role_of(name)[0], "id": None, "pid": None} | SILENT)
     rank = {role: i for i, role in enumerate(wire.ROLES)}
-    return sorted(out, key=lambda p: (rank.get(p["role"], len(rank)), p["id"] if p["id"] is not None else -1, p["pid"]))
+    return sorted(
+        out, key=lambda p: (rank.get(p["role"], len(rank)), p["id"] if p["id"] is not None else -1, p["pid"] or 0)
+    )
 
 
 def ps_table(procs: list[dict], now: float) -> str:
@@ -62,7 +75,15 @@ def ps_table(procs: list[dict], now: float) -> str:
         up = f"{now - p['started']:.0f} s" if p["started"] is not None else "-"
         seen = time.strftime("%H:%M:%S", time.localtime(p["seen"])) if p["seen"] is not None else "-"
         rows.append(
-            (p["role"], "" if p["id"] is None else str(p["id"]), str(p["pid"]), p["host"] or "?", p["state"], up, seen)
+            (
+                p["role"],
+                "" if p["id"] is None else str(p["id"]),
+                "-" if p["pid"] is None else str(p["pid"]),
+                p["host"] or "?",
+                p["state"],
+                up,
+                seen,
+            )
         )
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows)

@@ -136,6 +136,21 @@ def test_a_killed_forkserver_kills_nobody_and_the_launcher_still_forks(swarm):  
     assert exited == ["agent-3"] and sum(report["restarts"].values()) == 0 and report["final_agents"] == 18
 
 
+def test_a_frozen_service_is_listed_silent(swarm):  # noqa: F811
+    """swarmctl ps listed a frozen agent as silent but left a frozen service out altogether."""
+    s = swarm(100000, every=5)
+    s.wait_step(5)
+    world = pids(s)["world", None]
+    os.kill(world, signal.SIGSTOP)
+    try:
+        listed = {p["process"]: p for p in json.loads(s.ctl("ps", "--json"))}
+    finally:
+        os.kill(world, signal.SIGCONT)
+    assert listed["world"]["state"] == "silent" and listed["world"]["pid"] is None
+    assert listed["pheromone_server"]["state"] == "running"
+    s.interrupt(snapshot=False)
+
+
 def test_a_death_just_before_ctrl_c_is_in_the_report(swarm):  # noqa: F811
     """The launcher looks for ended children every half second, and once more as it stops."""
     s = swarm(100000, every=5)

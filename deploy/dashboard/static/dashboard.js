@@ -206,7 +206,7 @@ function procRow(p) {
   tr.className = p.state;
   const seen = p.seen ? `${Math.max(0, Date.now() / 1000 + page.clock - p.seen).toFixed(1)} s ago` : "-";
   tr.append(
-    cell(p.process), cell(p.pid), cell(p.host || "?"),
+    cell(p.process), cell(p.pid ?? "-"), cell(p.host || "?"),
     cell(p.pss_mb != null ? p.pss_mb.toFixed(1) : "-"),
     cell(p.cpu_pct != null ? p.cpu_pct.toFixed(0) : "-"),
     cell(p.state), cell(seen),
