@@ -709,7 +709,7 @@ def decode(model: type[M], raw: bytes | None, cls: str, counters: Counters) -> M
         return model.model_validate(data)
     except ValidationError as exc:  # its text names every wrong item: garbage can hold millions
         first = exc.errors()[0]
-        where = ".".join(map(str, first["loc"]))
+        where = ".".join(map(str, first["loc"])) or "(the whole message)"
         more = f" (and {exc.error_count() - 1} more)" if exc.error_count() > 1 else ""
         counters.dropped(cls, f"ValidationError: {where}: {first['msg']}{more}"[:REASON_CHARS])
     except Exception as exc:  # noqa: BLE001 - garbage of any kind is dropped, never raised
