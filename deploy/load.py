@@ -23,13 +23,8 @@ OBSERVER = "tap"
 
 def collect(node: bus.Node, timeout: float = 3.0) -> list[wire.Load]:
     """The counters of every process of the swarm that answers."""
-    out = []
-    for key, m in node.answers(node.keys.load_all(), wire.Empty(), wire.Load, timeout=timeout):
-        if key != node.keys.load(m.process):  # a process may speak for itself only
-            node.counters.dropped("load", f"an answer for {m.process[:64]!r}", key.rsplit("/", 1)[-1])
-        elif not m.process.startswith(OBSERVER):
-            out.append(m)
-    return out
+    loads = node.get(node.keys.load_all(), wire.Empty(), wire.Load, timeout, own=lambda m: node.keys.load(m.process))
+    return [m for m in loads if not m.process.startswith(OBSERVER)]
 
 
 class Book:

@@ -48,12 +48,12 @@ def processes(node: bus.Node, timeout: float = PS_TIMEOUT_S) -> list[dict]:
     """Every process of the swarm that answers on `proc/*` (this one left out), and every agent
     or service whose token is up but that did not answer (state `silent`: frozen, or swamped),
     sorted by role, then id."""
-    out = []
-    for key, m in node.answers(node.keys.proc_all(), wire.Empty(), wire.Proc, timeout=timeout, every=True):
-        if key != node.keys.proc(m.process):  # a process may speak for itself only
-            node.counters.dropped("proc", f"an answer for {m.process[:64]!r}", key.rsplit("/", 1)[-1])
-        elif not (m.pid == os.getpid() and m.host == bus.HOST):
-            out.append(m.model_dump(exclude={"v"}))
+    own = lambda m: node.keys.proc(m.process)  # noqa: E731
+    out = [
+        m.model_dump(exclude={"v"})
+        for m in node.get(node.keys.proc_all(), wire.Empty(), wire.Proc, timeout, every=True, own=own)
+        if not (m.pid == os.getpid() and m.host == bus.HOST)
+    ]
     answered = {(p["id"], p["pid"]) for p in out if p["role"] == "agent"}
     for agent, pid in alive(node):
         if (agent, pid) not in answered:

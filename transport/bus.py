@@ -516,16 +516,19 @@ class Node:
         with query:
             query.reply(key, payload)
 
-    def get(self, key: str, msg: wire.Message, model: type[M], timeout: float = 5.0) -> list[M]:
-        """Every valid reply to a query on `key` carrying `msg`."""
-        return [m for _, m in self.answers(key, msg, model, timeout)]
-
-    def answers(
-        self, key: str, msg: wire.Message, model: type[M], timeout: float = 5.0, every: bool = False
-    ) -> list[tuple[str, M]]:
-        """Every valid reply to a query on `key` carrying `msg`, with the key it answered on
-        (the access-control policy lets each process answer on its own keys only); `every`: no
-        consolidation, so that two processes of one name (taps, routers) both answer."""
+    def get(
+        self,
+        key: str,
+        msg: wire.Message,
+        model: type[M],
+        timeout: float = 5.0,
+        every: bool = False,
+        own: Callable[[M], str] | None = None,
+    ) -> list[M]:
+        """Every valid reply to a query on `key` carrying `msg`. `every`: no consolidation, so
+        that two processes of one name (taps, routers) both answer. `own(m)`: the key `m` must
+        have come on (the access-control policy lets each process answer on its own keys only,
+        not say whose answer it is); one on another key is refused, counted under that key's."""
         payload = wire.encode(msg)
         cls = wire.key_class(key)
         self.counters.sent(cls, len(payload))
@@ -534,10 +537,15 @@ class Node:
         for reply in self.session.get(
             key, payload=payload, timeout=timeout, congestion_control=BLOCK, consolidation=mode
         ):
-            if reply.ok is not None:
-                m = wire.decode(model, reply.ok.payload.to_bytes(), cls, self.counters)
-                if m is not None:
-                    out.append((str(reply.ok.key_expr), m))
+            if reply.ok is None or (m := wire.decode(model, reply.ok.payload.to_bytes(), cls, self.counters)) is None:
+                continue
+            came_on, whose = str(reply.ok.key_expr), None if own is None else own(m)
+            if whose is not None and came_on != whose:
+                self.counters.dropped(
+                    cls, f"an answer for {whose.rsplit('/', 1)[-1][:64]!r}", came_on.rsplit("/", 1)[-1]
+                )
+            else:
+                out.append(m)
         return out
 
     def get_until(

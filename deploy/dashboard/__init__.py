@@ -30,8 +30,8 @@ def token() -> str:
     return secrets.token_urlsafe(18)
 
 
-def url(port: int, secret: str) -> str:
-    return f"http://{HOST}:{port}/?token={secret}"
+def url(port: int, secret: str, path: str = "") -> str:
+    return f"http://{HOST}:{port}/{path}?token={secret}"
 
 
 def with_port(argv: list[str]) -> list[str]:
@@ -50,8 +50,6 @@ def hand_over(port: int, secret: str, path: str | Path, report: dict) -> None:
     report and its JSON after the dashboard has gone. A dashboard gone or stuck costs the
     launcher at most HAND_OVER_S, never the report (no proxy: it is this host)."""
     body = json.dumps({"path": str(path), "report": report}).encode()
-    req = urllib.request.Request(
-        f"http://{HOST}:{port}/report?token={secret}", data=body, headers={"Content-Type": "application/json"}
-    )
+    req = urllib.request.Request(url(port, secret, "report"), data=body, headers={"Content-Type": "application/json"})
     with contextlib.suppress(OSError):
         urllib.request.build_opener(urllib.request.ProxyHandler({})).open(req, timeout=HAND_OVER_S).close()
