@@ -176,6 +176,22 @@ STALLED_LINK_S = 1.0  # a client that reads nothing for this long (a blocked obs
 RETRY = {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}
 
 
+# zenoh's `app` runtime (the reactor its sockets are registered with) handed over to `rx`: an
+# arriving batch then wakes one thread, not the reactor and then an rx worker (docs/scaling.md)
+RUNTIME = "(app: (handover: rx))"
+
+
+def tune_process() -> None:
+    """How a swarm's process runs, set before its first session (which starts zenoh's
+    threads, and they inherit it). ZENOH_RUNTIME as RUNTIME unless the user set their own;
+    SCHED_BATCH, so that a thread woken mid-callback (a put wakes zenoh's `tx`) does not
+    preempt the callback running a core, which would then go on after other processes, on
+    cold caches. Each is 6-7 % more steps/s at 1,000 agents on 2 cores (docs/scaling.md)."""
+    os.environ.setdefault("ZENOH_RUNTIME", RUNTIME)
+    if hasattr(os, "SCHED_BATCH"):  # Linux
+        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+
+
 def raise_open_files() -> None:
     """Lift this process's limit of open files to its hard limit: a router holds a socket for
     every process of its swarm, and the usual soft limit (1024) is below a large swarm's size."""
@@ -212,6 +228,7 @@ def router_config(
     STALLED_LINK_S instead of zenoh's 5 s (docs/faults.md). `tls`: the router's identity for
     tls/ endpoints (mutual TLS, tls_config); `access`: the `access_control` block
     (transport.acl.policy), enforced on every client and router link."""
+    tune_process()
     block = {"wait_before_close": int(STALLED_LINK_S * 1e6)}  # microseconds
     link: dict[str, Any] = {"tx": {"queue": {"congestion_control": {"block": block}}}}
     if tls is not None:
@@ -236,6 +253,7 @@ def client_config(endpoint: str, timeout: float | None = None, tls: credentials.
     each receiver, about 3 MB more per agent process. A tls/ endpoint needs `tls`, the identity
     to present; without one, that of the local run whose endpoint file names `endpoint`
     (its operator's), else ConnectError."""
+    tune_process()
     try:
         check_endpoint(endpoint)
     except ValueError as exc:
