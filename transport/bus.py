@@ -14,6 +14,7 @@ wake-up (docs/scaling.md). Every node answers load queries and obeys `ctl/stop`.
 
 from __future__ import annotations
 
+import ctypes
 import gc
 import importlib
 import json
@@ -190,6 +191,19 @@ def tune_process() -> None:
     os.environ.setdefault("ZENOH_RUNTIME", RUNTIME)
     if hasattr(os, "SCHED_BATCH"):  # Linux
         os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+
+
+_kept: set[int] = set()  # the zenoh threads that keep a Python thread state
+
+
+def keep_thread_state() -> None:
+    """Called in a zenoh callback: CPython makes and destroys a thread state around every call
+    from a thread of zenoh's; one PyGILState_Ensure never released keeps this thread's for the
+    process's life. At 1,000 agents on 2 cores, 3 % more steps/s (docs/scaling.md)."""
+    thread = threading.get_ident()
+    if thread not in _kept:
+        ctypes.pythonapi.PyGILState_Ensure()
+        _kept.add(thread)
 
 
 def raise_open_files() -> None:
@@ -456,6 +470,7 @@ class Node:
         cls = wire.key_class(key)
 
         def on_sample(s: zenoh.Sample) -> None:
+            keep_thread_state()
             self.deliver(((tag, str(s.key_expr)) if keyed else tag, model, cls, s.payload.to_bytes(), None))
 
         return self.session.declare_subscriber(key, zenoh.handlers.Callback(on_sample, indirect=False))
@@ -465,6 +480,7 @@ class Node:
         cls = wire.key_class(key)
 
         def on_query(q: zenoh.Query) -> None:
+            keep_thread_state()
             self.deliver((tag, model, cls, q.payload.to_bytes() if q.payload is not None else b"", q))
 
         return self.session.declare_queryable(key, zenoh.handlers.Callback(on_query, indirect=False))
