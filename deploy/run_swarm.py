@@ -807,7 +807,9 @@ class Launcher:
             self.book.update(load.collect(self.node, timeout=1.0), run.agent_steps)
         if tick.step == 0 and self.cpu_at_start is None:
             self.cpu_at_start = self.cpu()
-        if tick.step == (20 if self.cfg.train else self.cfg.steps // 2) and not self.memory:
+        # read once the steps are done: reading 1,000 processes' smaps takes the launcher a second of
+        # CPU, which mid-run held the swarm up (a training run: step 20, as its length is not known)
+        if (tick.step == 20 if self.cfg.train else tick.done) and not self.memory:
             agents = [m for p in children.agents().values() if (m := pss_mb(p.pid)) is not None]
             self.memory |= {
                 "agent_pss_mb": stats(agents),
