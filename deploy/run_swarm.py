@@ -808,7 +808,7 @@ class Launcher:
         if tick.step == 0 and self.cpu_at_start is None:
             self.cpu_at_start = self.cpu()
         # read once the steps are done: reading 1,000 processes' smaps takes the launcher a second of
-        # CPU, which mid-run held the swarm up (a training run: step 20, as its length is not known)
+        # CPU, which mid-run held the swarm up (a training run reads it at its step 20, as before)
         if (tick.step == 20 if self.cfg.train else tick.done) and not self.memory:
             agents = [m for p in children.agents().values() if (m := pss_mb(p.pid)) is not None]
             self.memory |= {
