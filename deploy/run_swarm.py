@@ -799,7 +799,7 @@ class Launcher:
         self.node.reply(query, self.keys.shape(), answer)
 
     def on_tick(self, tick: wire.Tick) -> None:
-        run, children = self.run, self.children
+        run = self.run
         if (why := run.tick(tick, self.cfg.record)) is not None:
             self.node.counters.dropped("tick", why, "world")
             return
@@ -807,14 +807,8 @@ class Launcher:
             self.book.update(load.collect(self.node, timeout=1.0), run.agent_steps)
         if tick.step == 0 and self.cpu_at_start is None:
             self.cpu_at_start = self.cpu()
-        # read once the steps are done: reading 1,000 processes' smaps takes the launcher a second of
-        # CPU, which mid-run held the swarm up (a training run reads it at its step 20, as before)
-        if (tick.step == 20 if self.cfg.train else tick.done) and not self.memory:
-            agents = [m for p in children.agents().values() if (m := pss_mb(p.pid)) is not None]
-            self.memory |= {
-                "agent_pss_mb": stats(agents),
-                "service_pss_mb": {n: pss_mb(children.procs[n].pid) for n in SERVICES},
-            }
+        if self.cfg.train and tick.step == 20 and not self.memory:
+            self.memory = self.pss()
         if self.cfg.quiet:
             if tick.step % self.cfg.every == 0 or tick.done:
                 self.console.print(run.line(), highlight=False)
@@ -849,6 +843,17 @@ class Launcher:
         }
         return {**out, "launcher": {os.getpid(): cpu_s(os.getpid()) or 0.0}}
 
+    def pss(self) -> dict:
+        """The PSS of every live agent and service. A formation run's is read for its report,
+        once the steps are done and its CPU counted: at 1,000 agents the reading takes the
+        launcher about a second of CPU, which mid-run held the swarm up. A training run's is
+        read at its step 20."""
+        agents = [m for p in self.children.agents().values() if (m := pss_mb(p.pid)) is not None]
+        return {
+            "agent_pss_mb": stats(agents),
+            "service_pss_mb": {n: pss_mb(self.children.procs[n].pid) for n in SERVICES},
+        }
+
     def report(self, interrupted: bool, ended: str = "finished") -> dict:
         cfg, run = self.cfg, self.run
         loads = self.book.all()
@@ -872,7 +877,7 @@ class Launcher:
             "message_load": load.per_agent_step(load.totals(loads), self.book.agent_steps, len(loads)),
             "agent_load": load.per_agent_step(load.totals(agents), self.book.agent_steps, len(agents)),
             "refused": load.refused(loads),
-            "memory": self.memory,
+            "memory": self.memory or self.pss(),
             "cpu_ms_per_agent_step": 1000 * total["agents"] / run.agent_steps  # None: not known, or no step
             if total["agents"] is not None and run.agent_steps
             else None,

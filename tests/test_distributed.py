@@ -167,6 +167,7 @@ def test_conformance_with_the_simulator(swarm, method):
     for t, f in enumerate(frames):
         np.testing.assert_array_equal(f, traj.frames[0, t], err_msg=f"step {t}")
     assert report["final_si"] == traj.si[0, -1] and report["total_moves"] == traj.moves[0]
+    assert report["memory"]["agent_pss_mb"]["n"] == len(frames[-1])  # read once the steps were done
     load = report["message_load"]
     per_step = sum(load["by_key_class"][c]["messages"] for c in ("tick", "sense", "coord", "intent"))
     assert load["dropped"] == 0 and 2 <= per_step <= 8  # (start-up queries, info and weights, aside)
@@ -329,6 +330,7 @@ def test_sigint_stops_every_process(swarm):
     t0 = time.monotonic()
     report = s.interrupt(snapshot=False)
     assert report["interrupted"] and len(report["si"]) >= 20 and report["message_load"]["agent_steps"] > 0
+    assert report["memory"]["agent_pss_mb"]["n"] == 18  # read as it stopped
     deadline = time.monotonic() + 5
     while s.session_processes():
         assert time.monotonic() < deadline, s.session_processes()
