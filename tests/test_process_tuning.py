@@ -23,7 +23,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # a process of ours: its first session, then each of its threads' name and scheduling policy
 THREADS = """
 import json, os, sys, time
-from transport import bus, wire
+from transport import bus
 with bus.connect(sys.argv[1], 10):
     time.sleep(0.3)
     threads = {}
