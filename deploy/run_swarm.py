@@ -246,7 +246,8 @@ class Children:
 
     def start(self, name: str, entry: str, argv: list[str]) -> int:
         p = self.ctx.Process(target=bus.child, args=(entry, self.common + argv, os.getpid()), name=name, daemon=False)
-        p.start()
+        with sigint_deferred():
+            p.start()
         # multiprocessing polls every child it lists at each start (process._cleanup), a selector
         # each: half a million polls for a thousand agents, a quarter of a start-up's launcher
         # CPU. This launcher reaps its own (exited, stop), and its children end with it.
@@ -305,6 +306,23 @@ class Children:
         deadline = time.monotonic() + seconds
         while (waiting := [n for n in names if self.running(n)]) and (left := deadline - time.monotonic()) > 0:
             multiprocessing.connection.wait([self.fds.get(n, self.procs[n].sentinel) for n in waiting], left)
+
+
+@contextlib.contextmanager
+def sigint_deferred():
+    """A Ctrl-C during the block is raised once it ends: a fork request cut short leaves the
+    forkserver half a message, and it dies of it with a traceback on the terminal."""
+    if threading.current_thread() is not threading.main_thread():  # only the main thread is interrupted
+        yield
+        return
+    got: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: got.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if got and callable(previous):
+        previous(signal.SIGINT, None)
 
 
 def pss_mb(pid: int | None) -> float | None:

@@ -26,6 +26,7 @@ from pathlib import Path
 import pytest
 from test_distributed import PY, ROOT, Swarm
 
+from deploy.run_swarm import sigint_deferred
 from transport.bus import endpoint_file, free_port
 
 ENV = {**os.environ, "COLUMNS": "40"}  # a line rich wrapped would show as several
@@ -382,3 +383,15 @@ def test_ctrl_c_during_start_up_ends_every_process_without_a_traceback(tmp_path,
             break
         assert time.monotonic() < deadline, "processes of the swarm outlived its launcher"
         time.sleep(0.1)
+
+
+def test_a_ctrl_c_during_a_fork_request_comes_once_it_is_sent():
+    """run_swarm.sigint_deferred: a SIGINT inside the block (a fork request being sent to the
+    forkserver) is raised as KeyboardInterrupt once the block ends, not in the middle of it."""
+    done = []
+    with pytest.raises(KeyboardInterrupt):
+        with sigint_deferred():
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)  # the handler has run by now
+            done.append(True)
+    assert done == [True] and signal.getsignal(signal.SIGINT) is signal.default_int_handler

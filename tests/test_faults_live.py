@@ -114,6 +114,12 @@ def test_a_service_killed_during_the_start_up_is_restarted_at_once(swarm, servic
     assert report["restarts"][service] == 1 and report["final_agents"] == 19
 
 
+def ignores_sigint(pid: int) -> bool:
+    with open(f"/proc/{pid}/status") as status:
+        mask = next(line.split()[1] for line in status if line.startswith("SigIgn:"))
+    return bool(int(mask, 16) & 1 << (signal.SIGINT - 1))
+
+
 def test_a_killed_forkserver_kills_nobody_and_the_launcher_still_forks(swarm):  # noqa: F811
     """Every child's exit reached the launcher through the forkserver's pipe: killed, it made
     every running child look dead, and each service was started twice. The launcher watches each
@@ -130,6 +136,7 @@ def test_a_killed_forkserver_kills_nobody_and_the_launcher_still_forks(swarm):  
     while ("agent", 18) not in pids(s):
         assert time.monotonic() < deadline, "agent 18 not forked by a new forkserver"
         time.sleep(0.2)
+    assert ignores_sigint(pids(s)["agent", 18])  # the new forkserver's child: a Ctrl-C is the launcher's
     s.wait_step(s.step + 10)
     report = s.interrupt(snapshot=False)
     exited = [e["process"] for e in report["timeline"] if e["kind"] == "exited"]

@@ -404,7 +404,10 @@ def watch_launcher(pid: int, grace_s: float = 3.0) -> None:
 
 def child(entry: str, argv: list[str], launcher: int) -> None:
     """Body of a process the launcher forks: `entry` is "module:function" taking argv. It
-    ignores SIGINT as its forkserver does (run_swarm.Launcher): a Ctrl-C is the launcher's."""
+    ignores SIGINT: a Ctrl-C is the launcher's, which stops its children in order. (The first
+    forkserver passes that on, but one multiprocessing starts again after the first was killed
+    does not.)"""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     watch_launcher(launcher)
     gc.freeze()  # the forkserver's preloaded objects: never scanned, so never copied on write
     module, func = entry.split(":")
