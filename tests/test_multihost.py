@@ -107,6 +107,15 @@ def credentials(tmp_path: Path, name: str, agents) -> list[str]:
     return ["--credentials", str(made.dir)]
 
 
+def ended(p: subprocess.Popen, within: float) -> tuple[int | None, str]:
+    """`p`'s exit code, or None and its stderr if it has not exited `within` s (then killed)."""
+    try:
+        return p.wait(max(within, 0.1)), ""
+    except subprocess.TimeoutExpired:
+        os.killpg(p.pid, signal.SIGKILL)
+        return None, p.communicate(timeout=10)[1]
+
+
 def listed(ns: str, name: str) -> set[int]:
     """Agent ids swarmctl sees, run from host `ns`."""
     out = subprocess.run(
@@ -210,10 +219,13 @@ def test_a_cut_host_link_leaves_the_other_hosts_going(three_hosts, tmp_path):
         time.sleep(0.5)
     time.sleep(3.0)
     ip("netns", "exec", c, "ip", "link", "set", link(2), "down")
-    cut = time.monotonic()
     time.sleep(10.0)
     ip("netns", "exec", c, "ip", "link", "set", link(2), "up")
-    time.sleep(8.0)
+    back = time.monotonic() + 45
+    for i in (200, 201):  # back on the network, evicted agents leave by themselves while the swarm goes on
+        assert ended(remote[i], back - time.monotonic()) == (0, ""), i
+        assert swarm.poll() is None, swarm.stderr.read()
+    time.sleep(2.0)
     os.killpg(swarm.pid, signal.SIGINT)
     assert swarm.wait(60) == 130, swarm.stderr.read()
     report = json.loads(report_path.read_text())
@@ -225,9 +237,6 @@ def test_a_cut_host_link_leaves_the_other_hosts_going(three_hosts, tmp_path):
     missed = [e["at"] for e in report["timeline"] if e["kind"] == "missed" and e["id"] in (200, 201)]
     evicted = max(e["at"] for e in report["timeline"] if e["kind"] == "left" and e["id"] in (200, 201))
     assert missed and len(steps) > evicted + 20  # they missed deadlines; the others went on stepping
-    for i in (200, 201):  # back on the network, evicted agents leave by themselves
-        assert remote[i].wait(30) == 0, remote[i].stderr.read()
-    assert time.monotonic() - cut < 60
 
 
 def test_three_hosts_with_credentials_equal_one_host(three_hosts, tmp_path):
