@@ -586,7 +586,7 @@ def prepare(cfg: RunConfig, console: Console) -> Prepared:
         )
     if cfg.then and cfg.train:
         raise ShapeError("--then: a training run keeps its shape")
-    retarget.schedule(shape, cfg.then, cfg.steps, cfg.mnist_dir)
+    retarget.schedule(shape, cfg.then, cfg.run_steps(sirl), cfg.mnist_dir)
     creds = secure(cfg, agents)
     if cfg.connect:
         reach(cfg)
@@ -648,7 +648,7 @@ class Launcher:
         self.node = bus.Node("tap-launcher", cfg.swarm, session=self.session)
         self.keys = self.node.keys
         self.children = Children(ctx, self.endpoint, cfg.swarm, creds.dir if creds else None)
-        self.run = Run(None if cfg.train else cfg.steps, prep.shape.labeled.shape, prep.shape.labeled)
+        self.run = Run(None if cfg.train else cfg.run_steps(prep.sirl), prep.shape.labeled.shape, prep.shape.labeled)
         self.book = load.Book()
         self.memory: dict = {}
         self.cpu_at_start: dict[str, dict[int, float]] | None = None  # each process's CPU at step 0
@@ -681,7 +681,16 @@ class Launcher:
             self.console.print(
                 f"dashboard: {dashboard.url(self.dashboard_port, self.dashboard_token)}", highlight=False
             )
-        world = ["--shape", cfg.shape, "--seed", str(cfg.seed), "--steps", str(cfg.steps), "--agents", str(prep.agents)]
+        world = [
+            "--shape",
+            cfg.shape,
+            "--seed",
+            str(cfg.seed),
+            "--steps",
+            str(cfg.run_steps(prep.sirl)),
+            "--agents",
+            str(prep.agents),
+        ]
         world += ["--mnist-dir", cfg.mnist_dir] if cfg.mnist_dir else []
         world += ["--config", cfg.config] if cfg.config else []
         world += [arg for then in cfg.then for arg in ("--then", then)]
@@ -883,7 +892,7 @@ class Launcher:
             "shape": self.prep.shape.name,
             "method": cfg.method,
             "seed": cfg.seed,
-            "steps": cfg.steps,
+            "steps": cfg.run_steps(self.prep.sirl),
             "agents": self.prep.agents,
             "final_agents": last.agents if last else 0,
             "final_si": run.si[-1] if run.si else None,

@@ -40,7 +40,7 @@ PY = sys.executable
 class Swarm:
     """run_swarm.py in its own session, with its --quiet progress lines read as they come."""
 
-    def __init__(self, tmp: Path, steps: int, *extra: str, every: int = 5):
+    def __init__(self, tmp: Path, steps: int | None, *extra: str, every: int = 5):
         (tmp / "small.txt").write_text(SMALL)
         self.name = f"t{uuid.uuid4().hex[:8]}"
         self.shape = f"txt:{tmp / 'small.txt'}"
@@ -53,8 +53,7 @@ class Swarm:
                 self.name,
                 "--shape",
                 self.shape,
-                "--steps",
-                str(steps),
+                *(["--steps", str(steps)] if steps is not None else []),  # None: the config's
                 "--quiet",
                 "--every",
                 str(every),
@@ -226,6 +225,17 @@ def test_federal_training_over_the_bus_equals_in_process(swarm, tmp_path):
     assert data["version"] == trainer.va.version
     for name, p in trainer.brain.state_dict().items():
         torch.testing.assert_close(brain.state_dict()[name], p, atol=1e-6, rtol=0, msg=name)
+
+
+def test_a_config_files_steps_are_the_runs_without_steps(swarm, tmp_path):
+    """One config file, one run length: run_swarm took 400 steps whatever its `steps` said,
+    where deploy.evaluate took the file's."""
+    (tmp_path / "cfg.json").write_text(json.dumps({"steps": 12}))
+    s = swarm(None, "--record", "--config", str(tmp_path / "cfg.json"))
+    report = s.finish()
+    traj = simulated(s.shape, 0, 12)
+    assert report["steps"] == 12 and len(report["positions"]) == 13
+    assert report["final_si"] == traj.si[0, -1] and report["total_moves"] == traj.moves[0]
 
 
 def test_kill_and_add_agents_mid_run(swarm):

@@ -25,13 +25,18 @@ class SwarmSpec(bus.BusConfig):
     shape: str = Field("4", description="4 | mnist:<index> | png:PATH | txt:PATH, [@K] [+RxC] (step.shapes)")
     mnist_dir: str | None = Field(None, description="directory of the t10k IDX files")
     seed: int = Field(0, ge=0, le=rng.SEED_MAX, description="run seed")
-    steps: int = Field(400, ge=1, le=STEPS_MAX, description="steps to run")
+    steps: int | None = Field(None, ge=1, le=STEPS_MAX, description="steps to run (default: the config's steps, 400)")
     agents: int | None = Field(None, ge=1, description="initial swarm size (default: the shape's cells)")
     config: str | None = Field(None, description="JSON file overriding step.config.SirlConfig")
     then: list[str] = Field(
         [],
         description="changes of target, SHAPE@STEP[,SHAPE@STEP...], repeatable: the shape from that step on (same grid)",
     )
+
+    def run_steps(self, sirl: SirlConfig) -> int:
+        """`--steps`, else the config file's `steps`, as deploy.evaluate takes them: one config
+        file gives one run length whichever backend runs it."""
+        return sirl.steps if self.steps is None else self.steps
 
 
 class WorldConfig(SwarmSpec):
@@ -91,11 +96,12 @@ def make_core(cfg: WorldConfig, keys: wire.Keys) -> WorldCore:
     sirl = SirlConfig.load(cfg.config)
     agents = swarm_size(cfg, shape)
     plan = load_plan(cfg, sirl, shape.labeled, agents) if cfg.train else None
-    then = retarget.schedule(shape, cfg.then, cfg.steps, cfg.mnist_dir)
+    steps = cfg.run_steps(sirl)
+    then = retarget.schedule(shape, cfg.then, steps, cfg.mnist_dir)
     if then and plan is not None:
         raise ValueError("--then: a training run keeps its shape")
-    world = World(shape.labeled, cfg.seed, agents, cfg.steps, plan, cfg.evict_after, then)
-    info = wire.Info.of(shape, cfg.seed, agents, cfg.steps, sirl)
+    world = World(shape.labeled, cfg.seed, agents, steps, plan, cfg.evict_after, then)
+    info = wire.Info.of(shape, cfg.seed, agents, steps, sirl)
     state = state_dir(cfg)
     clock, target = (
         (state / name).read_bytes() if state and (state / name).is_file() else None for name in ("clock", "target")
