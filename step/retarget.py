@@ -11,6 +11,7 @@ the one the swarm runs on.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,6 +36,17 @@ def parse(spec: str, mnist_dir: str | Path | None = None) -> Change:
     return Change(at_step, load_shape(shape_spec, mnist_dir))
 
 
+def split(spec: str) -> list[str]:
+    """The `SHAPE@STEP` items of one `--then` value: a comma ends an item only after its
+    `@STEP`, so that a path may hold commas (`txt:a,b.txt@50,1@90` is two)."""
+    items, part = [], ""
+    for piece in spec.split(","):
+        part = f"{part},{piece}" if part else piece
+        if re.search(r"@\s*\d+\s*$", part):
+            items, part = [*items, part], ""
+    return items + [part] if part.strip() else items
+
+
 def fits(base: Shape, new: Shape) -> None:
     """A new target must lie on the swarm's grid: ShapeError naming both grids if not."""
     if new.labeled.shape != base.labeled.shape:
@@ -45,7 +57,7 @@ def fits(base: Shape, new: Shape) -> None:
 def schedule(base: Shape, specs: list[str] | None, steps: int | None = None, mnist_dir=None) -> list[Change]:
     """The changes of `--then` options, checked: each on the base grid, steps increasing,
     each within the run (below `steps`, when given) and after step 0."""
-    changes = [parse(one, mnist_dir) for s in specs or [] for one in s.split(",") if one.strip()]
+    changes = [parse(one, mnist_dir) for s in specs or [] for one in split(s)]
     last = 0
     for c in changes:
         fits(base, c.shape)

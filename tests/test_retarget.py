@@ -66,6 +66,15 @@ def test_the_schedule_is_checked():
     assert [(c.step, c.shape.name) for c in got] == [(20, "1"), (30, "mnist:0"), (35, "6")]
 
 
+def test_a_then_path_may_hold_commas(tmp_path):
+    """A comma ends a change only after its @STEP: the path was split at its comma."""
+    path = tmp_path / "a,seven.txt"
+    path.write_text("\n".join("".join("#" if v else "." for v in row) for row in SEVEN.labeled))
+    changes = retarget.schedule(SMALL, [f"txt:{path}@5,txt:{path}@12"])
+    assert [c.step for c in changes] == [5, 12]
+    assert all(np.array_equal(c.shape.labeled, SEVEN.labeled) for c in changes)
+
+
 def test_repeated_then_options_all_count_in_run_swarm_and_the_world():
     """docs/retarget.md: several changes comma-separated or in repeated options; run_swarm and
     the world kept only the last repeated one, where evaluate took them all."""
