@@ -351,6 +351,26 @@ def test_no_open_router_beyond_loopback(tmp_path, extra, says):
     assert out.returncode == 2 and says in out.stderr, out.stderr
 
 
+def test_a_tap_takes_the_credentials_of_the_live_run_on_its_endpoint(tmp_path, monkeypatch):
+    """A killed launcher's endpoint file may name the endpoint of a live run (its port given
+    out again): a tap took the first file's credentials, by then deleted (a flaky test)."""
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    live = Credentials(tmp_path / "live").make("b", ["127.0.0.1"])
+    bus.write_endpoint("b", "tls/127.0.0.1:7447", live.dir)
+    (bus.endpoint_dir() / "a.endpoint").write_text(f"tls/127.0.0.1:7447\n{dead_pid()}\n{tmp_path / 'gone'}\n")
+    assert bus.local_identity("tls/127.0.0.1:7447").ca == live.identity_of("tap-ctl").ca
+    (bus.endpoint_dir() / "b.endpoint").unlink()
+    with pytest.raises(bus.ConnectError, match="needs credentials"):
+        bus.local_identity("tls/127.0.0.1:7447")
+
+
+def dead_pid() -> int:
+    """The pid of a process that has ended (and been reaped)."""
+    proc = subprocess.Popen(["true"])
+    proc.wait()
+    return proc.pid
+
+
 def test_an_endpoint_directory_of_another_user_or_that_others_may_write_is_refused(tmp_path, monkeypatch):
     """Endpoint files name the router and the credentials directory swarmctl, the load tap and
     the dashboard use: the shared /tmp/sirl let any local user plant one (or a symlink the

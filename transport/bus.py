@@ -292,12 +292,17 @@ def client_config(endpoint: str, timeout: float | None = None, tls: credentials.
 
 
 def local_identity(endpoint: str, process: str = "tap-ctl") -> credentials.Identity:
-    """The identity `process` takes for `endpoint` from the credentials of the local run whose
-    endpoint file names it, else ConnectError."""
+    """The identity `process` takes for `endpoint` from the credentials of the live local run
+    whose endpoint file names it, else ConnectError. A file a killed launcher left may name
+    the same endpoint (its port given out again): its credentials may be gone, so it is passed
+    over, as is a file removed while the directory is read."""
     for path in sorted(endpoint_dir().glob("*.endpoint")):
-        lines = path.read_text().splitlines()
-        if lines and lines[0].strip() == endpoint and len(lines) > 2 and lines[2].strip():
-            return identity(lines[2].strip(), process)
+        try:
+            named, pid, creds = _endpoint_fields(path.name.removesuffix(".endpoint"))
+        except (OSError, UnicodeDecodeError):
+            continue
+        if named == endpoint and creds and not (pid.isdigit() and not alive(int(pid))):
+            return identity(creds, process)
     raise ConnectError(f"{endpoint}: a tls/ endpoint needs credentials (--credentials DIR)")
 
 
