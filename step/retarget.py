@@ -39,7 +39,8 @@ def parse(spec: str, mnist_dir: str | Path | None = None) -> Change:
 def split(spec: str) -> list[str]:
     """The `SHAPE@STEP` items of one `--then` value: a comma ends an item only after its
     `@STEP`, so that a path may hold commas (`txt:a,b.txt@50,1@90` is two)."""
-    items, part = [], ""
+    items: list[str] = []
+    part = ""
     for piece in spec.split(","):
         part = f"{part},{piece}" if part else piece
         if re.search(r"@\s*\d+\s*$", part):
