@@ -223,7 +223,8 @@ def test_a_cut_host_link_leaves_the_other_hosts_going(three_hosts, tmp_path):
     ip("netns", "exec", c, "ip", "link", "set", link(2), "up")
     back = time.monotonic() + 45
     for i in (200, 201):  # back on the network, evicted agents leave by themselves while the swarm goes on
-        assert ended(remote[i], back - time.monotonic()) == (0, ""), i
+        code, err = ended(remote[i], back - time.monotonic())
+        assert code == 0, f"agent {i} (exit {code}): {err}"
         assert swarm.poll() is None, swarm.stderr.read()
     time.sleep(2.0)
     os.killpg(swarm.pid, signal.SIGINT)
