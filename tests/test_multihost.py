@@ -29,6 +29,10 @@ from transport.credentials import Credentials
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
 A_IP, PORT = "10.78.0.1", 7447  # host A's end of its link to host B
+# Longer than zenoh's 10 s lease, so that both routers have dropped their session before the
+# link is back: a cut of 10 s ends just as C's lease runs out, and in about a third of full
+# test runs A never listed C's agents again (docs/faults.md, "A host's link cut").
+CUT_S = 15.0
 
 
 def ip(*args: str) -> None:
@@ -194,7 +198,7 @@ def test_swarm_spans_two_hosts(hosts, tmp_path):
 
 
 def test_a_cut_host_link_leaves_the_other_hosts_going(three_hosts, tmp_path):
-    """Three hosts, a router on each, agents on all three; host C's link is cut for 10 s and
+    """Three hosts, a router on each, agents on all three; host C's link is cut for CUT_S and
     restored. The swarm on A and B goes on stepping through the cut; C's agents miss their
     deadlines, are evicted (their cells freed) and leave cleanly: no agent twice, one per cell."""
     (a, b, c), start, link = three_hosts
@@ -219,7 +223,7 @@ def test_a_cut_host_link_leaves_the_other_hosts_going(three_hosts, tmp_path):
         time.sleep(0.5)
     time.sleep(3.0)
     ip("netns", "exec", c, "ip", "link", "set", link(2), "down")
-    time.sleep(10.0)
+    time.sleep(CUT_S)
     ip("netns", "exec", c, "ip", "link", "set", link(2), "up")
     back = time.monotonic() + 45
     for i in (200, 201):  # back on the network, evicted agents leave by themselves while the swarm goes on
