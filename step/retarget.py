@@ -44,7 +44,8 @@ def split(spec: str) -> list[str]:
     for piece in spec.split(","):
         part = f"{part},{piece}" if part else piece
         if re.search(r"@\s*\d+\s*$", part):
-            items, part = [*items, part], ""
+            items.append(part)
+            part = ""
     return items + [part] if part.strip() else items
 
 
