@@ -301,7 +301,7 @@ def local_identity(endpoint: str, process: str = "tap-ctl") -> credentials.Ident
             named, pid, creds = _endpoint_fields(path.name.removesuffix(".endpoint"))
         except (OSError, UnicodeDecodeError):
             continue
-        if named == endpoint and creds and not (pid.isdigit() and not alive(int(pid))):
+        if named == endpoint and creds and (not pid.isdigit() or alive(int(pid))):
             return identity(creds, process)
     raise ConnectError(f"{endpoint}: a tls/ endpoint needs credentials (--credentials DIR)")
 
