@@ -790,10 +790,14 @@ class Launcher:
             self.note("restarted", process=name, pid=pid, restarts=budget.total)
 
     def on_add(self, query, req: wire.AddRequest) -> None:
-        """Fresh ids for `req.count` agents, no more than the grid has free cells for, answered
-        at once; they are forked a few at a time (Joining), as at the start."""
-        alive = sum(self.children.running(n) for n in self.children.agents()) + len(self.joining.waiting)
-        count = max(0, min(req.count, self.prep.shape.labeled.size - alive))
+        """Fresh ids for `req.count` agents, no more than the grid holds with a cell left free
+        (as --agents: a full grid cannot move), answered at once; they are forked a few at a
+        time (Joining), as at the start. The members counted: those the last tick placed, on
+        any host, and this launcher's own that are running or waiting to be forked."""
+        local = {int(n.removeprefix("agent-")) for n, p in self.children.agents().items() if self.children.running(n)}
+        placed = set(self.run.last.arrays()[0].tolist()) if self.run.last is not None else set()
+        members = len(local | placed) + len(self.joining.waiting)
+        count = max(0, min(req.count, self.prep.shape.labeled.size - 1 - members))
         if self.prep.creds is not None:  # the router's policy admits ids below --max-agents only
             count = max(0, min(count, self.cfg.max_agents - self.next_id))
         if count < req.count:

@@ -153,9 +153,13 @@ def main(argv: list[str] | None = None) -> int:
             if not replies:
                 status.append(f"no launcher of swarm {args.swarm!r} answered")
             for r in replies:
-                print("added " + " ".join(map(str, r.ids)))
+                if r.ids:
+                    print("added " + " ".join(map(str, r.ids)))
                 if len(r.ids) < args.count:
-                    status.append(f"add: {args.count - len(r.ids)} not added: the grid has no free cell for them")
+                    status.append(
+                        f"add: {args.count - len(r.ids)} not added: no room for them"
+                        " (the grid keeps a cell free; a swarm with credentials admits ids below --max-agents)"
+                    )
         elif args.op == "shape":
             spec = args.spec.spec
             answers = node.get(node.keys.shape(), args.spec, wire.Retargeted, timeout=10.0)

@@ -266,6 +266,27 @@ def test_kill_and_add_agents_mid_run(swarm):
     assert report["message_load"]["processes"] == 20 + 3
 
 
+def test_add_leaves_a_cell_free(swarm, tmp_path):
+    """As --agents does: a grid with every cell taken cannot move."""
+    (tmp_path / "tiny.txt").write_text("##..\n#...\n....")  # 12 cells, 3 agents
+    s = swarm(100000, "--record", "--shape", f"txt:{tmp_path / 'tiny.txt'}", every=1)
+    s.wait_step(3)
+    add = [PY, "-m", "deploy.swarmctl", "--swarm", s.name, "add", "20"]
+    out = subprocess.run(add, cwd=ROOT, capture_output=True, text=True, timeout=30)
+    assert out.returncode == 1 and out.stdout.split() == ["added", *map(str, range(3, 11))], out
+    assert "add: 12 not added" in out.stderr
+    again = subprocess.run(add, cwd=ROOT, capture_output=True, text=True, timeout=30)
+    assert again.returncode == 1 and again.stdout == "" and "add: 20 not added" in again.stderr
+    deadline = time.monotonic() + 30
+    while len(s.agents()) < 11:
+        assert time.monotonic() < deadline, s.agents()
+        time.sleep(0.2)
+    s.wait_step(s.step + 20)
+    report = s.interrupt(snapshot=False)
+    assert report["final_agents"] == 11
+    assert all(len(step) <= 11 for step in report["positions"])
+
+
 def spray(swarm_name: str, rows: int, cols: int) -> None:
     """Publish garbage on every key the services and agents listen to, and query every
     queryable with garbage (run in its own process)."""
