@@ -10,13 +10,15 @@ from agent.core import COORD_TIMEOUT_S, SENSE_TIMEOUT_S, AgentCore
 from sim import methods
 from sim.methods import MethodError
 from step.config import NetConfig
-from transport import bus, cli, credentials
+from transport import bus, cli, credentials, wire
 
 PROG, DOC = "python -m agent", "One agent of a swarm."
 
 
 class AgentConfig(bus.BusConfig):
-    id: int = Field(ge=0, description="agent id: never reused within a swarm (drives draws and tie-breaks)")
+    id: int = Field(
+        ge=0, le=wire.MAX_ID, description="agent id: never reused within a swarm (drives draws and tie-breaks)"
+    )
     method: str = Field("dc", description="policy, by sim.methods.make_agent_policy")
     coord_timeout: float = Field(COORD_TIMEOUT_S, gt=0, description="seconds to wait for a silent neighbour's priority")
     sense_timeout: float = Field(SENSE_TIMEOUT_S, gt=0, description="seconds to wait for the pheromone server")

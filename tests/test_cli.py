@@ -94,6 +94,14 @@ REFUSED = {
     "router listen": (["-m", "deploy.router", "--listen", "garbage"], "error: --listen: a zenoh endpoint is"),
     "world shape": (["-m", "world", "--shape", "99"], "error: --shape '99': expected a paper digit"),
     "agent id": (["-m", "agent", "--id", "-1"], "error: --id: Input should be greater than or equal to 0 (got -1)"),
+    "agent id beyond a tick's": (  # int32 ids: a larger one broke every tick it was placed on
+        ["-m", "agent", "--id", str(2**31)],
+        "error: --id: Input should be less than or equal to 2147483647 (got 2147483648)",
+    ),
+    "credentials agent id": (
+        ["-m", "deploy.credentials", "--dir", "{tmp}/creds", "issue", f"agent-{2**31}"],
+        f"error: unknown subject 'agent-{2**31}': one of router, ",
+    ),
     "agent method": (["-m", "agent", "--id", "1", "--method", "cs"], "error: --method cs: needs more than one agent"),
     "pheromone_server swarm": (["-m", "pheromone_server", "--swarm", ""], "error: --swarm: swarm name ''"),
     "virtual_agent checkpoint": (

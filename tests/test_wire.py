@@ -53,6 +53,20 @@ def test_keys_are_spatial_and_namespaced():
         wire.Keys("a/b")
 
 
+def test_an_agent_id_is_one_a_tick_carries():
+    """Ticks hold ids as int32: a larger id, from a key or a message, is no agent's."""
+    k = wire.Keys("s1")
+    assert k.agent_of_token(k.alive_agent(wire.MAX_ID, 1)) == (wire.MAX_ID, 1)
+    assert k.agent_of_token(k.alive_agent(wire.MAX_ID + 1, 1)) is None and k.speaker(k.intent(2**31)) is None
+    assert wire.role_of(f"agent-{2**31}") == (f"agent-{2**31}", None)
+    counters = wire.Counters("test")
+    for model in (wire.Intent, wire.Coord, wire.Announce, wire.Event, wire.AgentTick, wire.Window, wire.Grad):
+        with pytest.raises(ValueError, match="id\n  Input should be less than or equal to 2147483647"):
+            model.model_validate({"id": 2**31})
+    raw = msgpack.packb({"v": 1, "step": 0, "id": 2**31, "action": 0, "priority": 0.0})
+    assert wire.decode(wire.Intent, raw, "intent", counters) is None and counters.table["intent"][wire.DROPPED] == 1
+
+
 @pytest.mark.parametrize(
     "model",
     [

@@ -30,6 +30,8 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
+from transport import wire
+
 CA = "ca"
 ROUTER, OPERATOR, OBSERVER = "router", "operator", "observer"
 SERVICES = ("world", "pheromone_server", "virtual_agent")
@@ -50,8 +52,12 @@ def default_dir(swarm: str) -> Path:
 
 
 def valid_subject(subject: str) -> str:
-    if subject not in ROLES and not AGENT.fullmatch(subject):
-        raise CredentialError(f"unknown subject {subject!r}: one of {', '.join(ROLES)} or agent-<id>")
+    if subject not in ROLES and not (
+        AGENT.fullmatch(subject) and wire.agent_id(subject.removeprefix("agent-")) is not None
+    ):
+        raise CredentialError(
+            f"unknown subject {subject!r}: one of {', '.join(ROLES)} or agent-<id>, the id at most {wire.MAX_ID}"
+        )
     return subject
 
 

@@ -141,15 +141,21 @@ class Keys:
 
     def speaker(self, key: str) -> int | None:
         """The agent id a per-agent key (coord, announce, intent, grad) is under, None if none."""
-        return natural(str(key).rsplit("/", 1)[-1])
+        return agent_id(str(key).rsplit("/", 1)[-1])
 
     def agent_of_token(self, key: str) -> tuple[int, int] | None:
         """(id, pid) of an agent liveliness key, None if it is not one."""
         parts = str(key).split("/")
         if len(parts) != 6 or "/".join(parts[:4]) != f"{self.base}/alive/agent":
             return None
-        agent, pid = natural(parts[4]), natural(parts[5])
+        agent, pid = agent_id(parts[4]), natural(parts[5])
         return None if agent is None or pid is None else (agent, pid)
+
+
+def agent_id(text: str) -> int | None:
+    """The agent id `text` spells, None unless one a tick can carry (0..MAX_ID)."""
+    agent = natural(text)
+    return agent if agent is not None and agent <= MAX_ID else None
 
 
 def key_class(key: str) -> str:
@@ -233,6 +239,8 @@ class Info(Message):
 
 POS = np.int16
 IDS = np.int32
+MAX_ID = int(np.iinfo(IDS).max)  # the largest agent id a tick's int32 ids and blocks carry
+AgentId = Annotated[int, Field(ge=0, le=MAX_ID)]
 
 
 class Session(Message):
@@ -316,7 +324,7 @@ class Window(Message):
     max_bytes: ClassVar[int] = SENSED_BYTES
     v: Literal[3] = 3
     step: int = Field(ge=0)
-    id: int = Field(ge=0)
+    id: AgentId
     side: int = Field(ge=1, le=25)
     mask: bytes
     values: bytes
@@ -368,7 +376,7 @@ class AgentTick(Message):
     max_bytes: ClassVar[int] = SENSED_BYTES
     v: Literal[2] = 2
     step: int = Field(ge=0)
-    id: int = Field(ge=0)
+    id: AgentId
     wait: float = Field(gt=0, le=MAX_WAIT_S)
     cell: tuple[int, int] | None = None
     block: bytes = b""  # int32 (9,), row-major around the cell
@@ -399,7 +407,7 @@ class Coord(Message):
 
     v: Literal[1] = 1
     step: int = Field(ge=0)
-    id: int = Field(ge=0)
+    id: AgentId
     priority: float
 
 
@@ -408,7 +416,7 @@ class Announce(Message):
     a restarted world rebuilds occupancy and its clock from these."""
 
     v: Literal[1] = 1
-    id: int = Field(ge=0)
+    id: AgentId
     step: int = Field(ge=0)
     row: int = Field(ge=0)
     col: int = Field(ge=0)
@@ -419,7 +427,7 @@ class Intent(Message):
 
     v: Literal[1] = 1
     step: int = Field(ge=0)
-    id: int = Field(ge=0)
+    id: AgentId
     action: int = Field(ge=0, le=4)
     priority: float
 
@@ -431,7 +439,7 @@ class Event(Message):
 
     v: Literal[2] = 2
     kind: Literal["joined", "left", "missed"]
-    id: int = Field(ge=0)
+    id: AgentId
     step: int = Field(ge=0)
     row: int = Field(ge=0)
     col: int = Field(ge=0)
@@ -503,7 +511,7 @@ class Grad(Message):
     max_bytes: ClassVar[int] = LARGE_BYTES
     v: Literal[1] = 1
     step: int = Field(ge=0)
-    id: int = Field(ge=0)
+    id: AgentId
     version: int = Field(ge=0)
     acted: bool
     params: dict[str, Tensor] = {}
@@ -581,7 +589,7 @@ class Retargeted(Message):
 
 class Killed(Message):
     v: Literal[1] = 1
-    id: int
+    id: AgentId
     pid: int
 
 
@@ -592,7 +600,7 @@ def role_of(process: str) -> tuple[str, int | None]:
     """(role, agent id) of a process by its node name: `agent-17` is ("agent", 17),
     `tap-launcher` the launcher, other `tap-*` observers (swarmctl, the load tap) are taps."""
     kind, _, rest = process.partition("-")
-    if kind == "agent" and (agent := natural(rest)) is not None:
+    if kind == "agent" and (agent := agent_id(rest)) is not None:
         return "agent", agent
     if process == "tap-launcher":
         return "launcher", None
