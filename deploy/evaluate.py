@@ -178,11 +178,8 @@ def main(argv: list[str] | None = None) -> int:
         then = retarget.schedule(shape, args.then, steps, args.mnist_dir)
         if args.json:  # refused before the runs, not after them
             cli.writable(args.json, "--json")
-        try:
-            if args.plot:
-                Path(args.plot).mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise ValueError(f"--plot {args.plot}: {exc.strerror}") from None
+        if args.plot:
+            cli.directory(args.plot, "--plot")
         t0 = time.perf_counter()
         report = evaluate(args.method, shape, args.runs, steps, args.seed, cfg, args.checkpoint, then)
         wall = time.perf_counter() - t0

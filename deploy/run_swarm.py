@@ -495,7 +495,7 @@ def training_files(cfg: RunConfig, sirl: SirlConfig, shape, console: Console) ->
         load_plan(WorldConfig(train=cfg.method.lower(), samples=path), sirl, shape.labeled, cfg.agents or shape.agents)
     except ValueError as exc:
         raise MethodError(str(exc)) from exc
-    ckpt = Path(cfg.out) / "checkpoint.pt"
+    ckpt = cli.directory(cfg.out, "--out") / "checkpoint.pt"
     if ckpt.exists():
         raise MethodError(f"--train: {ckpt} exists; a bus run trains from scratch, choose another --out")
     return path, ckpt

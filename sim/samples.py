@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -89,6 +90,8 @@ def save(samples: Samples, path: str | Path, seed: int) -> Path:
 def load(path: str | Path, cfg: SirlConfig) -> Samples:
     """The sample set at `path`, refused unless it was made under cfg's medium and sensing and
     holds a round's samples (cfg.train.runs, drawn without replacement)."""
+    if Path(path).is_file() and not zipfile.is_zipfile(path):
+        raise ValueError(f"sample set {path}: not an .npz file (python -m deploy.samples makes one)")
     try:
         with np.load(path) as data:
             if int(data["format"]) != FORMAT:

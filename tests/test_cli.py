@@ -58,6 +58,18 @@ REFUSED = {
         RUN + ["--report", "{tmp}/bad.pt/r.json"],
         "error: --report {tmp}/bad.pt/r.json: {tmp}/bad.pt is a file, not a directory",
     ),
+    "run_swarm report unwritable": (  # found before the run, not after it
+        RUN + ["--report", "/proc/r.json"],
+        "error: --report /proc/r.json: cannot write (No such file or directory)",
+    ),
+    "run_swarm samples not a sample set": (
+        RUN + ["--train", "--samples", "{tmp}/bad.pt"],
+        "error: sample set {tmp}/bad.pt: not an .npz file (python -m deploy.samples makes one)",
+    ),
+    "evaluate plot a file": (
+        ["-m", "deploy.evaluate", "--method", "dc", "--plot", "{tmp}/bad.pt"],
+        "error: --plot {tmp}/bad.pt: {tmp}/bad.pt is a file, not a directory",
+    ),
     "run_swarm remote": (
         RUN + ["--shape", "1", "--remote", "3,65"],
         "error: --remote 3,65: the swarm starts with agents 0..64, not 65",

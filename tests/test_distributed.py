@@ -225,6 +225,17 @@ def test_federal_training_over_the_bus_equals_in_process(swarm, tmp_path):
     assert data["version"] == trainer.va.version
     for name, p in trainer.brain.state_dict().items():
         torch.testing.assert_close(brain.state_dict()[name], p, atol=1e-6, rtol=0, msg=name)
+    a_file = tmp_path / "a_file"  # an --out the checkpoint cannot go in: refused before anything starts
+    a_file.write_text("")
+    argv = ["--train", "--method", "sirl", "--shape", s.shape, "--samples", str(tmp_path / "samples.npz")]
+    again = subprocess.run(
+        [PY, "deploy/run_swarm.py", *argv, "--config", str(tmp_path / "cfg.json"), "--out", str(a_file), "--quiet"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert (again.returncode, again.stderr) == (2, f"error: --out {a_file}: {a_file} is a file, not a directory\n")
 
 
 def test_a_config_files_steps_are_the_runs_without_steps(swarm, tmp_path):

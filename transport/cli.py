@@ -58,16 +58,34 @@ def validation_line(exc: ValidationError, name: Callable[[tuple[int | str, ...]]
 
 def writable(name: str, option: str) -> Path:
     """The file `option` names, its directory made: refused now, not after the work, where it
-    is a directory (or ends in /) or a file stands where its directory would be."""
+    is a directory (or ends in /), a file stands where its directory would be, or it cannot
+    be written (tried: a file made for the try is removed again)."""
     out = Path(name)
     if out.is_dir() or name.endswith("/"):
         fail(f"{option} {name}: names a directory, not a file")
+    directory(str(out.parent), option, of=out)
+    existed = out.exists()
     try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-    except FileExistsError:
-        fail(f"{option} {out}: {out.parent} is a file, not a directory")
+        with out.open("a"):
+            pass
     except OSError as exc:
-        fail(f"{option} {out}: cannot make its directory {out.parent} ({exc.strerror})")
+        fail(f"{option} {out}: cannot write ({exc.strerror})")
+    if not existed:
+        out.unlink()
+    return out
+
+
+def directory(name: str, option: str, of: Path | None = None) -> Path:
+    """The directory `option` names (or the one of the file `of`), made: refused now where a
+    file stands in its place or it cannot be made."""
+    out = Path(name)
+    said = f"{option} {of or out}"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        fail(f"{said}: {out} is a file, not a directory" if out.exists() else f"{said}: a file stands in its path")
+    except OSError as exc:
+        fail(f"{said}: cannot make the directory {out} ({exc.strerror})")
     return out
 
 
