@@ -570,6 +570,8 @@ def reach(cfg: RunConfig) -> None:
 def prepare(cfg: RunConfig, console: Console) -> Prepared:
     """Refuse a bad shape, config, method, checkpoint or sample set before anything starts."""
     cli.writable(cfg.report, "--report")
+    if cfg.dashboard:  # the user's port: one in use is refused now (the dashboard binds it as it starts)
+        dashboard.bind(cfg.dashboard, "--dashboard").close()
     if not cfg.connect and (pid := bus.running_launcher(cfg.swarm)) is not None:
         cli.fail(f"--swarm {cfg.swarm}: already running on this host (launcher pid {pid}); choose another name")
     shape = load_shape(cfg.shape, cfg.mnist_dir)

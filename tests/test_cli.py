@@ -170,6 +170,27 @@ def test_a_bad_swarm_name_leaves_no_endpoint_file(refused):
     assert not endpoint_file(SWARM).exists()
 
 
+def test_a_dashboard_port_in_use_is_refused_before_anything_starts():
+    """Before: the launcher printed a URL (its secret) of whoever held the port, and ran on."""
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        done = subprocess.run(
+            [PY, *RUN, "--shape", "1", "--steps", "3", "--dashboard", str(port)],
+            cwd=ROOT,
+            env=ENV,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+    assert (done.returncode, done.stderr, done.stdout) == (
+        2,
+        f"error: --dashboard {port}: Address already in use\n",
+        "",
+    )
+
+
 @pytest.fixture
 def memory_cgroup():
     """A memory cgroup of 1 GiB (v1 where its hierarchy is mounted, as here, else v2), removed

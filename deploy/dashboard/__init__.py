@@ -14,8 +14,11 @@ from __future__ import annotations
 import contextlib
 import json
 import secrets
+import socket
 import urllib.request
 from pathlib import Path
+
+from transport import cli
 
 DEFAULT_PORT = 8050
 HOST = "127.0.0.1"  # never another interface: the page can kill agents
@@ -28,6 +31,18 @@ def token() -> str:
     """A dashboard's secret: whoever opens its URL (printed where it starts) may use it, no other
     process of the host: the page can kill agents, and the swarm's credentials are its operator's."""
     return secrets.token_urlsafe(18)
+
+
+def bind(port: int, option: str = "--port") -> socket.socket:
+    """The dashboard's listening socket on HOST: a port in use is one error line naming
+    `option`, before any zenoh session opens."""
+    sock = socket.socket()
+    try:
+        sock.bind((HOST, port))
+    except OSError as exc:
+        sock.close()
+        cli.fail(f"{option} {port}: {exc.strerror}")
+    return sock
 
 
 def url(port: int, secret: str, path: str = "") -> str:

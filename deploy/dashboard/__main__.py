@@ -15,10 +15,10 @@ import sys
 import uvicorn
 from pydantic import Field
 
-from deploy.dashboard import DEFAULT_PORT, HOST, token, url
+from deploy.dashboard import DEFAULT_PORT, HOST, bind, token, url
 from deploy.dashboard.app import Dashboard
 from deploy.dashboard.feed import NAME, Feed
-from transport import bus, cli
+from transport import bus
 
 
 class DashboardConfig(bus.BusConfig):
@@ -26,17 +26,6 @@ class DashboardConfig(bus.BusConfig):
     token: str | None = Field(
         None, min_length=16, description="the secret of its URL (default: a fresh one; run_swarm passes its own)"
     )
-
-
-def bind(port: int) -> socket.socket:
-    """The listening socket, before any zenoh session opens: a port in use is one error line."""
-    sock = socket.socket()
-    try:
-        sock.bind((HOST, port))
-    except OSError as exc:
-        sock.close()
-        cli.fail(f"--port {port}: {exc.strerror}")
-    return sock
 
 
 def serve(node: bus.Node, sock: socket.socket, swarm: str, secret: str) -> None:
