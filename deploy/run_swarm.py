@@ -425,6 +425,7 @@ class Run:
         self.agent_steps = 0
         self.positions: list[list[list[int]]] = []
         self.last: wire.Tick | None = None
+        self.first: set[int] | None = None  # the ids placed at step 0
         self.t0: float | None = None
         self.t_end: float | None = None
         self.training: dict[str, Any] = {"sessions": 0, "updates": 0, "session_si": []}
@@ -436,6 +437,7 @@ class Run:
             return taken or None
         if tick.step == 0:
             self.t0 = time.monotonic()
+            self.first = set(tick.arrays()[0].tolist())
         target = tick.labeled_map(self.shape)
         if target is not None and not np.array_equal(target, self.labeled):  # a change of target
             self.labeled = target
@@ -464,6 +466,11 @@ class Run:
     @property
     def done(self) -> bool:
         return self.last is not None and self.last.done
+
+    def absent_at_start(self, agents: int) -> list[int] | None:
+        """The initial agents (0..agents-1) the run started without (they had not joined by
+        the world's start timeout); None before step 0."""
+        return None if self.first is None else sorted(set(range(agents)) - self.first)
 
     def rate(self) -> float:
         if self.t0 is None or self.last is None or self.last.step == 0:
@@ -697,6 +704,7 @@ class Launcher:
         world += ["--config", cfg.config] if cfg.config else []
         world += [arg for then in cfg.then for arg in ("--then", then)]
         world += ["--state-dir", str(self.state / "world"), "--deadline-per-agent", f"{deadline_per_agent():g}"]
+        world += ["--start-timeout", f"{cfg.start_timeout:g}"]
         if cfg.train:
             world += ["--train", cfg.method.lower(), "--rounds", str(cfg.rounds), "--samples", str(prep.samples)]
         self.children.start("world", SERVICES["world"], world)
@@ -706,6 +714,13 @@ class Launcher:
         va = ["--method", cfg.method.lower()] + (["--checkpoint", str(prep.checkpoint)] if prep.checkpoint else [])
         self.children.start("virtual_agent", SERVICES["virtual_agent"], va)
         self.joining.ask(sorted(set(range(prep.agents)) - cfg.remote_ids))
+        if cfg.remote_ids:
+            self.console.print(
+                f"waiting for agents {cfg.remote} of other hosts (--remote) to join; "
+                f"after {cfg.start_timeout:g} s (--start-timeout) the run starts with whoever has",
+                highlight=False,
+                soft_wrap=True,
+            )
         while self.joining.waiting:  # forked as joiners make room; meanwhile a death is seen, swarmctl answered
             self.joining.wait_for_room(SUPERVISE_S)
             while (item := self.node.recv(timeout=0)) is not None:
@@ -901,6 +916,7 @@ class Launcher:
             "steps": cfg.run_steps(self.prep.sirl),
             "agents": self.prep.agents,
             "final_agents": last.agents if last else 0,
+            "absent_at_start": run.absent_at_start(self.prep.agents),
             "final_si": run.si[-1] if run.si else None,
             "si": run.si,
             "total_moves": run.moves,
@@ -1011,11 +1027,15 @@ def main(argv: list[str] | None = None) -> int:
     write_png(path.with_suffix(".png"), labeled, pos)
     ml = report["message_load"]
     si = f"{report['final_si']:.4f}" if report["final_si"] is not None else "-"
+    if absent := report["absent_at_start"]:
+        ids = ",".join(map(str, absent))
+        console.print(f"started without agents {ids}: not joined by --start-timeout", highlight=False, soft_wrap=True)
     console.print(
         f"{'interrupted: last' if report['interrupted'] else 'final'} SI {si}, {report['total_moves']} moves, "
         f"{report['steps_per_s']:.1f} steps/s, {ml['messages_per_agent_step']:.2f} msgs and "
         f"{ml['bytes_per_agent_step']:.0f} B per agent-step; wrote {path} and {path.with_suffix('.png')}",
         highlight=False,
+        soft_wrap=True,  # one line, also where the output is not a terminal
     )
     return 130 if report["interrupted"] else 0
 

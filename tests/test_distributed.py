@@ -277,6 +277,17 @@ def test_kill_and_add_agents_mid_run(swarm):
     assert report["message_load"]["processes"] == 20 + 3
 
 
+def test_a_remote_agent_that_never_joins_is_waited_for_then_named(swarm):
+    """--remote: the world waits --start-timeout for it, then starts without it, and the
+    launcher says so, as it waits and in its report and last lines."""
+    s = swarm(5, "--remote", "17", "--start-timeout", "2")
+    report = s.finish()
+    assert report["absent_at_start"] == [17] and report["agents"] == 18 and report["final_agents"] == 17
+    text = "".join(s.lines)
+    assert "waiting for agents 17 of other hosts (--remote) to join; after 2 s (--start-timeout)" in text
+    assert "started without agents 17: not joined by --start-timeout" in text
+
+
 def test_add_leaves_a_cell_free(swarm, tmp_path):
     """As --agents does: a grid with every cell taken cannot move."""
     (tmp_path / "tiny.txt").write_text("##..\n#...\n....")  # 12 cells, 3 agents

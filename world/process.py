@@ -32,6 +32,9 @@ class SwarmSpec(bus.BusConfig):
         [],
         description="changes of target, SHAPE@STEP[,SHAPE@STEP...], repeatable: the shape from that step on (same grid)",
     )
+    start_timeout: float = Field(
+        120.0, gt=0, description="seconds to wait for the initial agents; then the run starts with whoever joined"
+    )
 
     def run_steps(self, sirl: SirlConfig) -> int:
         """`--steps`, else the config file's `steps`, as deploy.evaluate takes them: one config
@@ -40,7 +43,6 @@ class SwarmSpec(bus.BusConfig):
 
 
 class WorldConfig(SwarmSpec):
-    start_timeout: float = Field(120.0, gt=0, description="seconds to wait for the initial agents")
     step_deadline: float = Field(
         DEADLINE_S, gt=0, description="seconds an agent has for its intent; later it stays put that step"
     )
