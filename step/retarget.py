@@ -42,11 +42,13 @@ def split(spec: str) -> list[str]:
     items: list[str] = []
     part = ""
     for piece in spec.split(","):
+        if not (part or piece.strip()):
+            raise ShapeError(f"--then {spec!r}: an empty change (expected SHAPE@STEP[,SHAPE@STEP...])")
         part = f"{part},{piece}" if part else piece
         if re.search(r"@\s*\d+\s*$", part):
             items.append(part)
             part = ""
-    return items + [part] if part.strip() else items
+    return items + [part] if part else items
 
 
 def fits(base: Shape, new: Shape) -> None:

@@ -75,6 +75,13 @@ def test_a_then_path_may_hold_commas(tmp_path):
     assert all(np.array_equal(c.shape.labeled, SEVEN.labeled) for c in changes)
 
 
+@pytest.mark.parametrize("spec", ["1@20,", ",1@20", "1@20,,6@30", "1@20, ", ""])
+def test_an_empty_then_change_is_refused(spec):
+    """A stray comma (or an empty value) was dropped silently."""
+    with pytest.raises(ShapeError, match="an empty change"):
+        retarget.schedule(retarget.parse("4@1").shape, [spec], 40)
+
+
 def test_repeated_then_options_all_count_in_run_swarm_and_the_world():
     """docs/retarget.md: several changes comma-separated or in repeated options; run_swarm and
     the world kept only the last repeated one, where evaluate took them all."""
