@@ -94,7 +94,7 @@ def shape_request(spec: str) -> wire.ShapeRequest:
     try:
         return wire.ShapeRequest(spec=spec)
     except ValidationError as exc:
-        raise argparse.ArgumentTypeError(cli.validation_line(exc)) from None
+        raise argparse.ArgumentTypeError(f"{exc.errors()[0]['msg']} (got {spec!r})") from None
 
 
 def parser() -> cli.Parser:
@@ -166,8 +166,9 @@ def main(argv: list[str] | None = None) -> int:
             if not answers:
                 status.append(f"no launcher of swarm {args.swarm!r} answered")
             for a in answers:
-                if a.error is not None:
-                    status.append(a.error if spec in a.error else f"shape {spec}: {a.error}")
+                if a.error is not None:  # a shape's error names --shape, the launcher's option
+                    why = "shape " + a.error.removeprefix("--shape ") if a.error.startswith("--shape ") else a.error
+                    status.append(why if spec in why else f"shape {spec}: {why}")
                 else:
                     print(f"target {a.shape} ({a.cells} cells) from step {a.step}")
         else:

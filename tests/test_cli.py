@@ -101,6 +101,10 @@ REFUSED = {
         "error: --swarm: swarm name '..': must be non-empty, not . or ..",
     ),
     "swarmctl add": (["-m", "deploy.swarmctl", "add", "0"], "error: argument count: must be >= 1 (got 0)"),
+    "swarmctl shape": (
+        ["-m", "deploy.swarmctl", "shape", ""],
+        "error: argument spec: String should have at least 1 character (got '')",
+    ),
     "swarmctl no swarm": (["-m", "deploy.swarmctl", "--swarm", SWARM, "ps"], f"error: swarm '{SWARM}': no --connect"),
     "load interval": (["-m", "deploy.load", "--interval", "0"], "error: --interval: Input should be greater than 0"),
     "router listen": (["-m", "deploy.router", "--listen", "garbage"], "error: --listen: a zenoh endpoint is"),

@@ -108,5 +108,13 @@ def test_a_change_onto_another_grid_is_refused(swarm, tmp_path):  # noqa: F811
         timeout=30,
     )
     assert out.returncode == 1 and out.stderr.startswith("shape 4: a 28x28 grid; this swarm runs on 10x10")
+    out = subprocess.run(  # a shape's own error named --shape, an option swarmctl has not
+        [PY, "-m", "deploy.swarmctl", "--swarm", s.name, "shape", "9"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert out.returncode == 1 and out.stderr.startswith("shape '9': expected a paper digit"), out.stderr
     report = s.interrupt(snapshot=False)
     assert report["changes"] == []
