@@ -817,9 +817,8 @@ class Launcher:
         count = max(0, min(req.count, self.prep.shape.labeled.size - 1 - members))
         if self.prep.creds is not None:  # the router's policy admits ids below --max-agents only
             count = max(0, min(count, self.cfg.max_agents - self.next_id))
-        if count < req.count:
-            self.node.counters.dropped("ctl", "more agents than free cells", "add")
         ids = list(range(self.next_id, self.next_id + count))
+        self.note("added", asked=req.count, ids=ids)  # an operator's request: swarmctl says what was not added
         self.next_id += count
         self.joining.ask(ids)
         self.node.reply(query, self.keys.add(), wire.Added(ids=ids))
@@ -842,8 +841,8 @@ class Launcher:
             answer = replies[0] if replies else wire.Retargeted(error="the world did not answer")
         if answer.error is None:
             self.note("retarget", shape=answer.shape, cells=answer.cells, at=answer.step)
-        else:
-            self.node.counters.dropped("ctl", "a change of target refused", "shape")
+        else:  # an operator's request, not a bad message: swarmctl prints why
+            self.note("retarget refused", spec=req.spec, why=answer.error)
         self.node.reply(query, self.keys.shape(), answer)
 
     def on_tick(self, tick: wire.Tick) -> None:

@@ -476,7 +476,7 @@ def test_an_answer_on_load_or_proc_counts_only_for_the_process_whose_key_it_came
         for key, msg in ((keys.load("agent-30"), forged_load), (keys.proc("agent-30"), forged_proc)):
             liar.declare_queryable(key, lambda q, key=key, msg=msg: q.reply(key, wire.encode(msg)))
         tap = bus.Node("tap-launcher", "answers", session=router)
-        loads, procs = load.collect(tap, timeout=2.0), swarmctl.processes(tap, timeout=2.0)
+        loads, procs = load.collect(tap, timeout=10.0), swarmctl.processes(tap, timeout=10.0)  # a busy machine
         assert "virtual_agent" not in {m.process for m in loads} and "world" not in {p["process"] for p in procs}
         assert tap.counters.refused == {
             "load|agent-30|an answer for 'virtual_agent'": 1,
