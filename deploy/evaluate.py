@@ -27,6 +27,16 @@ from step.retarget import Change
 from step.shapes import Shape, ShapeError, load_shape
 from transport import cli
 
+RUN_BYTES_PER_AGENT = 5_000  # a run of the batched simulator, measured: 4-5 kB per agent (shapes 1, 4@3)
+BATCH_BYTES = 512 * 2**20  # the runs simulated at once hold about this much, whatever --runs asks
+
+
+def batch_runs(shape: Shape, steps: int, recorded: bool) -> int:
+    """How many runs are simulated at once: the batch's memory is bounded, not --runs' (a
+    run's results do not depend on the others of its batch: every draw is its seed's)."""
+    per_agent = RUN_BYTES_PER_AGENT + (16 * (steps + 1) if recorded else 0)  # + its positions at every step
+    return max(1, BATCH_BYTES // (per_agent * shape.agents))
+
 
 def evaluate(
     method: str,
@@ -41,12 +51,35 @@ def evaluate(
     """The report of `runs` runs seeded seed, seed + 1, ...: deterministic in its arguments.
     With `then` (changes of target, step.retarget) it also tells, per change, the steps to
     re-form 95 % and 99 % after it."""
-    seeds = np.arange(seed, seed + runs)
-    sim = Simulator(shape, cfg, seeds)
-    start = sim.pos.copy()
-    traj = sim.run(make_policy(method, checkpoint, cfg), steps, record=bool(then), then=then or ())
-    bounds = [lower_bounds(p, shape.labeled) for p in start]
-    s95, s99 = traj.steps_to(0.95), traj.steps_to(0.99)
+    policy = make_policy(method, checkpoint, cfg)
+    batch = batch_runs(shape, steps, bool(then))
+    rows: list[dict] = []
+    changes: list[dict] = []
+    for first in range(seed, seed + runs, batch):
+        seeds = np.arange(first, min(first + batch, seed + runs))
+        sim = Simulator(shape, cfg, seeds)
+        start = sim.pos.copy()
+        traj = sim.run(policy, steps, record=bool(then), then=then or ())
+        s95, s99 = traj.steps_to(0.95), traj.steps_to(0.99)
+        rows += [
+            {
+                "seed": int(s),
+                "final_si": float(traj.si[i, -1]),
+                "si": [round(float(v), 6) for v in traj.si[i]],
+                "steps_to_95": s95[i],
+                "steps_to_99": s99[i],
+                "total_moves": int(traj.moves[i]),
+                "lower_bound": lower_bounds(start[i], shape.labeled),
+                "final_positions": sim.pos[i].tolist(),
+            }
+            for i, s in enumerate(seeds)
+        ]
+        if then:
+            part = changes_report(then, traj)
+            for whole, more in zip(changes, part):
+                for k in ("reform_95", "reform_99", "positions_before"):
+                    whole[k] += more[k]
+            changes = changes or part
     report = {
         "method": method,
         "shape": shape.name,
@@ -56,23 +89,11 @@ def evaluate(
         "seed": seed,
         "target": _target(shape.labeled),
         "config": cfg.model_dump(),
-        "runs": [
-            {
-                "seed": int(s),
-                "final_si": float(traj.si[i, -1]),
-                "si": [round(float(v), 6) for v in traj.si[i]],
-                "steps_to_95": s95[i],
-                "steps_to_99": s99[i],
-                "total_moves": int(traj.moves[i]),
-                "lower_bound": bounds[i],
-                "final_positions": sim.pos[i].tolist(),
-            }
-            for i, s in enumerate(seeds)
-        ],
-        "lower_bound": {k: [b[k] for b in bounds] for k in ("total_moves", "makespan")},
+        "runs": rows,
+        "lower_bound": {k: [r["lower_bound"][k] for r in rows] for k in ("total_moves", "makespan")},
     }
     if then:
-        report["changes"] = changes_report(then, traj)
+        report["changes"] = changes
     return report
 
 

@@ -20,7 +20,7 @@ from sim.simulator import Simulator
 from step import medium, retarget, rules
 from step.config import SirlConfig
 from step.retarget import Change
-from step.shapes import Shape, ShapeError
+from step.shapes import Shape, ShapeError, load_shape
 from transport import bus, checks, wire
 from world.process import WorldConfig, make_core
 
@@ -120,6 +120,16 @@ def test_evaluate_reports_the_steps_to_re_form(tmp_path, method):
             assert (si[80:] < 0.95).all()
     if method == "oracle":
         assert all(k is not None for k in change["reform_95"])  # a centre that plans again re-forms
+
+
+@pytest.mark.parametrize("method", ["dc", "sirl", "oracle", "cs", "random"])
+def test_evaluate_in_batches_equals_evaluate_at_once(monkeypatch, method):
+    """Runs are simulated a batch at a time, so that --runs does not bound the memory: a run's
+    results are its seed's alone, changes of target included."""
+    then = retarget.schedule(load_shape("4"), ["1@30"], 60)
+    whole = evaluate.evaluate(method, load_shape("4"), 5, 60, 3, SirlConfig(), then=then)
+    monkeypatch.setattr(evaluate, "batch_runs", lambda *_: 2)
+    assert evaluate.evaluate(method, load_shape("4"), 5, 60, 3, SirlConfig(), then=then) == whole
 
 
 def test_evaluate_refuses_another_grid(capsys):
