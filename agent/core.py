@@ -220,7 +220,9 @@ class AgentCore:
         self.decided: View | None = None  # the view of the step being decided
         self.took: Took | None = None  # training: the step to learn from
         self.owed: int | None = None  # training, an agent without nets: the step it answers for
-        self.need, self.synced_round = 0, 0  # training: weights version to decide with; targets' round
+        # training: the act step whose update it decides with (it sent that step's gradient),
+        # the newest step whose update it holds, and its target nets' round
+        self.need, self.updated, self.synced_round = -1, -1, 0
         self.coordinated = False
         self.announcing: int | None = None  # the step of the cell announced to a restarted world
         self.was_placed, self.absent = False, 0  # a member once; ticks running without its cell
@@ -264,6 +266,7 @@ class AgentCore:
                     return [events.Drop("weights", why, "virtual_agent"), events.ask_later(key)]
                 self.joined = w.arrays()
                 self.nets.load_parameters(self.joined, w.version)
+                self.updated = -1 if w.step is None else w.step
                 return self._member()
             case events.Presence(_, True):  # the world came back (its restart, or this agent's router's)
                 self.clock.reopen()
@@ -304,18 +307,19 @@ class AgentCore:
                 if (why := checks.params(w.params, self.nets.shapes())) is not None:
                     return [events.Drop("weights", why, "virtual_agent")]
                 self.nets.load_parameters(w.arrays(), w.version)
+                self.updated = max(self.updated, -1 if w.step is None else w.step)
             case events.Fired("sense") if self.sensing:
                 self.sense_late = True
             case events.Fired("coord") if self.listening_for:
                 self.coord_late = True
-            case events.Fired("weights") if self.joined is not None and self.nets.version < self.need:
+            case events.Fired("weights") if self.joined is not None and self.updated < self.need:
                 log.warning(
-                    "agent %d: no weights update after step %d; deciding with version %d",
+                    "agent %d: no weights update of step %d; deciding with version %d",
                     self.id,
-                    logic.t if logic else -1,
+                    self.need,
                     self.nets.version,
                 )
-                self.need = self.nets.version
+                self.need = self.updated
         return self._advance() if logic is not None and self._is_member() else []
 
     def _announce(self) -> list[events.Effect]:
@@ -419,7 +423,7 @@ class AgentCore:
         if self.sensing and (logic.t in self.windows or self.sense_late):
             self._perceive(out)
             return True
-        if self.view is not None and (self.joined is None or self.nets.version >= self.need):
+        if self.view is not None and (self.joined is None or self.updated >= self.need):
             self._decide(out)
             return True
         if self.listening_for and (self.coord_late or not logic.missing()):
@@ -443,7 +447,7 @@ class AgentCore:
             assert self.learner is not None and logic.tick is not None and logic.tick.si is not None
             grads = self.learner.gradient(self.took, view, logic.tick.si)
             out.append(events.Put(k.grad(self.id), wire.Grad.of(self.took.step, self.id, self.nets.version, grads)))
-            self.need, self.took = self.nets.version + 1, None
+            self.need, self.took = self.took.step, None  # the update of that step, or of a later one
             out.append(events.Arm("weights", WEIGHTS_TIMEOUT_S))
         self.view = None if logic.session is not None and logic.session.phase == Phase.LEARN else view
 

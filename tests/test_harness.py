@@ -5,6 +5,7 @@ run equals the in-process trainer; deaths and joins keep the world's invariants.
 from __future__ import annotations
 
 import itertools
+from collections import Counter
 
 import numpy as np
 import pytest
@@ -335,7 +336,11 @@ class WeightsSeen:
 
 def test_training_goes_on_through_a_virtual_agent_restart(tmp_path):
     """Killed mid-training, the virtual agent restarts from its checkpoint: the weights version
-    never goes backwards and the run ends."""
+    never goes backwards, the gradients are back in step within a few steps, and the run ends.
+    Before updates named their step, the agents took the first update after the restart (made
+    without any gradient, the timeout's) for that of the step before: from then on the
+    virtual agent waited for each step's gradients while the agents sent the step before's,
+    and every update for the rest of the run was the timeout's, without a gradient in it."""
     cfg = SirlConfig.model_validate({"train": {"runs": 1, "t_max": 6}})
     samples = sample_set.generate(0, cfg, "4", runs=2, steps=40, every=4)
     from learning.schedule import sessions
@@ -353,3 +358,7 @@ def test_training_goes_on_through_a_virtual_agent_restart(tmp_path):
     assert swarm.world.finished
     assert seen.versions == sorted(seen.versions) and seen.versions[-1] > 8
     assert swarm.bus.procs["virtual_agent"].core.ledger.store.va.version == seen.versions[-1]
+    refused = Counter()
+    for key, n in swarm.bus.procs["virtual_agent"].counters.refused.items():
+        refused[key.split("|")[1]] += n  # class|sender|reason
+    assert len(refused) == 119 and max(refused.values()) <= 3, refused.most_common(3)  # a step or two lost

@@ -251,10 +251,10 @@ def test_weight_store_versions_and_checkpoints(tmp_path):
     store = WeightStore(cfg, "sirl", 0, path)
     first = store.message()
     grads = [{k: torch.ones_like(v) for k, v in store.va.params.items()}]
-    second = store.update(grads)
-    assert second.version == first.version + 1 and path.exists()
+    second = store.update(grads, step=4)
+    assert second.version == first.version + 1 and second.step == 4 and path.exists()
     again = WeightStore(cfg, "sirl", 0, path)
-    assert again.message() == second
+    assert again.message() == second.model_copy(update={"step": None})  # weights of no update
 
 
 def test_federal_takes_owed_gradients_only_and_updates_when_all_are_in(tmp_path):

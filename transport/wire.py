@@ -476,17 +476,23 @@ class Tensor(Message):
 
 
 class Weights(Message):
-    """The virtual agent's parameters, versioned: broadcast on change, served to joiners."""
+    """The virtual agent's parameters, versioned: broadcast on change, served to joiners. v2:
+    `step`, the act step of training whose federal update they are (None: weights of no
+    update, a checkpoint's or fresh nets), which an agent that sent its gradient for that step
+    waits for: a version number cannot say which step an update was for once one went on
+    without the gradients (docs/faults.md)."""
 
     max_bytes: ClassVar[int] = LARGE_BYTES
-    v: Literal[1] = 1
+    v: Literal[2] = 2
     version: int = Field(ge=0)
+    step: int | None = Field(None, ge=0)
     params: dict[str, Tensor]
 
     @classmethod
-    def of(cls, params: dict, version: int) -> Weights:
+    def of(cls, params: dict, version: int, step: int | None = None) -> Weights:
         return cls(
             version=version,
+            step=step,
             params={
                 k: Tensor(shape=list(t.shape), data=array_bytes(t.detach().cpu().numpy(), np.float32))
                 for k, t in params.items()

@@ -55,14 +55,14 @@ class WeightStore:
         if velocity is not None:
             self.va.load_state({"params": self.brain.trainable(), "velocity": velocity, "version": version})
 
-    def message(self) -> wire.Weights:
-        return wire.Weights.of(self.va.params, self.va.version)
+    def message(self, step: int | None = None) -> wire.Weights:
+        return wire.Weights.of(self.va.params, self.va.version, step)
 
-    def update(self, grads: list[dict[str, torch.Tensor]], round: int = 0) -> wire.Weights:
-        """One federal update (eqs. 10-11), saved; the new weights to broadcast."""
+    def update(self, grads: list[dict[str, torch.Tensor]], step: int, round: int = 0) -> wire.Weights:
+        """The federal update (eqs. 10-11) of act step `step`, saved; the new weights to broadcast."""
         self.va.apply(grads)
         self.save(round)
-        return self.message()
+        return self.message(step)
 
     def _to_brain(self) -> None:
         self.brain.load_trainable(self.va.params)
@@ -156,7 +156,7 @@ class GradientLedger:
             names = Counter(frozenset(g) for g in grads.values())
             most = max(names, key=lambda n: (names[n], len(n), sorted(n)), default=frozenset())
             odd += sorted(i for i, g in grads.items() if frozenset(g) != most)
-            out.append(self.store.update([grads[i] for i in sorted(grads) if frozenset(grads[i]) == most], round))
+            out.append(self.store.update([grads[i] for i in sorted(grads) if frozenset(grads[i]) == most], step, round))
             self.updates += 1
         return out, odd
 
