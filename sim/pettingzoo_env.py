@@ -22,7 +22,7 @@ that outside multi-agent RL code can train on exactly the project's rules.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +35,7 @@ from learning.handset import table_iv_priority
 from sim.simulator import Simulator
 from step import rules
 from step.config import Neighbourhood, SirlConfig
+from step.rng import SEED_MAX
 from step.shapes import Shape, load_shape, validate
 from step.state import SIZE
 from step.view import View
@@ -98,7 +99,9 @@ class SirlParallelEnv(ParallelEnv):
         return self._act_spaces[agent]
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
-        if seed is not None:
+        if seed is not None:  # checked first: a refused seed leaves the env as it was
+            if not _integer(seed) or not 0 <= seed <= SEED_MAX:
+                raise ValueError(f"seed {seed!r}: an integer from 0 to {SEED_MAX}")
             self._next_seed = int(seed)
             for i, agent in enumerate(self.possible_agents):
                 self._act_spaces[agent].seed(int(seed) * 1_000_003 + i)
@@ -118,16 +121,25 @@ class SirlParallelEnv(ParallelEnv):
     def step(self, actions: dict[str, int]):
         if not self.agents:
             raise RuntimeError("the episode is over (or never started): call reset()")
+        if not isinstance(actions, Mapping):
+            raise TypeError(f"actions: a dict of agent name -> action, not a {type(actions).__name__}")
         action = np.full((1, self.shape.agents), rules.STOP, dtype=np.int64)
         for agent, act in actions.items():
             if agent not in self.agent_name_mapping:
                 raise KeyError(f"unknown agent {agent!r}")
-            if not 0 <= int(act) < 5:
+            if not _integer(act) or not 0 <= act < 5:  # 2.7, "3" or True are no action
                 raise ValueError(f"{agent}: action {act!r} is not in Discrete(5)")
             action[0, self.agent_name_mapping[agent]] = int(act)
         assert self.sim is not None and self.view is not None  # agents: reset() made them
         view, cfg = self.view, self.cfg
-        priority = np.asarray(self._priority(view), dtype=np.float64).reshape(1, -1)
+        priority = np.asarray(self._priority(view), dtype=np.float64)
+        if priority.size != self.shape.agents or not np.isfinite(priority).all():
+            raise ValueError(
+                f"priority: the rule gave {priority.size} values for {self.shape.agents} agents"
+                if priority.size != self.shape.agents
+                else "priority: the rule gave NaN or infinite values"
+            )
+        priority = priority.reshape(1, -1)
         out = self.sim.advance(view, priority, action, self.neighbourhood)
         reward = rules.medium_reward(
             out.prev_pos,
@@ -188,3 +200,10 @@ class SirlParallelEnv(ParallelEnv):
 def parallel_env(**kwargs) -> SirlParallelEnv:
     """PettingZoo's conventional constructor name."""
     return SirlParallelEnv(**kwargs)
+
+
+def _integer(value: Any) -> bool:
+    """An int or a numpy integer, not a bool (a 0-d integer array counts as one)."""
+    return (isinstance(value, (int, np.integer)) and not isinstance(value, bool)) or (
+        isinstance(value, np.ndarray) and value.shape == () and np.issubdtype(value.dtype, np.integer)
+    )

@@ -75,6 +75,39 @@ def test_resets_without_seed_count_up(shape_spec: str) -> None:
     assert env.reset()[1]["agent_0"]["seed"] == 13
 
 
+@pytest.mark.parametrize("seed", [-1, 2**32, 2**70, 1.5, True, "3"])
+def test_a_refused_seed_leaves_the_env_as_it_was(shape_spec: str, seed) -> None:
+    """reset(seed=-1) stored it before gymnasium refused it, and every later reset failed."""
+    env = SirlParallelEnv(shape_spec)
+    env.reset(seed=11)
+    with pytest.raises(ValueError, match="an integer from 0 to 4294967295"):
+        env.reset(seed=seed)
+    assert env.reset()[1]["agent_0"]["seed"] == 12
+
+
+@pytest.mark.parametrize("action", [2.7, "3", True, None, np.array([3]), float("nan"), float("inf"), 5, -1])
+def test_an_action_not_in_the_space_is_refused_naming_the_agent(shape_spec: str, action) -> None:
+    """int(act) took 2.7 as 2, "3" as 3 and True as 1, and gave bare TypeErrors for the rest."""
+    env = SirlParallelEnv(shape_spec)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="agent_1: action .* is not in Discrete"):
+        env.step({"agent_0": 4, "agent_1": action})
+    env.step({"agent_0": np.int64(2), "agent_1": np.array(1)})  # numpy's integers are actions
+    with pytest.raises(TypeError, match="a dict of agent name -> action, not a list"):
+        env.step([4])
+
+
+@pytest.mark.parametrize(
+    "rule, why",
+    [(lambda view: np.zeros(3), "gave 3 values for 10 agents"), (lambda view: np.full(10, np.nan), "NaN or infinite")],
+)
+def test_a_priority_rule_of_the_wrong_shape_or_nan_is_refused(shape_spec: str, rule, why) -> None:
+    env = SirlParallelEnv(shape_spec)
+    env.reset(seed=0, options={"priority": rule})
+    with pytest.raises(ValueError, match=why):
+        env.step({})
+
+
 def test_matches_the_simulator() -> None:
     """DC's actions and Table IV priorities with Moore conflict avoidance: the env plays the
     run Simulator(shape, cfg, [seed]) plays with the DC policy."""
