@@ -132,6 +132,9 @@ def refused_without_the_secret(url: str) -> None:
         with pytest.raises(urllib.error.HTTPError) as err:
             urllib.request.build_opener(urllib.request.ProxyHandler({})).open(bare + path, timeout=10)
         assert err.value.code == 403
+    with pytest.raises(urllib.error.HTTPError) as err:  # the page is no static asset
+        urllib.request.build_opener(urllib.request.ProxyHandler({})).open(bare + "static/index.html", timeout=10)
+    assert err.value.code == 404
     with pytest.raises(InvalidStatus), connect(bare.replace("http://", "ws://") + "ws", open_timeout=10):
         pass
 

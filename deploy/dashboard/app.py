@@ -37,7 +37,8 @@ from deploy.dashboard.feed import REQUEST, Cursor, Feed, Finished, ShowPheromone
 from transport import cli
 
 log = logging.getLogger("sirl.dashboard")
-STATIC = Path(__file__).parent / "static"
+STATIC = Path(__file__).parent / "static"  # assets anyone may fetch: the page itself is not among them
+PAGE = Path(__file__).parent / "index.html"
 FRAME_S = 0.05  # at most 20 frames a second to a page
 REPORT_MAX = 64 << 20  # bytes of a report (a --record run's positions included)
 DELIVER_S = 2.0  # how long the launcher's report waits for the pages to have it
@@ -124,7 +125,7 @@ class Dashboard:
     async def page(self, request: Request) -> Response:
         if not self.allowed(request):
             return PlainTextResponse(DENIED, 403)
-        response = FileResponse(STATIC / "index.html")
+        response = FileResponse(PAGE)
         response.set_cookie(self.cookie, self.secret, httponly=True, samesite="strict")
         return response
 
