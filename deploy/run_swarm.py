@@ -915,6 +915,7 @@ class Launcher:
             "steps": cfg.run_steps(self.prep.sirl),
             "agents": self.prep.agents,
             "final_agents": last.agents if last else 0,
+            "last_step": last.step if last else None,  # `steps` is what was asked for
             "absent_at_start": run.absent_at_start(self.prep.agents),
             "final_si": run.si[-1] if run.si else None,
             "si": run.si,

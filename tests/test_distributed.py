@@ -245,7 +245,7 @@ def test_a_config_files_steps_are_the_runs_without_steps(swarm, tmp_path):
     s = swarm(None, "--record", "--config", str(tmp_path / "cfg.json"))
     report = s.finish()
     traj = simulated(s.shape, 0, 12)
-    assert report["steps"] == 12 and len(report["positions"]) == 13
+    assert report["steps"] == report["last_step"] == 12 and len(report["positions"]) == 13
     assert report["final_si"] == traj.si[0, -1] and report["total_moves"] == traj.moves[0]
 
 
@@ -305,7 +305,7 @@ def test_add_leaves_a_cell_free(swarm, tmp_path):
         time.sleep(0.2)
     s.wait_step(s.step + 20)
     report = s.interrupt(snapshot=False)
-    assert report["final_agents"] == 11
+    assert report["final_agents"] == 11 and report["steps"] == 100000 and 20 < report["last_step"] < 100000
     assert all(len(step) <= 11 for step in report["positions"])
 
 
