@@ -811,7 +811,7 @@ class Launcher:
         (as --agents: a full grid cannot move), answered at once; they are forked a few at a
         time (Joining), as at the start. The members counted: those the last tick placed, on
         any host, and this launcher's own that are running or waiting to be forked."""
-        local = {int(n.removeprefix("agent-")) for n, p in self.children.agents().items() if self.children.running(n)}
+        local = {int(n.removeprefix("agent-")) for n in self.children.agents() if self.children.running(n)}
         placed = set(self.run.last.arrays()[0].tolist()) if self.run.last is not None else set()
         members = len(local | placed) + len(self.joining.waiting)
         count = max(0, min(req.count, self.prep.shape.labeled.size - 1 - members))
