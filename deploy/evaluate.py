@@ -74,12 +74,12 @@ def evaluate(
             }
             for i, s in enumerate(seeds)
         ]
-        if then:
-            part = changes_report(then, traj)
-            for whole, more in zip(changes, part):
+        if then and not changes:
+            changes = changes_report(then, traj)
+        elif then:  # a later batch: its runs' entries after the earlier ones'
+            for whole, more in zip(changes, changes_report(then, traj)):
                 for k in ("reform_95", "reform_99", "positions_before"):
                     whole[k] += more[k]
-            changes = changes or part
     report = {
         "method": method,
         "shape": shape.name,

@@ -133,12 +133,10 @@ class SirlParallelEnv(ParallelEnv):
         assert self.sim is not None and self.view is not None  # agents: reset() made them
         view, cfg = self.view, self.cfg
         priority = np.asarray(self._priority(view), dtype=np.float64)
-        if priority.size != self.shape.agents or not np.isfinite(priority).all():
-            raise ValueError(
-                f"priority: the rule gave {priority.size} values for {self.shape.agents} agents"
-                if priority.size != self.shape.agents
-                else "priority: the rule gave NaN or infinite values"
-            )
+        if priority.size != self.shape.agents:
+            raise ValueError(f"priority: the rule gave {priority.size} values for {self.shape.agents} agents")
+        if not np.isfinite(priority).all():
+            raise ValueError("priority: the rule gave NaN or infinite values")
         priority = priority.reshape(1, -1)
         out = self.sim.advance(view, priority, action, self.neighbourhood)
         reward = rules.medium_reward(
