@@ -420,7 +420,7 @@ class Run:
         self.shape, self.clock = shape, checks.Clock()
         self.labeled = np.zeros(shape, dtype=bool) if labeled is None else labeled  # the target now
         self.changes: list[dict] = []  # changes of target seen on the ticks: step, shape, cells
-        self.si: list[float] = []
+        self.si: list[float | None] = []  # by step: tick t carries step t-1's; None where no tick said
         self.moves = 0
         self.agent_steps = 0
         self.positions: list[list[list[int]]] = []
@@ -442,7 +442,8 @@ class Run:
         if target is not None and not np.array_equal(target, self.labeled):  # a change of target
             self.labeled = target
             self.changes.append({"step": tick.step, "shape": tick.target, "cells": int(target.sum())})
-        if tick.si is not None:
+        if tick.si is not None:  # a restarted world's first tick has none, nor has a tick not seen
+            self.si += [None] * (tick.step - 1 - len(self.si))
             self.si.append(tick.si)
             self.moves += tick.moves
         if not tick.done:

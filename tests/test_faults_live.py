@@ -91,6 +91,7 @@ def test_a_killed_service_is_restarted_and_the_swarm_goes_on(swarm, service):  #
     kinds = [(e["kind"], e.get("process")) for e in report["timeline"]]
     assert ("exited", service) in kinds and ("restarted", service) in kinds
     assert report["restarts"][service] == 1 and one_agent_per_cell(report)
+    assert len(report["si"]) == report["last_step"]  # by step, a restarted world's first tick (no SI) too
     ids = [sorted(i for i, _, _ in step) for step in report["positions"]]
     assert ids[-1] == list(range(18))  # nobody forgotten, nobody twice
 
