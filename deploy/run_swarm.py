@@ -92,7 +92,7 @@ JOIN_WAIT_S = 10.0  # the longest the launcher waits for a joiner before it fork
 CHILD_CONNECT_TIMEOUT_S = 60.0  # a forked child's router is known to be up: only a swamped machine makes it wait
 SUPERVISE_S = 0.5  # how often the launcher looks for children that ended
 EXIT_CODE_WAIT_S = 0.5  # how long an ended child's exit code may take to come through the forkserver
-SETTLE_S = 5.0  # training with a restarted virtual agent: how long its last version may take
+SETTLE_S = 5.0  # training: how long the virtual agent's version stands still before it is the final one
 
 
 AGENT_MB = 10.0  # what a memory cgroup counts for each agent process, its page tables included (docs/scaling.md)
@@ -509,18 +509,21 @@ def training_files(cfg: RunConfig, sirl: SirlConfig, shape, console: Console) ->
     return path, ckpt
 
 
-def final_weights(node: bus.Node, version: int, restarted: bool, timeout: float = 30.0) -> int:
+def final_weights(node: bus.Node, version: int, timeout: float = 30.0) -> int:
     """Wait until the virtual agent has applied the update of the last step (one per step) and
-    return its version. A restarted virtual agent never makes the updates of the steps it was
-    down for: then its version after SETTLE_S is the final one (the report shows both)."""
-    key = node.keys.weights_latest()
+    return its version. One that was down or cut off for some steps (restarted, or frozen past
+    its lease) never makes their updates: once its version has stood still for SETTLE_S, that
+    is the final one (the report shows both)."""
+    still = [-1, time.monotonic()]  # the version last answered, and since when
+
+    def final(w: wire.Weights) -> bool:
+        if w.version != still[0]:
+            still[:] = [w.version, time.monotonic()]
+        return w.version >= version or time.monotonic() - still[1] >= SETTLE_S
+
     try:
-        return node.get_until(
-            key, wire.Weights, lambda w: w.version >= version, SETTLE_S if restarted else timeout
-        ).version
+        return node.get_until(node.keys.weights_latest(), wire.Weights, final, timeout).version
     except TimeoutError:
-        if restarted:
-            return node.get_until(key, wire.Weights, timeout=timeout).version
         raise RuntimeError(f"the virtual agent did not reach version {version} within {timeout:.0f} s") from None
 
 
@@ -763,8 +766,7 @@ class Launcher:
             if self.live is not None and not self.console.is_terminal:
                 self.console.print()
         if self.cfg.train:
-            restarted = self.budgets["virtual_agent"].total > 0
-            self.run.training["weights_version"] = final_weights(self.node, self.run.training["updates"], restarted)
+            self.run.training["weights_version"] = final_weights(self.node, self.run.training["updates"])
         self.book.update(load.collect(self.node), self.run.agent_steps)
 
     def tend(self, item) -> None:

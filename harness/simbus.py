@@ -126,6 +126,7 @@ class Process:
     alive: bool = True
     links: bool = False  # told of its own link (events.WatchLink)
     cut: bool = False  # its link to the router is down (SimBus.cut)
+    frozen_until: float = -math.inf  # stopped until then (SimBus.freeze)
 
 
 class SimBus:
@@ -168,6 +169,12 @@ class SimBus:
         other token go and the others see its tokens go, then all come back."""
         self._link(self.procs[name], False)
         self.at(self.now + seconds, partial(self._link, self.procs[name], True))
+
+    def freeze(self, name: str, seconds: float) -> None:
+        """`name` stops for `seconds` (SIGSTOP, then SIGCONT, within the lease): its link and
+        tokens stay, and what comes for it meanwhile, its timers' firing included, it handles
+        when it goes on, in the order it came."""
+        self.procs[name].frozen_until = self.now + seconds
 
     def at(self, time: float, action: Callable[[], None]) -> None:
         """Run `action` at virtual time `time` (not before now)."""
@@ -234,7 +241,9 @@ class SimBus:
                     self._exit(proc)
 
     def _handle(self, proc: Process, event: events.Event) -> None:
-        if proc.alive:
+        if proc.frozen_until > self.now:
+            self.at(proc.frozen_until, partial(self._handle, proc, event))
+        elif proc.alive:
             self._execute(proc, proc.core.handle(event))
 
     def _deliver(self, proc: Process, event: events.Event, delay: float | None = None) -> None:

@@ -362,3 +362,34 @@ def test_training_goes_on_through_a_virtual_agent_restart(tmp_path):
     for key, n in swarm.bus.procs["virtual_agent"].counters.refused.items():
         refused[key.split("|")[1]] += n  # class|sender|reason
     assert len(refused) == 119 and max(refused.values()) <= 3, refused.most_common(3)  # a step or two lost
+
+
+def test_a_frozen_virtual_agent_catches_up_on_the_steps_made_without_it(tmp_path):
+    """Frozen 3 s mid-training, the virtual agent comes back to the ticks and gradients of the
+    steps the agents made meanwhile (each deciding with the weights it had, once its wait ran
+    out). It takes each step's gradients whenever they come, refuses the stale ones (made
+    without the update before) and waits for them no longer. Before, it took gradients of its
+    oldest open step only and refused the rest as not owed, so every step of the backlog
+    waited out the gradient timeout with nothing in it."""
+    cfg = SirlConfig.model_validate({"train": {"runs": 1, "t_max": 6}})
+    samples = sample_set.generate(0, cfg, "4", runs=2, steps=40, every=4)
+    from learning.schedule import sessions
+    from world.core import Plan
+
+    plan = Plan(samples, sessions(VARIANTS["sirl"], 4), 4, cfg.train.t_max)
+    swarm = build(load_shape("4"), "sirl", 4, 1, cfg=cfg, checkpoint=tmp_path / "va.pt", plan=plan)
+    seen = WeightsSeen(swarm.bus.keys)
+    swarm.bus.add("weights-tap", seen)
+    swarm.bus.run(lambda: len(seen.versions) > 8)
+    swarm.bus.freeze("virtual_agent", 3.0)
+    swarm.run(timeout=600)
+    swarm.bus.run(lambda: False, timeout=30)
+    assert swarm.world.finished and seen.versions == sorted(seen.versions)
+    reasons: Counter = Counter()
+    per_agent: Counter = Counter()
+    for key, n in swarm.bus.procs["virtual_agent"].counters.refused.items():
+        _, sender, why = key.split("|")
+        reasons[why] += n
+        per_agent[sender] += n
+    assert reasons["no gradient in time"] <= 119, reasons  # one step at most (before: 6 steps, 12 refused each)
+    assert len(per_agent) == 119 and max(per_agent.values()) <= 4, reasons

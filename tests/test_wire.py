@@ -264,15 +264,15 @@ def test_federal_takes_owed_gradients_only_and_updates_when_all_are_in(tmp_path)
     session = wire.Session(kind="behavior", phase="act", round=0, seed=1)
     tick = wire.Tick(
         step=4,
-        ids=wire.array_bytes([0, 1, 2], wire.IDS),
-        pos=wire.array_bytes([[1, 1], [1, 2], [1, 3]], wire.POS),
+        ids=wire.array_bytes([0, 1, 2, 3], wire.IDS),
+        pos=wire.array_bytes([[1, 1], [1, 2], [1, 3], [1, 4]], wire.POS),
         session=session,
     )
     fed.tick(tick)
     ones = {k: torch.ones_like(v) for k, v in store.va.params.items() if k.startswith("policy.")}
     assert fed.grad(wire.Grad.of(3, 0, 0, ones)) is not None  # not the step waited for
     assert fed.grad(wire.Grad.of(4, 9, 0, ones)) is not None  # owes nothing
-    assert fed.grad(wire.Grad.of(4, 0, 5, ones)) is not None  # another version
+    assert fed.grad(wire.Grad.of(4, 3, 5, ones)) is not None and 3 not in fed.owed[4]  # stale: no other comes
     assert fed.grad(wire.Grad.of(4, 0, 0, {"nope": torch.ones(2)})) is not None
     assert fed.grad(wire.Grad.of(4, 0, 0, {"policy.0.bias": torch.ones(3)})) is not None  # wrong shape
     assert fed.grad(wire.Grad.of(4, 0, 0, ones)) is None
@@ -286,6 +286,31 @@ def test_federal_takes_owed_gradients_only_and_updates_when_all_are_in(tmp_path)
     for k, v in store.va.params.items():  # the mean over the agent that acted: lr * 1 on policy
         expect = before[k] - store.cfg.train.lr if k in ones else before[k]
         torch.testing.assert_close(v, expect)
+
+
+def test_a_later_step_s_gradients_are_taken_before_the_oldest_step_is_complete():
+    """A virtual agent catching up after a freeze holds several open steps. A gradient of the
+    later one, of the version the update before it will give, is kept, not refused (each of
+    those steps then waited out the gradient timeout with nothing, one after the other); one
+    of its current version is stale."""
+    unclipped = SirlConfig().train.model_copy(update={"max_grad_norm": None})
+    store = WeightStore(SirlConfig(train=unclipped), "sirl", 0, None)
+    fed = GradientLedger(store)
+    ids, pos = wire.array_bytes([0, 1], wire.IDS), wire.array_bytes([[1, 1], [1, 2]], wire.POS)
+    for step in (4, 5):
+        fed.tick(
+            wire.Tick(step=step, ids=ids, pos=pos, session=wire.Session(kind="behavior", phase="act", round=0, seed=1))
+        )
+    ones = {k: torch.ones_like(v) for k, v in store.va.params.items()}
+    assert fed.grad(wire.Grad.of(5, 1, 0, ones)) == "taken at another weights version"
+    assert fed.grad(wire.Grad.of(5, 0, 1, ones)) is None
+    assert fed.ready() == ([], [])  # step 4 first
+    assert fed.grad(wire.Grad.of(4, 0, 0, None)) is None and fed.grad(wire.Grad.of(4, 1, 0, None)) is None
+    before = {k: v.clone() for k, v in store.va.params.items()}
+    updates, odd = fed.ready()
+    assert [(w.step, w.version) for w in updates] == [(4, 1), (5, 2)] and odd == [] and fed.owed == {}
+    for k, v in store.va.params.items():  # step 4 moved nothing (no gradient, no momentum yet); 5: agent 0's
+        torch.testing.assert_close(v, before[k] - store.cfg.train.lr)
 
 
 def test_the_first_gradient_of_a_step_does_not_set_its_parameters_for_the_others():

@@ -111,14 +111,19 @@ class GradientLedger:
             owed.discard(agent)
 
     def grad(self, g: wire.Grad) -> str | None:
-        """Take one agent's gradient; the reason it is refused, if it is (its sender is counted
-        with it: a NaN gradient names the agent that sent it)."""
+        """Take one agent's gradient for any open step; the reason it is refused, if it is (its
+        sender is counted with it: a NaN gradient names the agent that sent it). Every open step
+        makes one update, oldest first, so a gradient of a later step than the oldest (a virtual
+        agent catching up after a freeze) must be of the version the updates before it will
+        give. A stale one is refused and its step owes it no longer: its sender decided without
+        the update before (it timed out waiting for it) and sends no other for that step."""
         if not self.owed:
             return "no step is waiting for gradients"
-        step = min(self.owed)
-        if g.step != step or g.id not in self.owed[step]:
+        if g.id not in self.owed.get(g.step, ()):
             return "a gradient not owed"
-        if g.acted and g.version != self.store.va.version:  # one that did not act sends nothing to date
+        due = self.store.va.version + sum(step < g.step for step in self.owed)
+        if g.acted and g.version != due:  # one that did not act sends nothing to date
+            self.owed[g.step].discard(g.id)
             return "taken at another weights version"
         if not g.acted and g.params:
             return "tensors from an agent that did not act"
@@ -129,9 +134,9 @@ class GradientLedger:
             return "NaN or infinite values"
         if g.acted and not g.params:
             return "no tensors from an agent that acted"
-        self.owed[step].discard(g.id)
+        self.owed[g.step].discard(g.id)
         if g.acted:
-            self.grads[step][g.id] = g.tensors()
+            self.grads[g.step][g.id] = g.tensors()
         return None
 
     def expire(self) -> tuple[int, list[int]]:
