@@ -92,6 +92,8 @@ JOIN_WAIT_S = 10.0  # the longest the launcher waits for a joiner before it fork
 CHILD_CONNECT_TIMEOUT_S = 60.0  # a forked child's router is known to be up: only a swamped machine makes it wait
 SUPERVISE_S = 0.5  # how often the launcher looks for children that ended
 EXIT_CODE_WAIT_S = 0.5  # how long an ended child's exit code may take to come through the forkserver
+TARGET_S = 5.0  # for the world's answer to a change of target
+UNANSWERED = f"the world did not answer within {TARGET_S:.0f} s: it may still make the change when it goes on"
 SETTLE_S = 5.0  # training: how long the virtual agent's version stands still before it is the final one
 
 
@@ -671,6 +673,7 @@ class Launcher:
         self.shown = 0.0
         self.before_load: tuple[dict, int] | None = None
         self.timeline: list[dict] = []  # joins, departures, missed deadlines, exits and restarts
+        self.unanswered: list[str] = []  # changes of target the world did not answer: it may still make them
         self.budgets = {name: supervise.Budget() for name in SERVICES}  # a service that cannot stay up ends the run
         self.supervised = 0.0
 
@@ -840,19 +843,30 @@ class Launcher:
             if self.cfg.train:
                 replies = [wire.Retargeted(error="a training run keeps its shape")]
             else:
-                replies = self.node.get(self.keys.target(), wire.Target.of(shape), wire.Retargeted, timeout=5.0)
-            answer = replies[0] if replies else wire.Retargeted(error="the world did not answer")
+                replies = self.node.get(self.keys.target(), wire.Target.of(shape), wire.Retargeted, timeout=TARGET_S)
+            if not replies:  # a frozen world handles the request when it goes on: a tick will show it
+                self.unanswered.append(shape.name)
+            answer = replies[0] if replies else wire.Retargeted(error=UNANSWERED)
         if answer.error is None:
             self.note("retarget", shape=answer.shape, cells=answer.cells, at=answer.step)
         else:  # an operator's request, not a bad message: swarmctl prints why
-            self.note("retarget refused", spec=req.spec, why=answer.error)
+            self.note(
+                "retarget refused" if answer.error != UNANSWERED else "retarget unanswered",
+                spec=req.spec,
+                why=answer.error,
+            )
         self.node.reply(query, self.keys.shape(), answer)
 
     def on_tick(self, tick: wire.Tick) -> None:
         run = self.run
+        changes = len(run.changes)
         if (why := run.tick(tick, self.cfg.record)) is not None:
             self.node.counters.dropped("tick", why, "world")
             return
+        if len(run.changes) > changes and run.changes[-1]["shape"] in self.unanswered:
+            change = run.changes[-1]  # a change the world made after the launcher stopped waiting
+            self.unanswered.remove(change["shape"])
+            self.note("retarget", shape=change["shape"], cells=change["cells"], at=change["step"], answered=False)
         if self.book.due():
             self.book.update(load.collect(self.node, timeout=1.0), run.agent_steps)
         if tick.step == 0 and self.cpu_at_start is None:

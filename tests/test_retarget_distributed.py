@@ -93,6 +93,37 @@ def test_a_restarted_world_keeps_a_live_change(swarm, tmp_path):  # noqa: F811
     assert report["final_si"] == pytest.approx(seven_si, abs=1e-4), (report["final_si"], seven_si)
 
 
+def test_a_change_the_frozen_world_makes_late_is_not_reported_refused(swarm, tmp_path):  # noqa: F811
+    """The world frozen (within its lease) when the change is asked: the launcher stops waiting
+    after 5 s, but the world makes the change when it goes on. Before, swarmctl and the
+    timeline said `retarget refused` while the ticks carried the new target."""
+    import subprocess
+
+    from test_distributed import PY, ROOT
+
+    seven = seven_file(tmp_path)
+    s = swarm(100000, "--record", "--seed", "3", every=5)
+    s.wait_step(10)
+    world = pids(s)["world", None]
+    os.kill(world, signal.SIGSTOP)
+    try:
+        out = subprocess.run(
+            [PY, "-m", "deploy.swarmctl", "--swarm", s.name, "shape", seven],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
+    finally:
+        os.kill(world, signal.SIGCONT)
+    assert out.returncode == 1 and "it may still make the change" in out.stderr, out.stderr
+    s.wait_step(s.step + 10, timeout=60)
+    report = s.interrupt(snapshot=False)
+    (change,) = report["changes"]
+    kinds = [(e["kind"], e.get("at")) for e in report["timeline"] if e["kind"].startswith("retarget")]
+    assert kinds == [("retarget unanswered", None), ("retarget", change["step"])], kinds
+
+
 def test_a_change_onto_another_grid_is_refused(swarm, tmp_path):  # noqa: F811
     s = swarm(100000, "--insecure", every=5)
     s.wait_step(3)
