@@ -676,6 +676,8 @@ class Launcher:
         self.unanswered: list[str] = []  # changes of target the world did not answer: it may still make them
         self.budgets = {name: supervise.Budget() for name in SERVICES}  # a service that cannot stay up ends the run
         self.supervised = 0.0
+        self.looked = time.monotonic()  # the last look after the run (tend)
+        self.continued: list[float] = []  # SIGCONTs since: the launcher, its router with it, was stopped
 
     def note(self, kind: str, **what: Any) -> None:
         """One line of the report's timeline, with the step and the time since launch."""
@@ -685,6 +687,7 @@ class Launcher:
     def start(self) -> None:
         """The services, then agents 0..N-1."""
         cfg, prep = self.cfg, self.prep
+        signal.signal(signal.SIGCONT, lambda signum, frame: self.continued.append(time.monotonic()))
         self.node.listen(self.keys.tick(), "tick", wire.Tick)
         self.node.listen(self.keys.event("*"), "event", wire.Event)
         self.node.serve(self.keys.add(), "add", wire.AddRequest)
@@ -775,6 +778,11 @@ class Launcher:
     def tend(self, item) -> None:
         """One look after the run: the children (every SUPERVISE_S), the agents waiting to be
         forked, and `item` from the inbox, if any: a tick, an event, or a swarmctl request."""
+        if self.continued:  # stopped (SIGSTOP) since the last look: the world stepped on alone
+            self.note("stopped", process="launcher", seconds=round(self.continued[-1] - self.looked, 1))
+            self.continued.clear()
+            self.run.clock.reopen()  # its next tick however far ahead
+        self.looked = time.monotonic()
         if time.monotonic() - self.supervised >= SUPERVISE_S:
             self.supervise()
         self.fork_waiting()

@@ -159,6 +159,22 @@ def test_a_frozen_service_is_listed_silent(swarm):  # noqa: F811
     s.interrupt(snapshot=False)
 
 
+def test_a_stopped_launcher_is_in_the_report(swarm):  # noqa: F811
+    """SIGSTOP of the launcher stops its router with it while the world steps on alone. The
+    report said nothing of it, and the launcher refused the world's first tick after it as a
+    step too far ahead."""
+    s = swarm(100000, "--record", every=5)
+    s.wait_step(10)
+    os.kill(s.proc.pid, signal.SIGSTOP)
+    time.sleep(4.0)
+    os.kill(s.proc.pid, signal.SIGCONT)
+    s.wait_step(s.step + 10, timeout=60)
+    report = s.interrupt(snapshot=False)
+    (stopped,) = [e for e in report["timeline"] if e["kind"] == "stopped"]
+    assert stopped["process"] == "launcher" and 3.5 <= stopped["seconds"] <= 5.0, stopped
+    assert report["message_load"]["dropped"] == 0 and len(report["si"]) == report["last_step"]
+
+
 def test_a_death_just_before_ctrl_c_is_in_the_report(swarm):  # noqa: F811
     """The launcher looks for ended children every half second, and once more as it stops."""
     s = swarm(100000, every=5)
