@@ -812,7 +812,8 @@ class Launcher:
                 continue
             why = f"the {name} process exited (code {proc.exitcode})"
             if name == "world" and self.cfg.train:
-                raise RunError(f"{why} during training (a training world is not restarted)", self.report(False, why))
+                why += " during training (a training world is not restarted)"
+                raise RunError(why, self.report(interrupted=False, ended=why))
             budget = self.budgets[name]
             if not budget.spend():
                 why += f", {budget.why()}"
@@ -937,7 +938,7 @@ class Launcher:
             "shape": self.prep.shape.name,
             "method": cfg.method,
             "seed": cfg.seed,
-            "steps": cfg.run_steps(self.prep.sirl),
+            "steps": None if cfg.train else cfg.run_steps(self.prep.sirl),  # a training run's are its rounds
             "agents": self.prep.agents,
             "final_agents": last.agents if last else 0,
             "last_step": last.step if last else None,  # `steps` is what was asked for

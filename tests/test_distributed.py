@@ -220,6 +220,7 @@ def test_federal_training_over_the_bus_equals_in_process(swarm, tmp_path):
     rows = [trainer.play_round() for _ in range(3)]
     steps = [r[k] for r in rows for k in ("eval_steps", "behavior_steps")]
     assert [len(si) - 1 for si in report["training"]["session_si"]] == steps
+    assert report["steps"] is None  # its rounds set them (it said the formation run's 400)
     assert report["training"]["updates"] == sum(steps) == trainer.va.version
     brain, _, data = checkpoint.restore(tmp_path / "out" / "checkpoint.pt", "sirl")
     assert data["version"] == trainer.va.version
