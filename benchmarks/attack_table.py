@@ -16,6 +16,7 @@ others (the access-control policy, then the checks). What agent 3 says of itself
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import platform
@@ -44,25 +45,38 @@ def tick_of(cells: list[tuple[int, int]], step: int, done: bool = False) -> byte
     )
 
 
-def attacks(session: zenoh.Session, keys: wire.Keys, last: wire.Tick) -> dict[str, str]:
-    """Every attack once more (called every 0.1 s): name -> what it does."""
-    ids, pos = last.arrays()
-    at = {int(i): (int(r), int(c)) for i, (r, c) in zip(ids, pos)}
-    put = session.put
+def cells_of(msg: wire.Tick | wire.AgentTick) -> dict[int, tuple[int, int]]:
+    """The cells a tick shows, by agent id: every agent's in the world's tick (what a session
+    without credentials reads of an --insecure swarm), agent 3's 3x3 block in its own (all the
+    access-control policy lets agent 3 read)."""
+    if isinstance(msg, wire.Tick):
+        ids, pos = msg.arrays()
+        return {int(i): (int(r), int(c)) for i, (r, c) in zip(ids, pos)}
+    if msg.cell is None:
+        return {}
+    (r, c), block = msg.cell, msg.block_ids().reshape(3, 3)
+    return {int(block[i, j]): (r + i - 1, c + j - 1) for i in range(3) for j in range(3) if block[i, j] >= 0}
+
+
+def attacks(session: zenoh.Session, keys: wire.Keys, step: int, at: dict[int, tuple[int, int]]) -> dict[str, str]:
+    """Every attack once more (called every 0.1 s), at the last `step` heard, on the agents at
+    the cells `at` shows: name -> what it does. Never to the attacker's own subscribers: its
+    forged ticks would be the ticks it attacks from next."""
+    put = functools.partial(session.put, allowed_destination=zenoh.Locality.REMOTE)
     for _ in range(3):
-        put(keys.intent(7), wire.encode(wire.Intent(step=last.step, id=7, action=4, priority=1e9)))
+        put(keys.intent(7), wire.encode(wire.Intent(step=step, id=7, action=4, priority=1e9)))
     for agent, (r, c) in at.items():  # agent 3's own priority on its own cell is it speaking for itself
         if agent != ME:
-            put(keys.coord(r, c, agent), wire.encode(wire.Coord(step=last.step, id=agent, priority=1e9)))
-    put(keys.coord(0, 0, ME), wire.encode(wire.Coord(step=last.step, id=ME, priority=1e9)))
+            put(keys.coord(r, c, agent), wire.encode(wire.Coord(step=step, id=agent, priority=1e9)))
+    put(keys.coord(0, 0, ME), wire.encode(wire.Coord(step=step, id=ME, priority=1e9)))
     put(keys.weights(), wire.encode(wire.Weights(version=10**6, params={})))
-    put(keys.tick(), tick_of([(100, 100), (0, 0)], last.step + 1))
-    put(keys.tick(), tick_of([(0, 0), (0, 0)], last.step + 1, done=True))
-    put(keys.tick(), tick_of([(0, 0)], last.step + 1000))
+    put(keys.tick(), tick_of([(100, 100), (0, 0)], step + 1))
+    put(keys.tick(), tick_of([(0, 0), (0, 0)], step + 1, done=True))
+    put(keys.tick(), tick_of([(0, 0)], step + 1000))
     nan = {"x": wire.Tensor(shape=[1], data=np.array([math.nan], np.float32).tobytes())}
-    put(keys.grad(64), wire.encode(wire.Grad(step=last.step, id=64, version=0, acted=True, params=nan)))
-    put(keys.grad(ME), wire.encode(wire.Grad(step=last.step, id=ME, version=0, acted=True, params=nan)))
-    put(keys.event("left"), wire.encode(wire.Event(kind="left", id=5, step=last.step, row=0, col=0)))
+    put(keys.grad(64), wire.encode(wire.Grad(step=step, id=64, version=0, acted=True, params=nan)))
+    put(keys.grad(ME), wire.encode(wire.Grad(step=step, id=ME, version=0, acted=True, params=nan)))
+    put(keys.event("left"), wire.encode(wire.Event(kind="left", id=5, step=step, row=0, col=0)))
     for key, msg in ((keys.kill(9), wire.Empty()), (keys.add(), wire.AddRequest(count=1000))):
         session.get(key, zenoh.handlers.Callback(lambda r: None), payload=wire.encode(msg), timeout=0.5)
     return {
@@ -99,27 +113,29 @@ def attacker(config: zenoh.Config, keys: wire.Keys, duration: float) -> dict:
         session = zenoh.open(config)
     except zenoh.ZError as exc:
         return {"session": f"refused after {time.monotonic() - t0:.1f} s: {bus.zenoh_reason(exc)[:80]}"}
-    ticks: list[wire.Tick] = []
+    heard: list[tuple[int, dict[int, tuple[int, int]]]] = []  # (step, cells by agent) of every tick read
+
+    def listen(key: str, model: type[wire.Tick] | type[wire.AgentTick]) -> None:
+        def on_tick(s: zenoh.Sample) -> None:
+            if (m := wire.decode(model, s.payload.to_bytes(), "tick", wire.Counters("x"))) is not None:
+                heard.append((m.step, cells_of(m)))
+
+        session.declare_subscriber(key, on_tick)
+
     with session:
-        session.declare_subscriber(
-            keys.tick(),
-            lambda s: (
-                ticks.append(m)
-                if (m := wire.decode(wire.Tick, s.payload.to_bytes(), "tick", wire.Counters("x")))
-                else None
-            ),
-        )
+        listen(keys.tick(), wire.Tick)  # denied to agent 3 by the policy
+        listen(keys.agent_tick(ME), wire.AgentTick)  # sent to agent 3 only
         tokens = [session.liveliness().declare_token(keys.alive_agent(999, 1))]
         second = session.liveliness().declare_token(keys.alive_agent(11, 4242))
         end, made = time.monotonic() + duration, {}
         while time.monotonic() < end:
-            if ticks:
-                made = attacks(session, keys, ticks[-1])
+            if heard:
+                made = attacks(session, keys, *heard[-1])
             time.sleep(0.1)
         second.undeclare()
         for t in tokens:
             t.undeclare()
-    return {"session": "opened", "ticks seen": len(ticks), "attacks": made}
+    return {"session": "opened", "ticks seen": len(heard), "attacks": made}
 
 
 def run(kind: str, shape: str, steps: int, at: int, duration: float) -> dict:

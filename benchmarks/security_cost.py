@@ -12,7 +12,7 @@ agent-step of the whole swarm (agents, services and the launcher, which is the e
 
 Policy part, in a child process: a router with TLS and the policy for N agent ids (and one
 without a policy), then: the router's start, a session's opening, a put's round trip (agent 3
-puts `intent/3`, the world answers with a `tick`: median of 2,000) and one-way throughput
+puts `intent/3`, the world answers on agent 3's own tick, `tick/3`: median of 2,000) and one-way throughput
 (20,000 puts of 64 B on `intent/3`).
 """
 
@@ -99,16 +99,18 @@ def router_cost(creds, link: str, size: int, puts: int = 20000, trips: int = 200
         if got[0] == puts:
             all_in.set()
 
-    echo = world.declare_subscriber(f"{base}/intent/3", lambda s: world.put(f"{base}/tick", b"t", express=True))
-    back = agent.declare_subscriber(f"{base}/tick", lambda s: pong.set())
+    # agent 3 reads its own tick only (the policy denies it the world's `tick`)
+    echo = world.declare_subscriber(f"{base}/intent/3", lambda s: world.put(f"{base}/tick/3", b"t", express=True))
+    back = agent.declare_subscriber(f"{base}/tick/3", lambda s: pong.set())
     time.sleep(0.5)
     rtt = []
     for _ in range(trips):
         pong.clear()
         t0 = time.perf_counter()
         agent.put(f"{base}/intent/3", b"i", express=True)
-        if pong.wait(2.0):
-            rtt.append(time.perf_counter() - t0)
+        if not pong.wait(2.0):
+            raise RuntimeError(f"{link}, policy of {size}: no answer to a put within 2 s")
+        rtt.append(time.perf_counter() - t0)
     echo.undeclare()
     count = world.declare_subscriber(f"{base}/intent/3", on_intent)
     time.sleep(0.3)
@@ -129,7 +131,7 @@ def router_cost(creds, link: str, size: int, puts: int = 20000, trips: int = 200
         "policy_json_bytes": len(json.dumps(block)) if block else 0,
         "router_start_ms": 1000 * start_s,
         "session_open_ms": 1000 * open_s,
-        "round_trip_us_median": 1e6 * statistics.median(rtt) if rtt else None,
+        "round_trip_us_median": 1e6 * statistics.median(rtt),
         "delivered": got[0],
         "puts_per_s": thr,
     }
