@@ -714,7 +714,8 @@ class Launcher:
         world += ["--config", cfg.config] if cfg.config else []
         world += [arg for then in cfg.then for arg in ("--then", then)]
         world += ["--state-dir", str(self.state / "world"), "--deadline-per-agent", f"{deadline_per_agent():g}"]
-        world += ["--start-timeout", f"{cfg.start_timeout:g}"]
+        world += ["--start-timeout", f"{cfg.start_timeout:g}", "--step-deadline", f"{cfg.step_deadline:g}"]
+        world += ["--evict-after", str(cfg.evict_after)]
         if cfg.train:
             world += ["--train", cfg.method.lower(), "--rounds", str(cfg.rounds), "--samples", str(prep.samples)]
         self.children.start("world", SERVICES["world"], world)

@@ -205,8 +205,10 @@ def test_nothing_outlives_a_killed_launcher(swarm):  # noqa: F811
     assert out.returncode == 2 and "is gone" in out.stderr, out.stderr
 
 
-def test_a_frozen_agent_is_evicted_and_nobody_waits_for_it(swarm):  # noqa: F811
-    s = swarm(100000, "--record", every=5)
+@pytest.mark.parametrize("evict_after", [3, 2])
+def test_a_frozen_agent_is_evicted_and_nobody_waits_for_it(swarm, evict_after):  # noqa: F811
+    """run_swarm.py passes the world's --evict-after on (and --step-deadline: it had neither)."""
+    s = swarm(100000, "--record", "--evict-after", str(evict_after), "--step-deadline", "1.2", every=5)
     s.wait_step(15)
     frozen = pids(s)["agent", 3]
     os.kill(frozen, signal.SIGSTOP)
@@ -216,7 +218,7 @@ def test_a_frozen_agent_is_evicted_and_nobody_waits_for_it(swarm):  # noqa: F811
         os.kill(frozen, signal.SIGCONT)
     report = s.interrupt(snapshot=False)
     mine = [e["kind"] for e in report["timeline"] if e.get("id") == 3 and e["kind"] in ("missed", "left")]
-    assert mine == ["missed", "missed", "missed", "left"], mine
+    assert mine == ["missed"] * evict_after + ["left"], mine
     assert 3 not in {i for i, _, _ in report["positions"][-1]} and one_agent_per_cell(report)
 
 

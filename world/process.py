@@ -35,6 +35,12 @@ class SwarmSpec(bus.BusConfig):
     start_timeout: float = Field(
         120.0, gt=0, description="seconds to wait for the initial agents; then the run starts with whoever joined"
     )
+    step_deadline: float = Field(
+        DEADLINE_S,
+        gt=0,
+        description="seconds an agent has for its intent; later it stays put that step (raise it for a slow network)",
+    )
+    evict_after: int = Field(3, ge=1, description="deadlines missed running after which an agent is removed")
 
     def run_steps(self, sirl: SirlConfig) -> int:
         """`--steps`, else the config file's `steps`, as deploy.evaluate takes them: one config
@@ -43,16 +49,12 @@ class SwarmSpec(bus.BusConfig):
 
 
 class WorldConfig(SwarmSpec):
-    step_deadline: float = Field(
-        DEADLINE_S, gt=0, description="seconds an agent has for its intent; later it stays put that step"
-    )
     deadline_per_agent: float = Field(
         0.0,
         ge=0,
         description="seconds the step deadline grows by for each agent placed, where that is longer "
         "(deploy.run_swarm paces it to its host's cores)",
     )
-    evict_after: int = Field(3, ge=1, description="deadlines missed running after which an agent is removed")
     state_dir: str | None = Field(None, description="directory for the saved clock (a --resume goes on from it)")
     resume: bool = Field(
         False, description="take over a running swarm (a restart): start from the cells its members announce"
