@@ -1002,10 +1002,11 @@ def launch(cfg: RunConfig, console: Console) -> dict:
         launcher.start()
         launcher.follow()
         return launcher.hand_over(launcher.report(interrupted=False))
-    except KeyboardInterrupt as stop:  # the report of what was seen, with the last load figures taken
+    except (KeyboardInterrupt, bus.Stopped) as stop:  # the report of what was seen, with the last load figures taken
         console.print("interrupted: stopping every process", style="bold yellow")
         launcher.note_exits()  # a child that died since the last supervision (SUPERVISE_S) is in the report
-        return launcher.hand_over(launcher.report(interrupted=True, ended=str(stop) or "SIGINT"))
+        ended = "ctl/stop (swarmctl stop)" if isinstance(stop, bus.Stopped) else str(stop) or "SIGINT"
+        return launcher.hand_over(launcher.report(interrupted=True, ended=ended))
     except RunError as exc:
         launcher.hand_over(exc.report)
         raise

@@ -5,6 +5,7 @@
   python -m deploy.swarmctl --swarm NAME add 5       the launcher forks 5 agents with fresh ids
   python -m deploy.swarmctl --swarm NAME kill 17 18  those agents exit (their cells are freed)
   python -m deploy.swarmctl --swarm NAME shape 1     the target becomes shape 1 from the next step
+  python -m deploy.swarmctl --swarm NAME stop        every process exits (`ctl/stop`), a launcher after its report
 
 `add` and `shape` ask the launcher that runs the swarm (run_swarm.py; `shape` reads SPEC on
 the launcher's host, which asks the world: docs/retarget.md); `kill` asks the agent itself, so
@@ -124,6 +125,7 @@ def parser() -> cli.Parser:
     )
     kill = sub.add_parser("kill", help="stop agents by id")
     kill.add_argument("ids", type=cli.natural, nargs="+")
+    sub.add_parser("stop", help="stop every process of the swarm (a run_swarm.py launcher writes its report first)")
     return ap
 
 
@@ -171,6 +173,9 @@ def main(argv: list[str] | None = None) -> int:
                     status.append(why if spec in why else f"shape {spec}: {why}")
                 else:
                     print(f"target {a.shape} ({a.cells} cells) from step {a.step}")
+        elif args.op == "stop":
+            node.put(node.keys.stop(), wire.Empty())
+            print(f"stop sent to swarm {args.swarm!r}")
         else:
             for agent in args.ids:
                 killed = node.get(node.keys.kill(agent), wire.Empty(), wire.Killed, timeout=3.0)

@@ -250,6 +250,22 @@ def test_a_config_files_steps_are_the_runs_without_steps(swarm, tmp_path):
     assert report["final_si"] == traj.si[0, -1] and report["total_moves"] == traj.moves[0]
 
 
+def test_swarmctl_stop_ends_the_run_with_its_report(swarm):
+    """`swarmctl stop` puts `ctl/stop`: every process exits, the launcher after its report
+    (before, a foreign ctl/stop ended the launcher with a traceback, and a swarm started by
+    hand had no way to end but a signal to each process)."""
+    s = swarm(100000, every=5)
+    s.wait_step(10)
+    assert s.ctl("stop") == f"stop sent to swarm {s.name!r}\n"
+    assert s.proc.wait(15) == 130
+    report = json.loads(s.report.read_text())
+    assert report["interrupted"] and report["ended"] == "ctl/stop (swarmctl stop)"
+    deadline = time.monotonic() + 10
+    while s.session_processes():
+        assert time.monotonic() < deadline, s.session_processes()
+        time.sleep(0.1)
+
+
 def test_kill_and_add_agents_mid_run(swarm):
     s = swarm(100000, "--record", every=10)  # stopped with Ctrl-C once the changes are seen
     s.wait_step(30)
