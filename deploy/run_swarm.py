@@ -187,7 +187,7 @@ def _terminated(signum, frame):
 class RunConfig(SwarmSpec):
     method: str = Field("sirl", description="policy of every agent (sim.methods.make_agent_policy)")
     checkpoint: str | None = Field(
-        None, description="weights the virtual agent serves (default for sirl: the bundled checkpoint)"
+        None, description="weights the virtual agent serves (default for a method with one: its bundled checkpoint)"
     )
     listen: str | None = Field(
         None,
