@@ -846,7 +846,8 @@ class Launcher:
         answers the step it applies from; its answer, or why not, goes back to swarmctl."""
         try:
             shape = load_shape(req.spec, self.cfg.mnist_dir)
-            retarget.fits(self.prep.shape, shape)
+            changes = self.run.changes  # the refusal names the target now, not the one launched with
+            retarget.fits(Shape(changes[-1]["shape"], self.run.labeled) if changes else self.prep.shape, shape)
         except ShapeError as exc:
             answer = wire.Retargeted(error=str(exc))
         else:

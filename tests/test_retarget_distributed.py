@@ -147,5 +147,17 @@ def test_a_change_onto_another_grid_is_refused(swarm, tmp_path):  # noqa: F811
         timeout=30,
     )
     assert out.returncode == 1 and out.stderr.startswith("shape '9': expected a paper digit"), out.stderr
+    seven = seven_file(tmp_path)
+    m = re.match(r"target \S+ \(14 cells\) from step (\d+)", s.ctl("shape", seven))
+    assert m is not None
+    s.wait_step(int(m.group(1)))
+    out = subprocess.run(  # named the shape the swarm was launched with, not the one it forms
+        [PY, "-m", "deploy.swarmctl", "--swarm", s.name, "shape", "4"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert out.returncode == 1 and out.stderr.strip().endswith(f"on 10x10 (shape {seven})"), out.stderr
     report = s.interrupt(snapshot=False)
-    assert report["changes"] == []
+    assert [c["shape"] for c in report["changes"]] == [seven]
