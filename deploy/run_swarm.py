@@ -728,7 +728,7 @@ class Launcher:
         if cfg.remote_ids:
             self.console.print(
                 f"waiting for agents {cfg.remote} of other hosts (--remote) to join; "
-                f"after {cfg.start_timeout:g} s (--start-timeout) the run starts with whoever has",
+                f"after {cfg.start_timeout:g} s (--start-timeout) the run starts with whoever has joined",
                 highlight=False,
                 soft_wrap=True,
             )
@@ -886,26 +886,27 @@ class Launcher:
             self.memory = self.pss()
         if self.cfg.quiet:
             if tick.step % self.cfg.every == 0 or tick.done:
-                self.console.print(run.line(), highlight=False)
+                self.console.print(run.line() + self.load_line("  "), highlight=False, soft_wrap=True)
         elif time.monotonic() - self.shown > 0.1 or tick.done:
             self.show(tick)
 
     def show(self, tick: wire.Tick) -> None:
         """The live grid, with the message load since the last frame if asked."""
-        line = self.run.line()
-        if self.cfg.measure_load:
-            now = load.totals(load.collect(self.node, timeout=0.5))
-            if self.before_load is not None:
-                diff = load.difference(now, self.before_load[0])
-                lp = load.per_agent_step(diff, self.run.agent_steps - self.before_load[1], 0)
-                line += (
-                    f"\nload: {lp['messages_per_agent_step']:.2f} msgs, "
-                    f"{lp['bytes_per_agent_step']:.0f} B per agent-step"
-                )
-            self.before_load = (now, self.run.agent_steps)
         assert self.live is not None  # not quiet
-        self.live.update(render(self.run.labeled, tick, line), refresh=True)
+        self.live.update(render(self.run.labeled, tick, self.run.line() + self.load_line("\n")), refresh=True)
         self.shown = time.monotonic()
+
+    def load_line(self, before: str) -> str:
+        """With --measure-load, the message load since the last call (`before` it), else ''."""
+        if not self.cfg.measure_load:
+            return ""
+        now, line = load.totals(load.collect(self.node, timeout=0.5)), ""
+        if self.before_load is not None:
+            diff = load.difference(now, self.before_load[0])
+            lp = load.per_agent_step(diff, self.run.agent_steps - self.before_load[1], 0)
+            line = f"{before}load: {lp['messages_per_agent_step']:.2f} msgs, {lp['bytes_per_agent_step']:.0f} B per agent-step"
+        self.before_load = (now, self.run.agent_steps)
+        return line
 
     def cpu(self) -> dict[str, dict[int, float]]:
         """CPU seconds so far of every live process, by role (`agents`, the launcher with its

@@ -250,6 +250,16 @@ def test_a_config_files_steps_are_the_runs_without_steps(swarm, tmp_path):
     assert report["final_si"] == traj.si[0, -1] and report["total_moves"] == traj.moves[0]
 
 
+def test_measure_load_with_quiet_gives_the_load_on_each_line(swarm):
+    """--measure-load showed the load on the live grid only: with --quiet it did nothing."""
+    s = swarm(20, "--measure-load", every=5)
+    s.finish()
+    lines = [line for line in s.lines if line.startswith("step ")]
+    assert len(lines) == 5 and all(re.search(r"  load: \d+\.\d\d msgs, \d+ B per agent-step$", x) for x in lines[1:]), (
+        lines
+    )
+
+
 def test_swarmctl_stop_ends_the_run_with_its_report(swarm):
     """`swarmctl stop` puts `ctl/stop`: every process exits, the launcher after its report
     (before, a foreign ctl/stop ended the launcher with a traceback, and a swarm started by
