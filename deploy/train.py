@@ -8,7 +8,8 @@ never overlap the seeds deploy.evaluate tests on) and OUT/checkpoint.pt (every -
 rounds and at the end). The checkpoint deploys the mean of snapshots of the nets taken over
 the last rounds (train.average_from, learning.federal.WeightAverage): online A2C is
 noisy from round to round. `--resume` continues from OUT/checkpoint.pt and gives the same
-result as an uninterrupted run with the same seed. The sample set is made on first use
+result as an uninterrupted run with the same seed; without it, an OUT that holds a
+checkpoint is refused (another run's work is never overwritten). The sample set is made on first use
 (deploy.samples) and reused from --samples.
 """
 
@@ -70,6 +71,8 @@ def train(args, console: Console) -> Path:
     except OSError as exc:
         raise ConfigError(f"--out {out}: {exc.strerror} (a directory for log.jsonl and checkpoint.pt)") from None
     ckpt, log_path = out / "checkpoint.pt", out / "log.jsonl"
+    if ckpt.exists() and not args.resume:  # as run_swarm.py --train: another run's work is never overwritten
+        raise ConfigError(f"--out {out}: {ckpt.name} exists; --resume goes on from it, or choose another --out")
     resumed = checkpoint.resume(ckpt, args.method, cfg, args.seed) if args.resume else None  # before any work
     samples = sample_set.ensure(args.samples, cfg, "4", console.print)
     variant = methods.get(args.method).variant
@@ -135,6 +138,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, checkpoint.CheckpointError, ValueError, OSError) as exc:
         console.print(f"error: {exc}", style="bold red", highlight=False, markup=False, soft_wrap=True)
         return 2
+    except KeyboardInterrupt:
+        console.print(f"interrupted: --resume goes on from {Path(args.out) / 'checkpoint.pt'}, if one was saved")
+        return 130
     return 0
 
 

@@ -133,6 +133,19 @@ def restore(path: str | Path, method: str | None = None, deployed: bool = True) 
     return brain, variant, data
 
 
+def _differences(then: SirlConfig, now: SirlConfig) -> str:
+    """The settings that differ, each as section.name then -> now (not whole sections)."""
+
+    def flat(d: dict, at: str = "") -> dict[str, object]:
+        out: dict[str, object] = {}
+        for k, v in d.items():
+            out.update(flat(v, f"{at}{k}.") if isinstance(v, dict) else {f"{at}{k}": v})
+        return out
+
+    a, b = flat(then.model_dump()), flat(now.model_dump())
+    return ", ".join(f"{k} {a.get(k)!r} -> {b.get(k)!r}" for k in sorted(a.keys() | b.keys()) if a.get(k) != b.get(k))
+
+
 def resume(
     path: str | Path, method: str, cfg: SirlConfig, seed: int
 ) -> tuple[Brain, FederalAverager, int, WeightAverage]:
@@ -141,10 +154,7 @@ def resume(
     something else)."""
     brain, variant, data = restore(path, method, deployed=False)
     if data["config"] != cfg:
-        diff = {k: (v, cfg.model_dump()[k]) for k, v in data["config"].model_dump().items() if cfg.model_dump()[k] != v}
-        raise CheckpointError(
-            f"checkpoint {path}: trained with another config; differing sections (checkpoint, now): {diff}"
-        )
+        raise CheckpointError(f"checkpoint {path}: trained with another config: {_differences(data['config'], cfg)}")
     if data["seed"] != seed:
         raise CheckpointError(f"checkpoint {path}: trained with --seed {data['seed']}, not {seed}")
     va = FederalAverager.for_training(brain.trainable(), cfg.train)

@@ -116,6 +116,10 @@ REFUSED = {
         ["-m", "deploy.train", "--method", "sirl", "--rounds", "1", "--out", "{tmp}/file.txt"],
         "error: --out {tmp}/file.txt: File exists (a directory for log.jsonl and checkpoint.pt)",
     ),
+    "train over a trained run": (  # as run_swarm.py --train: it overwrote checkpoint.pt and log.jsonl
+        ["-m", "deploy.train", "--method", "sirl", "--rounds", "1", "--out", "{tmp}/trained"],
+        "error: --out {tmp}/trained: checkpoint.pt exists; --resume goes on from it, or choose another --out",
+    ),
     "reproduce no steps": (
         ["-m", "deploy.reproduce", "--steps", "0", "--out", "{tmp}/repro", "--train-dir", "{tmp}/repro-runs"],
         "error: argument --steps: must be >= 1 (got 0)",
@@ -125,11 +129,13 @@ REFUSED = {
 
 @pytest.fixture(scope="module")
 def scratch(tmp_path_factory) -> Path:
-    """A credentials directory, an empty one, a regular file, a report and three broken ones."""
+    """A credentials directory, an empty one, a regular file, a trained run's, a report and three broken ones."""
     tmp = tmp_path_factory.mktemp("files")
     Credentials(tmp / "creds").make("fe")
     (tmp / "empty").mkdir()
     (tmp / "file.txt").write_text("a file\n")
+    (tmp / "trained").mkdir()
+    (tmp / "trained" / "checkpoint.pt").write_bytes(b"another run's")
     report = evaluate("dc", load_shape("1"), 1, 4, 0, SirlConfig())
     (tmp / "report.json").write_text(json.dumps(report))
     (tmp / "list.json").write_text("[]")

@@ -173,8 +173,8 @@ def test_bad_checkpoints_are_refused_with_the_reason(tmp_path):
     with pytest.raises(checkpoint.CheckpointError, match="trained for 'sirl', not 'irl'"):
         checkpoint.restore(tmp_path / "ok.pt", "irl")
     other = SirlConfig.model_validate({**tr.cfg.model_dump(), "train": {**tr.cfg.train.model_dump(), "lr": 0.5}})
-    with pytest.raises(checkpoint.CheckpointError, match="another config"):
-        checkpoint.resume(tmp_path / "ok.pt", "sirl", other, 0)
+    with pytest.raises(checkpoint.CheckpointError, match=r"another config: train\.lr 0\.\d+ -> 0\.5$"):
+        checkpoint.resume(tmp_path / "ok.pt", "sirl", other, 0)  # the setting, not the whole section
     with pytest.raises(checkpoint.CheckpointError, match="--seed 0, not 1"):
         checkpoint.resume(tmp_path / "ok.pt", "sirl", tr.cfg, 1)
     data = torch.load(tmp_path / "ok.pt", weights_only=True)
