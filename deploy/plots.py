@@ -1,9 +1,10 @@
 """PNG figures from evaluation reports (the JSON of deploy.evaluate): SI over steps, one
 figure per shape with a line per method (mean over runs, min-max band), and each report's
 final formation for its first run (target cells shaded, agents on / off target coloured).
-Reports with changes of target (`deploy.evaluate --then`, docs/retarget.md) also get SI
-across the changes (a line per method, the changes marked) and each report's formation
-before and after them; `--gif` adds an animation of the first run re-forming.
+Reports with changes of target (`deploy.evaluate --then`, docs/retarget.md) get, in their
+place, SI across the changes (a line per method, the changes marked) and each report's
+formation before and after them (its final one included); `--gif` adds an animation of the
+first run re-forming.
 
   python -m deploy.plots out/dc4.json out/cs4.json --out out/plots
   python -m deploy.plots out/sirl_4to1.json out/dc_4to1.json --out out/plots --gif
@@ -290,7 +291,7 @@ def retarget_gif(report: dict, path: str | Path, every: int = 2, scale: int = 8,
 
 def plot_reports(reports: list[dict], out_dir: str | Path, gif: bool = False) -> list[Path]:
     """Write the SI figure of every shape and the formation of every report; return the paths.
-    Reports with changes of target also get the figures across them (and, with `gif`, an
+    Reports with changes of target get the figures across them instead (and, with `gif`, an
     animation of each one's first run)."""
     if not reports:
         raise ValueError("no reports to plot")
