@@ -232,6 +232,7 @@ def test_the_dashboard_in_a_browser(tmp_path):
             page.screenshot(path=str(tmp_path / "dashboard-end.png"), full_page=True)
             browser.close()
         assert swarm.proc.wait(60) == 130, "".join(swarm.lines[-20:])
+        assert [ln for ln in swarm.lines if "?token=" in ln] == [f"dashboard: {url}\n"]  # once (it came twice)
         report = json.loads(swarm.report.read_text())
         assert report["final_si"] == shown["final_si"]
         assert any(e["kind"] == "exited" and e["process"] == "agent-5" for e in report["timeline"])

@@ -28,9 +28,11 @@ class DashboardConfig(bus.BusConfig):
     )
 
 
-def serve(node: bus.Node, sock: socket.socket, swarm: str, secret: str) -> None:
+def serve(node: bus.Node, sock: socket.socket, swarm: str, secret: str, show: bool) -> None:
+    """Serve the page; `show`: print its URL (run_swarm, which passes its own secret, prints it)."""
     port = sock.getsockname()[1]
-    print(f"dashboard of swarm {swarm!r}: {url(port, secret)}", file=sys.stderr, flush=True)
+    if show:
+        print(f"dashboard of swarm {swarm!r}: {url(port, secret)}", file=sys.stderr, flush=True)
     config = uvicorn.Config(
         Dashboard(Feed(node), secret, port).app(), log_level="warning", access_log=False, timeout_graceful_shutdown=1
     )
@@ -41,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = bus.parse_config(DashboardConfig, argv, "python -m deploy.dashboard", __doc__.split("\n\n")[0])
     sock = bind(cfg.port)
     secret = cfg.token or token()
-    return bus.run_node(NAME, cfg, lambda node: serve(node, sock, cfg.swarm, secret))
+    return bus.run_node(NAME, cfg, lambda node: serve(node, sock, cfg.swarm, secret, show=cfg.token is None))
 
 
 if __name__ == "__main__":
