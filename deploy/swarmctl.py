@@ -27,6 +27,7 @@ from pydantic import ValidationError
 from transport import bus, cli, wire
 
 PS_TIMEOUT_S = 2.0
+NO_ROOM = "no room for them (the grid keeps a cell free; a swarm with credentials admits ids below --max-agents)"
 SILENT = {"host": None, "state": "silent", "started": None, "seen": None}  # up, yet it did not answer
 
 
@@ -158,10 +159,7 @@ def main(argv: list[str] | None = None) -> int:
                 if r.ids:
                     print("added " + " ".join(map(str, r.ids)))
                 if len(r.ids) < args.count:
-                    status.append(
-                        f"add: {args.count - len(r.ids)} not added: no room for them"
-                        " (the grid keeps a cell free; a swarm with credentials admits ids below --max-agents)"
-                    )
+                    status.append(f"add: {args.count - len(r.ids)} not added: {NO_ROOM}")
         elif args.op == "shape":
             spec = args.spec.spec
             answers = node.get(node.keys.shape(), args.spec, wire.Retargeted, timeout=10.0)

@@ -195,6 +195,22 @@ def test_a_dashboard_port_in_use_is_refused_before_anything_starts():
     )
 
 
+def test_a_dashboard_port_left_in_time_wait_is_taken():
+    """A run with a page open leaves the page's connections in TIME_WAIT on the dashboard's
+    side: the next run on that port was refused as "Address already in use" for a minute."""
+    from deploy import dashboard
+
+    server = dashboard.bind(0)
+    server.listen()
+    port = server.getsockname()[1]
+    client = socket.create_connection(("127.0.0.1", port))
+    conn, _ = server.accept()
+    conn.close()  # the server's end closes first: it waits in TIME_WAIT
+    client.close()
+    server.close()
+    dashboard.bind(port).close()
+
+
 @pytest.fixture
 def memory_cgroup():
     """A memory cgroup of 1 GiB (v1 where its hierarchy is mounted, as here, else v2), removed

@@ -12,6 +12,7 @@ package, the test is skipped with the reason (pytest -rs lists it).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -238,4 +239,55 @@ def test_the_dashboard_in_a_browser(tmp_path):
         assert any(e["kind"] == "exited" and e["process"] == "agent-5" for e in report["timeline"])
         print(f"screenshots: {shot} and {tmp_path / 'dashboard-end.png'}")
     finally:
+        swarm.kill_all()
+
+
+def test_a_joined_dashboard_ends_a_run_stopped_by_swarmctl(tmp_path):
+    """`swarmctl stop` ends a run before its last tick, so no `done` tick comes: a dashboard
+    that joined the swarm (python -m deploy.dashboard) stayed live at its last step for good.
+    Now the run is over on its page, summed up as far as the ticks told it, stopped once (the
+    launcher's own ctl/stop as it ends is no news)."""
+    import asyncio
+
+    import websockets
+
+    swarm = Swarm(tmp_path, 100000, "--insecure", every=5)
+    swarm.wait_step(5)  # its endpoint file written
+    port = free_port()
+    dash = subprocess.Popen(
+        [PY, "-m", "deploy.dashboard", "--swarm", swarm.name, "--port", str(port)],
+        cwd=ROOT,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert dash.stderr is not None
+        printed = next(line for line in dash.stderr if "?token=" in line)  # its URL, once it serves
+        token = printed.strip().split("?token=")[1]
+
+        async def follow() -> tuple[list[dict], list[str]]:
+            seen: list[dict] = []
+
+            async def read(seconds: float, until: str | None) -> None:
+                """Frames for `seconds`, or until one has the key `until`."""
+                end = time.monotonic() + seconds
+                with contextlib.suppress(TimeoutError, websockets.ConnectionClosed):
+                    while time.monotonic() < end and not (until and any(until in f for f in seen)):
+                        seen.append(json.loads(await asyncio.wait_for(ws.recv(), end - time.monotonic())))
+
+            async with websockets.connect(f"ws://127.0.0.1:{port}/ws?token={token}") as ws:
+                await read(20, "step")
+                await asyncio.to_thread(swarm.ctl, "stop")
+                await read(20, "final")
+                await read(3, None)  # the launcher's own stop, as it ends
+            return seen, [n for f in seen for n in f.get("notes", [])]
+
+        frames, notes = asyncio.run(follow())
+        (final,) = [f["final"] for f in frames if "final" in f]  # before: none, the page live at its last step
+        assert final["step"] >= 5 and final["agents"] == 18 and 0 <= final["si"] <= 1, final
+        assert notes.count("the swarm was stopped (ctl/stop)") == 1, notes
+        assert swarm.proc.wait(15) == 130
+    finally:
+        dash.kill()
+        dash.wait(10)
         swarm.kill_all()

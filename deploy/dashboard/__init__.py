@@ -35,8 +35,11 @@ def token() -> str:
 
 def bind(port: int, option: str = "--port") -> socket.socket:
     """The dashboard's listening socket on HOST: a port in use is one error line naming
-    `option`, before any zenoh session opens."""
+    `option`, before any zenoh session opens. SO_REUSEADDR, as any server sets it: the
+    connections a page leaves in TIME_WAIT after a run held the port for a minute; a port
+    another socket listens on is still refused."""
     sock = socket.socket()
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     try:
         sock.bind((HOST, port))
     except OSError as exc:

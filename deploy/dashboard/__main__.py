@@ -31,6 +31,7 @@ class DashboardConfig(bus.BusConfig):
 def serve(node: bus.Node, sock: socket.socket, swarm: str, secret: str, show: bool) -> None:
     """Serve the page; `show`: print its URL (run_swarm, which passes its own secret, prints it)."""
     port = sock.getsockname()[1]
+    sock.listen(128)  # before its URL is printed: a page opened at once waits in the backlog, not refused
     if show:
         print(f"dashboard of swarm {swarm!r}: {url(port, secret)}", file=sys.stderr, flush=True)
     config = uvicorn.Config(

@@ -196,13 +196,13 @@ class Dashboard:
             return PlainTextResponse("cross-origin", 403)
         if not self.allowed(request):
             return PlainTextResponse(DENIED, 403)
-        body = b""
+        body = bytearray()  # appended in place: `bytes +=` copies it all at every chunk
         async for chunk in request.stream():
             body += chunk
             if len(body) > REPORT_MAX:
                 return PlainTextResponse(f"a report of over {REPORT_MAX} bytes", 413)
         try:
-            version = self.feed.finished(Finished.model_validate_json(body))
+            version = self.feed.finished(Finished.model_validate_json(bytes(body)))
         except ValidationError as exc:
             return PlainTextResponse(cli.validation_line(exc), 400)
         loop = asyncio.get_running_loop()

@@ -148,7 +148,7 @@ class Feed:
             item = self.node.recv(timeout=RECV_S)
         except bus.Stopped:
             item = None
-            self.noted("the swarm was stopped (ctl/stop)")
+            self.stopped()
         if item is not None:
             self.take(*item)
         dropped = sum(row[wire.DROPPED] for row in self.node.counters.table.values())
@@ -209,7 +209,8 @@ class Feed:
                 code = "i" if labeled[r, c] else "o"
             agents.append([i, r, c, code])
         with self.lock:
-            self.step, self.done, self.agents = tick.step, tick.done, agents
+            self.step, self.agents = tick.step, agents
+            self.done = self.done or tick.done  # a tick still on its way after a ctl/stop does not reopen the run
             self.cells = {i: (r, c) for i, r, c, _ in agents}
             if retargeted:  # a change of target (docs/retarget.md): the pages draw the new shape
                 self.target_packed, self.target_version = tick.labeled, self.target_version + 1
@@ -224,15 +225,32 @@ class Feed:
 
     def summary(self, tick: wire.Tick) -> dict[str, Any]:
         """The end of the run as the ticks told it (the launcher's report may follow)."""
+        return self.summary_at(tick.step, tick.si, tick.agents)
+
+    def summary_at(self, step: int, si: float | None, agents: int) -> dict[str, Any]:
+        """The summary of the ticks seen up to `step`; its moves are those of the ticks this
+        dashboard saw (one that joined late saw fewer than the run made)."""
         assert self.first is not None
         took = time.monotonic() - self.first[1]
         return {
-            "step": tick.step,
-            "si": tick.si,
+            "step": step,
+            "si": si,
             "moves": int(sum(m for _, _, m in self.series)),
-            "agents": tick.agents,
-            "steps_per_s": (tick.step - self.first[0]) / took if took > 0 else None,
+            "agents": agents,
+            "steps_per_s": (step - self.first[0]) / took if took > 0 else None,
         }
+
+    def stopped(self) -> None:
+        """`ctl/stop` (swarmctl stop, or the launcher as it ends): a run stopped before its last
+        tick sends no `done` one, so its summary is the last tick's. A run already over (the
+        launcher's own stop after its last tick) is no news."""
+        with self.lock:
+            if self.done:
+                return
+            self.done = True
+            if self.first is not None:
+                self.final = self.summary_at(self.step, self.series[-1][1] if self.series else None, len(self.agents))
+        self.noted("the swarm was stopped (ctl/stop)")
 
     def on_event(self, ev: wire.Event) -> None:
         if ev.kind == "missed":
@@ -249,7 +267,12 @@ class Feed:
         else:
             added = node.get(self.keys.add(), wire.AddRequest(count=req.count), wire.Added, timeout=10.0)
             ids = [i for r in added for i in r.ids]
-            self.noted("added agents " + " ".join(map(str, ids)) if added else "add: no launcher answered")
+            if not added:
+                self.noted("add: no launcher answered")
+            elif ids:
+                self.noted("added agents " + " ".join(map(str, ids)))
+            if added and len(ids) < req.count:  # as swarmctl says it
+                self.noted(f"add: {req.count - len(ids)} not added: {swarmctl.NO_ROOM}")
 
     def noted(self, line: str) -> None:
         with self.lock:

@@ -245,6 +245,7 @@ function notes(lines) {
 }
 
 function final(f) {
+  status("run over", "over");  // also a run stopped before its last tick (no done tick)
   $("end").hidden = false;
   const si = f.si != null ? f.si.toFixed(4) : "-";
   const rate = f.steps_per_s != null ? f.steps_per_s.toFixed(1) : "-";
