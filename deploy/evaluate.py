@@ -89,6 +89,7 @@ def evaluate(
         "seed": seed,
         "target": _target(shape.labeled),
         "config": cfg.model_dump(),
+        "checkpoint": None if checkpoint is None else str(checkpoint),  # None: the method's bundled one
         "runs": rows,
         "lower_bound": {k: [r["lower_bound"][k] for r in rows] for k in ("total_moves", "makespan")},
     }

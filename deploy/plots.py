@@ -25,6 +25,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator  # noqa: E402
 
+from step.rng import SEED_MAX  # noqa: E402
 from transport import cli  # noqa: E402
 
 DPI = 100
@@ -36,7 +37,7 @@ Cell = tuple[int, int]
 class Run(BaseModel):
     """What the figures read of a run of a report."""
 
-    seed: int
+    seed: int = Field(ge=0, le=SEED_MAX)  # the GIF re-plays it
     final_si: float
     si: list[float] = Field(min_length=1)
     final_positions: list[Cell]
@@ -45,7 +46,7 @@ class Run(BaseModel):
 class TargetChange(BaseModel):
     """What the figures read of a change of target (deploy.evaluate --then)."""
 
-    step: int
+    step: int = Field(ge=1)
     shape: str
     cells: int
     target: list[str] = Field(min_length=1)
@@ -63,11 +64,12 @@ class Report(BaseModel):
     method: str
     shape: str
     agents: int
-    steps: int
+    steps: int = Field(ge=1)
     target: list[str] = Field(min_length=1)
     runs: list[Run] = Field(min_length=1)
     changes: list[TargetChange] = []
     config: dict[str, Any] = {}
+    checkpoint: str | None = None  # the weights of a learned method's runs (None: its bundled ones)
 
     @model_validator(mode="after")
     def _consistent(self) -> Report:
@@ -75,6 +77,10 @@ class Report(BaseModel):
         (the one before each change, the last one at the end)."""
         if len({len(run.si) for run in self.runs}) > 1:
             raise ValueError("runs: their si lists are not all of one length")
+        if len(self.runs[0].si) != self.steps:
+            raise ValueError(f"steps: {self.steps}, but the runs' si lists hold {len(self.runs[0].si)}")
+        if any(c.step >= self.steps for c in self.changes):
+            raise ValueError(f"changes: a step not within the {self.steps} steps of the runs")
         maps = [("target", self.target), *((f"changes[{k}].target", c.target) for k, c in enumerate(self.changes))]
         placed = [
             [(f"changes[{k}].positions_before[{i}]", p) for i, p in enumerate(c.positions_before)]
@@ -265,8 +271,15 @@ def retarget_gif(report: dict, path: str | Path, every: int = 2, scale: int = 8,
     shape = Shape(report["shape"], _map(report["target"]))
     then = [Change(c["step"], Shape(c["shape"], _map(c["target"]))) for c in report.get("changes", [])]
     sim = Simulator(shape, cfg, [report["runs"][0]["seed"]])
-    traj = sim.run(make_policy(report["method"], cfg=cfg), report["steps"], record=True, then=then)
+    policy = make_policy(report["method"], report.get("checkpoint"), cfg=cfg)
+    traj = sim.run(policy, report["steps"], record=True, then=then)
     assert traj.frames is not None
+    run = report["runs"][0]
+    if round(float(traj.si[0, -1]), 6) != round(run["final_si"], 6):  # another checkpoint, or another tree's rules
+        raise ValueError(
+            f"{report['method']} re-played on seed {run['seed']} ends at SI {traj.si[0, -1]:.6f}, "
+            f"not the report's {run['final_si']:.6f}: not the run it reports"
+        )
     targets = [(0, shape.labeled), *((c.step, c.shape.labeled) for c in then)]
     h, w = shape.labeled.shape
     bar = 16

@@ -129,3 +129,35 @@ def test_evaluate_plot_flag(tmp_path: Path) -> None:
     assert sorted(p.name for p in (tmp_path / "p").iterdir()) == ["formation_oracle_1.png", "si_1.png"]
     for p in (tmp_path / "p").iterdir():
         _check_png(p)
+
+
+def test_the_gif_replays_the_run_with_the_report_s_own_checkpoint(tmp_path: Path) -> None:
+    """The GIF re-plays a report's first run: with the checkpoint the report names, not the
+    method's bundled one (it drew another run than the report's, under its title); a re-play
+    that does not end where the report's run did is refused."""
+    import torch
+
+    from deploy.plots import retarget_gif
+    from sim import methods
+    from step.retarget import Change
+
+    def noisy(x, g):
+        if isinstance(x, dict):
+            return {k: noisy(v, g) for k, v in x.items()}
+        if isinstance(x, torch.Tensor) and x.is_floating_point():
+            return x + 0.5 * torch.randn(x.shape, generator=g, dtype=x.dtype)
+        return x
+
+    other = tmp_path / "other.pt"
+    torch.save(
+        noisy(torch.load(methods.get("sirl").checkpoint, weights_only=True), torch.Generator().manual_seed(0)), other
+    )
+    then = [Change(20, load_shape("1"))]
+    report = json.loads(json.dumps(evaluate("sirl", load_shape("4"), 1, 40, 5, SirlConfig(), other, then)))
+    assert report["checkpoint"] == str(other)
+    with Image.open(retarget_gif(report, tmp_path / "own.gif")) as gif:
+        assert gif.n_frames > 10
+    bundled = evaluate("sirl", load_shape("4"), 1, 40, 5, SirlConfig(), None, then)["runs"][0]["final_si"]
+    assert bundled != report["runs"][0]["final_si"]  # the checkpoint makes another run
+    with pytest.raises(ValueError, match="not the run it reports"):
+        retarget_gif({**report, "checkpoint": None}, tmp_path / "bundled.gif")
