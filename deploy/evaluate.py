@@ -24,6 +24,7 @@ from sim.simulator import Simulator, Trajectory
 from step import retarget
 from step.config import ConfigError, SirlConfig
 from step.retarget import Change
+from step.rng import SEED_MAX
 from step.shapes import Shape, ShapeError, load_shape
 from transport import cli
 
@@ -192,6 +193,11 @@ def parser() -> cli.Parser:
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     console = Console(stderr=True)
+    if args.seed + args.runs - 1 > SEED_MAX:  # run i plays seed + i: each one a --seed takes
+        last = args.seed + args.runs - 1
+        cli.fail(
+            f"--seed {args.seed} --runs {args.runs}: run i plays seed + i, and {last} is past the largest seed, {SEED_MAX}"
+        )
     try:
         cfg = SirlConfig.load(args.config)
         shape = load_shape(args.shape, args.mnist_dir)

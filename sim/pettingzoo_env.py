@@ -2,9 +2,10 @@
 that outside multi-agent RL code can train on exactly the project's rules.
 
 - agents: "agent_<id>", one per swarm member; none leaves before the episode ends.
-- observation: the 7-number local state (agent/state.py), a float32 Box: bits in [0, 1],
+- observation: the 7-number local state (step/state.py), a float32 Box: bits in [0, 1],
   the attractor offset within +-radius / net.offset_scale (+-4 by default).
-- action: Discrete(5), Up, Right, Down, Left, Stop (step.rules).
+- action: Discrete(5), Up, Right, Down, Left, Stop (step.rules); an agent missing from the
+  actions dict stops.
 - reward: eq. 9's approach reward toward the attractor of the observation the action was
   taken on, plus `si_weight` times the agent's own share of N * dSI (+1 entering the shape,
   -1 leaving it), weights from cfg.reward.
@@ -17,7 +18,8 @@ that outside multi-agent RL code can train on exactly the project's rules.
   Set per env (`priority=`) or per episode (`reset(options={"priority": ...})`).
 - episode: terminated when SI reaches 1.0, truncated at cfg.steps steps.
 - seeding: reset(seed=s) plays run seed s, exactly the run `Simulator(shape, cfg, [s])`
-  plays; later resets without a seed play s + 1, s + 2, ... (like deploy.evaluate's runs).
+  plays; later resets without a seed play s + 1, s + 2, ... (like deploy.evaluate's runs;
+  after SEED_MAX, 0), each of them one that reset(seed=...) takes.
 """
 
 from __future__ import annotations
@@ -108,8 +110,8 @@ class SirlParallelEnv(ParallelEnv):
         elif self._next_seed is None:
             entropy = np.random.SeedSequence().entropy  # an int when none is given (numpy's stub is wider)
             assert isinstance(entropy, int)
-            self._next_seed = int(entropy % 2**63)
-        run_seed, self._next_seed = self._next_seed, self._next_seed + 1
+            self._next_seed = int(entropy % (SEED_MAX + 1))  # a seed reset(seed=...) takes back
+        run_seed, self._next_seed = self._next_seed, (self._next_seed + 1) % (SEED_MAX + 1)
         options = options or {}
         self._priority = self._rule(options["priority"]) if "priority" in options else self._default_priority
         self.sim = Simulator(self.shape, self.cfg, [run_seed])

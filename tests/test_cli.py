@@ -89,6 +89,10 @@ REFUSED = {
     ),
     "run_swarm method": (RUN + ["--method", "cs"], "error: --method cs: needs more than one agent"),
     "evaluate runs": (["-m", "deploy.evaluate", "--method", "dc", "--runs", "0"], "error: argument --runs: must be"),
+    "evaluate seeds": (  # it ran seed 2**32 as the second run, a seed --seed itself refuses
+        ["-m", "deploy.evaluate", "--method", "dc", "--seed", "4294967295", "--runs", "2"],
+        "error: --seed 4294967295 --runs 2: run i plays seed + i, and 4294967296 is past the largest seed",
+    ),
     "evaluate method": (["-m", "deploy.evaluate", "--method", "nope"], "error: --method 'nope': unknown"),
     "train gamma2": (
         ["-m", "deploy.train", "--out", "{tmp}/t", "--gamma2", "5"],

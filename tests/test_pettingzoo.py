@@ -15,6 +15,7 @@ from sim.pettingzoo_env import SirlParallelEnv, parallel_env
 from sim.simulator import Simulator
 from step import rules
 from step.config import RewardConfig, SirlConfig
+from step.rng import SEED_MAX
 from step.shapes import load_shape
 
 GRID = "........\n.###....\n.#.#....\n.###..#.\n......#.\n........\n"
@@ -73,6 +74,9 @@ def test_resets_without_seed_count_up(shape_spec: str) -> None:
     assert env.reset(seed=11)[1]["agent_0"]["seed"] == 11
     assert env.reset()[1]["agent_0"]["seed"] == 12
     assert env.reset()[1]["agent_0"]["seed"] == 13
+    assert env.reset(seed=SEED_MAX)[1]["agent_0"]["seed"] == SEED_MAX and env.reset()[1]["agent_0"]["seed"] == 0
+    drawn = SirlParallelEnv(shape_spec).reset()[1]["agent_0"]["seed"]  # none given: one it takes back
+    assert env.reset(seed=drawn)[1]["agent_0"]["seed"] == drawn  # it drew from 2**63 (refused by reset)
 
 
 @pytest.mark.parametrize("seed", [-1, 2**32, 2**70, 1.5, True, "3"])
