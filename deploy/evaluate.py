@@ -29,13 +29,18 @@ from step.shapes import Shape, ShapeError, load_shape
 from transport import cli
 
 RUN_BYTES_PER_AGENT = 5_000  # a run of the batched simulator, measured: 4-5 kB per agent (shapes 1, 4@3)
+WINDOW_BYTES_PER_CELL = 40  # sirl-w's reading of windows, per agent and grid cell: 34 measured (1@4, 8 runs)
 BATCH_BYTES = 512 * 2**20  # the runs simulated at once hold about this much, whatever --runs asks
 
 
-def batch_runs(shape: Shape, steps: int, recorded: bool) -> int:
+def batch_runs(shape: Shape, steps: int, recorded: bool, method: str = "dc") -> int:
     """How many runs are simulated at once: the batch's memory is bounded, not --runs' (a
-    run's results do not depend on the others of its batch: every draw is its seed's)."""
+    run's results do not depend on the others of its batch: every draw is its seed's). A
+    method that reads its window (sirl-w, learning.window) holds grid-sized arrays per agent."""
     per_agent = RUN_BYTES_PER_AGENT + (16 * (steps + 1) if recorded else 0)  # + its positions at every step
+    variant = methods.get(method).variant
+    if variant is not None and variant.window:
+        per_agent += WINDOW_BYTES_PER_CELL * shape.labeled.size
     return max(1, BATCH_BYTES // (per_agent * shape.agents))
 
 
@@ -53,7 +58,7 @@ def evaluate(
     With `then` (changes of target, step.retarget) it also tells, per change, the steps to
     re-form 95 % and 99 % after it."""
     policy = make_policy(method, checkpoint, cfg)
-    batch = batch_runs(shape, steps, bool(then))
+    batch = batch_runs(shape, steps, bool(then), method)
     rows: list[dict] = []
     changes: list[dict] = []
     for first in range(seed, seed + runs, batch):

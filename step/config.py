@@ -10,7 +10,7 @@ import json
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 # A run keeps its SI for every step (reports, tables): a bound keeps a typo in --steps from
 # asking for terabytes.
@@ -34,6 +34,9 @@ class MediumConfig(_Strict):
     initial: float = Field(1.0, ge=0, description="pheromone on every labeled cell at step 0")
 
 
+SQUARABLE = (1e-150, 1e150)  # sizes whose square is a normal float64
+
+
 class SensingConfig(_Strict):
     """Attractor selection, eq. 1: C_ij ~ D(d_ij) * eps_j."""
 
@@ -41,6 +44,15 @@ class SensingConfig(_Strict):
     a2: float = Field(1.0, gt=0)
     b2: float = Field(0.0)
     c1: float = Field(0.25, gt=0)
+
+    @field_validator("b2", "c1")
+    @classmethod
+    def _squares(cls, v: float) -> float:
+        """log D(d) = log a2 - (d - b2)**2 / (2 c1**2) must be a number: a c1 of 1e300 gave
+        an OverflowError, one of 1e-160 or a b2 of -1e308 silent garbage (no weight finite)."""
+        if v != 0 and not SQUARABLE[0] <= abs(v) <= SQUARABLE[1]:
+            raise ValueError(f"{v:g}: too far from 1 to be squared ({SQUARABLE[0]:g} to {SQUARABLE[1]:g} in size)")
+        return v
 
 
 class RewardConfig(_Strict):

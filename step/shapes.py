@@ -6,7 +6,7 @@ One `--shape` syntax everywhere:
   `png:PATH`          the user's own image; a pixel is labeled when its grey level >= 128
   `txt:PATH`          a text grid, `#` labeled and `.` free, one row per line
   `SPEC@K`            any of these scaled up by the integer K (each cell a K x K block, the
-                      grid K times larger each way: `mnist:1679@3`, 84 x 84, 1,044 agents)
+                      grid K times larger each way: `mnist:1679@3`, 84 x 84, 1,071 agents)
   `SPEC+RxC`          any of these tiled R rows by C columns (`1+2x2`: four 1s on 56 x 56,
                       260 agents): a larger swarm with the same neighbourhoods as the one
                       shape, where scaling up thickens its strokes

@@ -132,6 +132,13 @@ def test_evaluate_in_batches_equals_evaluate_at_once(monkeypatch, method):
     assert evaluate.evaluate(method, load_shape("4"), 5, 60, 3, SirlConfig(), then=then) == whole
 
 
+def test_a_method_that_reads_its_window_is_batched_by_its_grid():
+    """sirl-w holds grid-sized arrays per agent (learning.window): batched as every other
+    method, `--runs 8` on 1@4 took 3.8 GB where one run takes 0.73 (0.75 now)."""
+    shape = load_shape("1@4")
+    assert evaluate.batch_runs(shape, 2, False, "sirl-w") == 1 < evaluate.batch_runs(shape, 2, False, "dc")
+
+
 def test_evaluate_refuses_another_grid(capsys):
     assert evaluate.main(["--method", "dc", "--shape", "4", "--then", "1@2@100"]) == 2
     err = capsys.readouterr().err

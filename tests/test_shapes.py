@@ -312,6 +312,9 @@ def test_a_config_value_of_the_wrong_type_or_not_finite_is_refused_not_converted
         ({"medium": {"a1": "1.0"}}, "medium.a1: Input should be a valid number"),
         ({"medium": {"a1": float("inf")}}, "medium.a1: Input should be a finite number"),
         ({"sensing": {"c1": float("nan")}}, "sensing.c1: Input should be a finite number"),
+        ({"sensing": {"c1": 1e300}}, "sensing.c1: Value error, 1e+300: too far from 1 to be squared"),  # OverflowError
+        ({"sensing": {"c1": 1e-160}}, "sensing.c1: Value error, 1e-160: too far from 1"),  # every weight inf or 0
+        ({"sensing": {"b2": -1e308}}, "sensing.b2: Value error, -1e+308: too far from 1"),
     ):
         (tmp_path / "c.json").write_text(json.dumps(bad))
         with pytest.raises(ConfigError, match=re.escape(f"config {tmp_path / 'c.json'}: {where}")):
