@@ -198,8 +198,8 @@ def parser() -> cli.Parser:
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     console = Console(stderr=True)
-    if args.seed + args.runs - 1 > SEED_MAX:  # run i plays seed + i: each one a --seed takes
-        last = args.seed + args.runs - 1
+    last = args.seed + args.runs - 1  # run i plays seed + i: each one a --seed takes
+    if last > SEED_MAX:
         cli.fail(
             f"--seed {args.seed} --runs {args.runs}: run i plays seed + i, and {last} is past the largest seed, {SEED_MAX}"
         )

@@ -334,13 +334,9 @@ class WeightsSeen:
         return []
 
 
-def test_training_goes_on_through_a_virtual_agent_restart(tmp_path):
-    """Killed mid-training, the virtual agent restarts from its checkpoint: the weights version
-    never goes backwards, the gradients are back in step within a few steps, and the run ends.
-    Before updates named their step, the agents took the first update after the restart (made
-    without any gradient, the timeout's) for that of the step before: from then on the
-    virtual agent waited for each step's gradients while the agents sent the step before's,
-    and every update for the rest of the run was the timeout's, without a gradient in it."""
+def training_under_way(tmp_path):
+    """A training run of shape 4 on the harness, past the virtual agent's eighth update; and
+    the tap that sees every weights version."""
     cfg = SirlConfig.model_validate({"train": {"runs": 1, "t_max": 6}})
     samples = sample_set.generate(0, cfg, "4", runs=2, steps=40, every=4)
     from learning.schedule import sessions
@@ -351,6 +347,28 @@ def test_training_goes_on_through_a_virtual_agent_restart(tmp_path):
     seen = WeightsSeen(swarm.bus.keys)
     swarm.bus.add("weights-tap", seen)
     swarm.bus.run(lambda: len(seen.versions) > 8)
+    return swarm, seen
+
+
+def gradients_refused(swarm) -> tuple[Counter, Counter]:
+    """The virtual agent's refused gradients, by reason and by sender."""
+    reasons: Counter = Counter()
+    per_agent: Counter = Counter()
+    for key, n in swarm.bus.procs["virtual_agent"].counters.refused.items():
+        _, sender, why = key.split("|")  # class|sender|reason
+        reasons[why] += n
+        per_agent[sender] += n
+    return reasons, per_agent
+
+
+def test_training_goes_on_through_a_virtual_agent_restart(tmp_path):
+    """Killed mid-training, the virtual agent restarts from its checkpoint: the weights version
+    never goes backwards, the gradients are back in step within a few steps, and the run ends.
+    Before updates named their step, the agents took the first update after the restart (made
+    without any gradient, the timeout's) for that of the step before: from then on the
+    virtual agent waited for each step's gradients while the agents sent the step before's,
+    and every update for the rest of the run was the timeout's, without a gradient in it."""
+    swarm, seen = training_under_way(tmp_path)
     swarm.bus.kill("virtual_agent")
     swarm.bus.at(swarm.bus.now + 0.3, lambda: swarm.restart("virtual_agent"))
     swarm.run(timeout=600)
@@ -358,9 +376,7 @@ def test_training_goes_on_through_a_virtual_agent_restart(tmp_path):
     assert swarm.world.finished
     assert seen.versions == sorted(seen.versions) and seen.versions[-1] > 8
     assert swarm.bus.procs["virtual_agent"].core.ledger.store.va.version == seen.versions[-1]
-    refused = Counter()
-    for key, n in swarm.bus.procs["virtual_agent"].counters.refused.items():
-        refused[key.split("|")[1]] += n  # class|sender|reason
+    _, refused = gradients_refused(swarm)
     assert len(refused) == 119 and max(refused.values()) <= 3, refused.most_common(3)  # a step or two lost
 
 
@@ -371,25 +387,11 @@ def test_a_frozen_virtual_agent_catches_up_on_the_steps_made_without_it(tmp_path
     without the update before) and waits for them no longer. Before, it took gradients of its
     oldest open step only and refused the rest as not owed, so every step of the backlog
     waited out the gradient timeout with nothing in it."""
-    cfg = SirlConfig.model_validate({"train": {"runs": 1, "t_max": 6}})
-    samples = sample_set.generate(0, cfg, "4", runs=2, steps=40, every=4)
-    from learning.schedule import sessions
-    from world.core import Plan
-
-    plan = Plan(samples, sessions(VARIANTS["sirl"], 4), 4, cfg.train.t_max)
-    swarm = build(load_shape("4"), "sirl", 4, 1, cfg=cfg, checkpoint=tmp_path / "va.pt", plan=plan)
-    seen = WeightsSeen(swarm.bus.keys)
-    swarm.bus.add("weights-tap", seen)
-    swarm.bus.run(lambda: len(seen.versions) > 8)
+    swarm, seen = training_under_way(tmp_path)
     swarm.bus.freeze("virtual_agent", 3.0)
     swarm.run(timeout=600)
     swarm.bus.run(lambda: False, timeout=30)
     assert swarm.world.finished and seen.versions == sorted(seen.versions)
-    reasons: Counter = Counter()
-    per_agent: Counter = Counter()
-    for key, n in swarm.bus.procs["virtual_agent"].counters.refused.items():
-        _, sender, why = key.split("|")
-        reasons[why] += n
-        per_agent[sender] += n
+    reasons, per_agent = gradients_refused(swarm)
     assert reasons["no gradient in time"] <= 119, reasons  # one step at most (before: 6 steps, 12 refused each)
     assert len(per_agent) == 119 and max(per_agent.values()) <= 4, reasons
