@@ -14,7 +14,17 @@ does nothing but count and put. CPU is every process's, the router's (this one) 
 /proc over `--steps` steps after `--warmup` steps, with the times an agent's threads went
 to sleep (each a wake-up; benchmarks/thread_cpu.py counts the same in a real swarm).
 
+How the priorities are keyed, to tell what the swarm's own keys cost the router
+(docs/scaling.md): `--coord exact` puts agent i's on `coord/<i>` and its neighbours subscribe
+to that key; `--coord wildcard` puts it on `coord/<i>/<i>` and they subscribe to `coord/<i>/*`,
+as a swarm's agents subscribe to `coord/<row>/<col>/*` for the sender's id. `--churn N`: each
+agent declares N subscriptions and withdraws N a step (keyed as `--coord`, from a pool of as
+many keys as agents that nobody puts on), as a swarm's agents follow their cells. `--anchor`:
+each agent also subscribes to its own priority's key, remote puts only (none come), which makes
+that key one of the router's resources.
+
   .venv/bin/python benchmarks/transport_floor.py [--agents 65 119 179] [--neighbours 4] [--steps 200] [--warmup 20]
+      [--coord exact|wildcard] [--churn N] [--anchor]
 """
 
 from __future__ import annotations
@@ -25,8 +35,9 @@ import os
 import sys
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from pathlib import Path
+from typing import NamedTuple
 
 import zenoh
 
@@ -56,18 +67,39 @@ def put(session: zenoh.Session, key: str, data: bytes) -> None:
     session.put(key, data, congestion_control=bus.BLOCK, express=False)  # as bus.Node.put
 
 
-def agent(endpoint: str, me: int, n: int, k: int, ready) -> None:
+class Keying(NamedTuple):
+    """How priorities are keyed (`--coord`, `--churn`, `--anchor`)."""
+
+    coord: str = "exact"
+    churn: int = 0
+    anchor: bool = False
+
+    def put_key(self, agent: int) -> str:
+        return f"floor/coord/{agent}" if self.coord == "exact" else f"floor/coord/{agent}/{agent}"
+
+    def sub_key(self, agent: int | str) -> str:
+        """A subscription to `agent`'s priority (or to a key of --churn's pool)."""
+        return f"floor/coord/{agent}" if self.coord == "exact" else f"floor/coord/{agent}/*"
+
+
+def agent(endpoint: str, me: int, n: int, k: int, keying: Keying, ready) -> None:
     """Priority once its tick and window are in, intent once its k neighbours' priorities are."""
     s = zenoh.open(bus.client_config(endpoint))
     lock = threading.Lock()
     have = {"tick": -1, "sense": -1}
     sent, acted = [-1], [-1]
     heard: Counter[int] = Counter()  # priorities heard, by step
+    churned: deque[zenoh.Subscriber] = deque()  # --churn: the subscriptions declared and not yet withdrawn
 
     def advance() -> None:
         t = have["tick"]
         if t == have["sense"] and sent[0] < t:
-            put(s, f"floor/coord/{me}", payload(t, COORD_B))
+            put(s, keying.put_key(me), payload(t, COORD_B))
+            for j in range(keying.churn):  # after the put, as a moving agent subscribes
+                pool = f"churn/{(me + 7 * t + j) % n}"  # n keys subscribed in turn, as a grid's cells are
+                churned.append(on(s, keying.sub_key(pool), lambda _: None))
+                if len(churned) > 2 * keying.churn:
+                    churned.popleft().undeclare()
             sent[0] = t
         if sent[0] == t and acted[0] < t and heard[t] >= k:
             put(s, f"floor/intent/{me}", payload(t, INTENT_B))
@@ -87,7 +119,10 @@ def agent(endpoint: str, me: int, n: int, k: int, ready) -> None:
 
     offsets = [d for j in range(1, k // 2 + 2) for d in (j, -j)][:k]
     subs = [on(s, f"floor/tick/{me}", arrived("tick")), on(s, f"floor/sense/{me}", arrived("sense"))]
-    subs += [on(s, f"floor/coord/{(me + d) % n}", arrived("coord")) for d in offsets]
+    subs += [on(s, keying.sub_key((me + d) % n), arrived("coord")) for d in offsets]
+    if keying.anchor:
+        ignore: zenoh.handlers.Callback[zenoh.Sample] = zenoh.handlers.Callback(lambda _: None, indirect=False)
+        subs.append(s.declare_subscriber(keying.put_key(me), ignore, allowed_origin=zenoh.Locality.REMOTE))
     ready.release()
     threading.Event().wait()  # until terminated
 
@@ -145,7 +180,10 @@ def sleeps(pids: list[int]) -> int:
     total = 0
     for pid in pids:
         for tid in os.listdir(f"/proc/{pid}/task"):
-            status = Path(f"/proc/{pid}/task/{tid}/status").read_text()
+            try:
+                status = Path(f"/proc/{pid}/task/{tid}/status").read_text()
+            except FileNotFoundError:  # a thread that ended since the listing (zenoh's come and go)
+                continue
             total += int(status.split("voluntary_ctxt_switches:")[1].split()[0])
     return total
 
@@ -164,13 +202,14 @@ def until(step: int, done, procs: list) -> None:
         time.sleep(0.01)
 
 
-def measure(n: int, k: int, steps: int, warmup: int) -> dict:
+def measure(n: int, k: int, steps: int, warmup: int, keying: Keying) -> dict:
     ctx = multiprocessing.get_context("forkserver")
     endpoint = f"tcp/127.0.0.1:{bus.free_port()}"
     with zenoh.open(bus.router_config([endpoint])):
         ready, go, done = ctx.Semaphore(0), ctx.Event(), ctx.Value("i", 0)
         procs = [
-            ctx.Process(target=agent, args=(endpoint, i, n, k, ready), name=f"agent-{i}", daemon=True) for i in range(n)
+            ctx.Process(target=agent, args=(endpoint, i, n, k, keying, ready), name=f"agent-{i}", daemon=True)
+            for i in range(n)
         ]
         procs.append(
             ctx.Process(target=pheromone_server, args=(endpoint, n, ready), name="pheromone-server", daemon=True)
@@ -212,13 +251,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--neighbours", type=int, default=4, help="priorities each agent waits for in a step")
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--warmup", type=int, default=20)
+    ap.add_argument("--coord", choices=["exact", "wildcard"], default="exact", help="how priorities are keyed")
+    ap.add_argument("--churn", type=int, default=0, help="subscriptions each agent declares and withdraws a step")
+    ap.add_argument("--anchor", action="store_true", help="each agent also subscribes to its own priority's key")
     args = ap.parse_args(argv)
     if args.neighbours < 0 or min(args.agents) <= args.neighbours:
         ap.error(f"--neighbours {args.neighbours}: between 0 and one less than the smallest --agents")
+    if args.churn < 0:
+        ap.error(f"--churn {args.churn}: at least 0")
+    keying = Keying(args.coord, args.churn, args.anchor)
     multiprocessing.set_forkserver_preload(["zenoh", "transport.bus"])
     print(machine(), "·", " ".join([sys.executable, *sys.argv]), flush=True)
     for n in args.agents:
-        r = measure(n, args.neighbours, args.steps, args.warmup)
+        r = measure(n, args.neighbours, args.steps, args.warmup, keying)
         print(
             f"  {n:5d} null agents, {args.neighbours} neighbours: {r['steps_per_s']:.2f} steps/s, "
             f"{r['cpu_ms_per_agent_step']:.3f} ms CPU per agent-step, all processes ("
