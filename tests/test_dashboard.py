@@ -198,6 +198,11 @@ def test_the_dashboard_in_a_browser(tmp_path):
             assert page.locator("#grid circle[data-id='18']").count() == 1
             assert page.locator("#grid circle[data-id='19']").count() == 1
             assert page.locator("#notes li", has_text="killed agent 5").count() == 1
+            assert page.get_attribute("link[rel='icon']", "href") == "data:,"  # no /favicon.ico to 404
+            for bad in ("0", "1001", "2.5"):  # refused on the page, saying why (it was silent)
+                page.fill("#add-count", bad)
+                page.click("#add-button")
+                assert page.locator("#notes li", has_text=f'add: "{bad}" is not a number of agents').count() == 1
 
             out = subprocess.run(
                 [PY, "-c", BAD_TICK.format(tests=str(ROOT / "tests"), name=swarm.name)],

@@ -231,8 +231,9 @@ function procRow(p) {
 }
 
 $("add-button").onclick = () => {
-  const count = Number($("add-count").value);
-  if (Number.isInteger(count) && count >= 1 && count <= 1000) send({op: "add", count});
+  const text = $("add-count").value, count = Number(text);
+  if (text !== "" && Number.isInteger(count) && count >= 1 && count <= 1000) send({op: "add", count});
+  else notes([`add: ${JSON.stringify(text)} is not a number of agents from 1 to 1000 (feed.Add's bound)`]);
 };
 
 function notes(lines) {
