@@ -4,15 +4,14 @@ Each host runs one router; the routers connect to each other, and every process 
 on a host connects to its own router (`--connect tcp/127.0.0.1:PORT`). The key expressions and
 the code do not change: zenoh routes between the routers.
 
-  python -m deploy.router --listen tcp/0.0.0.0:7447                               (first host)
-  python -m deploy.router --listen tcp/127.0.0.1:7447 --connect tcp/10.0.0.1:7447  (others)
   python -m deploy.router --swarm lab --credentials DIR --listen tls/127.0.0.1:7447 --connect tls/10.0.0.1:7447
+  python -m deploy.router --insecure --listen tcp/0.0.0.0:7447                     (a trusted network only)
 
 With `--credentials` (the swarm's directory, transport.credentials; ~/.sirl/<swarm> when a
 tls/ endpoint is given without it) the router takes mutual TLS on its tls/ endpoints with the
 `router` certificate and enforces the swarm's access-control policy (transport.acl) for agent
-ids below `--max-agents`. A router listening beyond loopback without credentials is refused
-unless `--insecure`.
+ids below `--max-agents`; the swarm is `--swarm`, else the one the credentials' CA was made
+for. A router listening beyond loopback without credentials is refused unless `--insecure`.
 
 It runs until Ctrl-C or SIGTERM. The router itself is a child process, `sirl-router`, which
 answers `swarmctl ps` of every swarm it routes (a queryable on `sirl/*/proc/router`); this
@@ -27,7 +26,6 @@ import multiprocessing
 import os
 import signal
 import sys
-import threading
 import time
 
 import zenoh
@@ -37,13 +35,18 @@ from deploy import supervise
 from transport import acl, bus, cli, credentials, wire
 
 RESTART_DELAY_S = 0.2  # between a router's death and its successor: the kernel frees the port
+POLL_S = 0.1  # how often the router and its supervisor look for a stopping signal
+STOP_S = 3.0  # a router not gone this long after its SIGTERM is killed
 
 
 class RouterConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
-    listen: str = Field(description="endpoint to listen on, e.g. tcp/0.0.0.0:7447")
+    listen: str = Field(description="endpoint to listen on, e.g. tls/127.0.0.1:7447")
     connect: str | None = Field(None, description="another host's router to connect to")
-    swarm: str = Field("swarm", description="with credentials: the swarm whose access-control policy it enforces")
+    swarm: str | None = Field(
+        None,
+        description="with credentials: the swarm whose access-control policy it enforces (default: the credentials' CA's)",
+    )
     credentials: str | None = Field(
         None,
         description="the swarm's credentials directory: mutual TLS and access control (default with tls/: ~/.sirl/<swarm>)",
@@ -58,8 +61,8 @@ class RouterConfig(BaseModel):
 
     @field_validator("swarm")
     @classmethod
-    def _swarm(cls, swarm: str) -> str:
-        return wire.check_swarm(swarm)
+    def _swarm(cls, swarm: str | None) -> str | None:
+        return None if swarm is None else wire.check_swarm(swarm)
 
     def secured(self) -> bool:
         return self.credentials is not None or any(e and e.startswith("tls/") for e in (self.listen, self.connect))
@@ -77,12 +80,19 @@ def security(cfg: RouterConfig) -> tuple[credentials.Identity | None, dict | Non
     for flag, e in (("--listen", cfg.listen), ("--connect", cfg.connect)):
         if e is not None and not e.startswith("tls/"):
             cli.fail(f"{flag} {e}: with credentials every endpoint is tls/")
-    where = cfg.credentials or credentials.default_dir(cfg.swarm)
+    if cfg.credentials is None and cfg.swarm is None:
+        cli.fail("a tls/ router: give --swarm NAME (its credentials in ~/.sirl/NAME) or --credentials DIR")
     try:
-        creds = credentials.Credentials(where)
+        creds = credentials.Credentials(cfg.credentials or credentials.default_dir(str(cfg.swarm)))
+        made_for = creds.swarm()
+        swarm = cfg.swarm or made_for
+        if swarm is None:
+            cli.fail(f"credentials: {creds.path(credentials.CA, 'crt')}: names no swarm; give --swarm NAME")
+        if made_for is not None and made_for != swarm:  # a CA reused for another swarm is allowed, but said
+            print(f"warning: --swarm {swarm}: {creds.dir} was made for swarm {made_for!r}", file=sys.stderr)
         # with the CA's key here, the routers' certificate also names the address this one listens on
         me = creds.router(credentials.router_names([cfg.listen])) if creds.has_ca() else creds.identity("router")
-        return me, acl.policy(cfg.swarm, cfg.max_agents)
+        return me, acl.policy(swarm, cfg.max_agents)
     except credentials.CredentialError as exc:
         cli.fail(str(exc))
 
@@ -104,14 +114,24 @@ def answer_proc(started: float):
     return on_query
 
 
+def stop_on_signals() -> list[int]:
+    """A list that SIGINT and SIGTERM append to, for a loop that polls it every POLL_S. Not an
+    Event: a handler runs between two bytecodes of the main thread, and one that took the
+    Event's lock while the main thread held it (inside Event.wait) would never return; and a
+    signal the kernel hands to one of zenoh's threads never wakes a main thread blocked on a
+    lock, so a router waiting in Event.wait() now and then outlived its SIGTERM."""
+    got: list[int] = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda signum, _: got.append(signum))
+    return got
+
+
 def serve(cfg: RouterConfig, up, supervisor: int, tls=None, access=None) -> None:
     """The router process: listen (failing at once if the address is taken or not this host's;
     connecting retries, in the background), answer `ps`, and end with its supervisor."""
     bus.watch_launcher(supervisor)
     bus.set_title("router")
-    started, stop = time.time(), threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    started, stopped = time.time(), stop_on_signals()
     zenoh.init_log_from_env_or("off")
     try:
         session = zenoh.open(bus.router_config([cfg.listen], [cfg.connect] if cfg.connect else [], tls, access))
@@ -122,7 +142,8 @@ def serve(cfg: RouterConfig, up, supervisor: int, tls=None, access=None) -> None
             f"{wire.ROOT}/*/proc/router", zenoh.handlers.Callback(answer_proc(started), indirect=False)
         )
         up.set()
-        stop.wait()
+        while not stopped:
+            time.sleep(POLL_S)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -130,17 +151,15 @@ def main(argv: list[str] | None = None) -> int:
     tls, access = security(cfg)  # refused here, before the router starts
     bus.set_title("router-supervisor")
     bus.raise_open_files()  # a socket per client; its router child inherits the limit
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stopped = stop_on_signals()
     ctx, budget = multiprocessing.get_context("fork"), supervise.Budget()  # no session here yet: safe
     router = None
     try:
-        while not stop.is_set():
+        while not stopped:
             up = ctx.Event()
             router = ctx.Process(target=serve, args=(cfg, up, os.getpid(), tls, access), name="router")
             router.start()
-            while router.is_alive() and not up.wait(0.1) and not stop.is_set():
+            while router.is_alive() and not up.wait(POLL_S) and not stopped:
                 pass
             if not up.is_set():  # it never listened: the address, not a crash (its error line is out)
                 router.join()
@@ -151,9 +170,9 @@ def main(argv: list[str] | None = None) -> int:
                     + (f", joining {cfg.connect} (retrying until it is up)" if cfg.connect else ""),
                     flush=True,
                 )
-            while router.is_alive() and not stop.wait(0.1):
-                pass
-            if stop.is_set():
+            while router.is_alive() and not stopped:
+                time.sleep(POLL_S)
+            if stopped:
                 break
             why = f"router (pid {router.pid}) exited (code {router.exitcode})"
             if not budget.spend():
@@ -164,7 +183,10 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if router is not None and router.is_alive():
             router.terminate()
-            router.join(3.0)
+            router.join(STOP_S)
+            if router.is_alive():  # else multiprocessing's exit would wait for it, and the port stay taken
+                router.kill()
+                router.join(STOP_S)
     return 0
 
 

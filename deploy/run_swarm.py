@@ -192,7 +192,7 @@ class RunConfig(SwarmSpec):
     listen: str | None = Field(
         None,
         description="also let the embedded router listen here for other hosts' "
-        "routers (python -m deploy.router), e.g. tcp/10.0.0.1:7447",
+        "routers (python -m deploy.router), e.g. tls/10.0.0.1:7447",
     )
     report: str = Field("out/run_swarm.json", description="JSON report; the PNG goes next to it")
     record: bool = Field(False, description="put the positions of every step in the report")
@@ -648,15 +648,16 @@ class Launcher:
         creds = prep.creds
         if cfg.connect:
             me = cfg.identity("tap-launcher")
-            self.endpoint, self.session = cfg.connect, zenoh.open(bus.client_config(cfg.connect, tls=me))
+            self.endpoint, self.session = cfg.connect, open_session(bus.client_config(cfg.connect, tls=me), cfg)
         else:  # with credentials: mutual TLS and the swarm's access-control policy (transport.acl)
             self.endpoint = f"{'tls' if creds else 'tcp'}/127.0.0.1:{bus.free_port()}"
-            self.session = zenoh.open(
+            self.session = open_session(
                 bus.router_config(
                     [self.endpoint] + ([cfg.listen] if cfg.listen else []),
                     tls=creds.identity(credentials.ROUTER) if creds else None,
                     access=acl.policy(cfg.swarm, cfg.max_agents) if creds else None,
-                )
+                ),
+                cfg,
             )
             bus.write_endpoint(cfg.swarm, self.endpoint, creds.dir if creds else None)
         self.state = Path(tempfile.mkdtemp(prefix=f"sirl-{cfg.swarm}-"))  # what restarted services go on from
@@ -996,6 +997,16 @@ class Launcher:
         if not self.cfg.connect:
             bus.endpoint_file(self.cfg.swarm).unlink(missing_ok=True)
         shutil.rmtree(self.state, ignore_errors=True)
+
+
+def open_session(config: zenoh.Config, cfg: RunConfig) -> zenoh.Session:
+    """The launcher's session (its router, or its client of --connect's); one error line if
+    zenoh refuses an endpoint (no port, an address not this host's, a port in use)."""
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as exc:
+        what = f"--connect {cfg.connect}" if cfg.connect else f"--listen {cfg.listen}" if cfg.listen else "the router"
+        cli.fail(f"{what}: {bus.zenoh_reason(exc)}")
 
 
 def launch(cfg: RunConfig, console: Console) -> dict:

@@ -112,6 +112,24 @@ REFUSED = {
     "swarmctl no swarm": (["-m", "deploy.swarmctl", "--swarm", SWARM, "ps"], f"error: swarm '{SWARM}': no --connect"),
     "load interval": (["-m", "deploy.load", "--interval", "0"], "error: --interval: Input should be greater than 0"),
     "router listen": (["-m", "deploy.router", "--listen", "garbage"], "error: --listen: a zenoh endpoint is"),
+    "router swarm": (  # it enforced swarm 'swarm''s policy
+        ["-m", "deploy.router", "--listen", "tls/127.0.0.1:7447"],
+        "error: a tls/ router: give --swarm NAME",
+    ),
+    "run_swarm listen port": (  # zenoh's refusal was a traceback
+        [
+            "deploy/run_swarm.py",
+            "--swarm",
+            SWARM,
+            "--shape",
+            "1",
+            "--listen",
+            "tls/127.0.0.1",
+            "--credentials",
+            "{tmp}/c",
+        ],
+        "error: --listen tls/127.0.0.1: invalid socket address",
+    ),
     "world shape": (["-m", "world", "--shape", "99"], "error: --shape '99': expected a paper digit"),
     "agent id": (["-m", "agent", "--id", "-1"], "error: --id: Input should be greater than or equal to 0 (got -1)"),
     "agent id beyond a tick's": (  # int32 ids: a larger one broke every tick it was placed on
@@ -460,3 +478,55 @@ def test_a_ctrl_c_during_a_fork_request_comes_once_it_is_sent():
             time.sleep(0.05)  # the handler has run by now
             done.append(True)
     assert done == [True] and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_a_router_that_does_not_stop_is_killed_and_its_supervisor_ends():
+    """SIGTERM to deploy.router stops its router child; one that is not gone within STOP_S
+    (here: frozen) is killed. Before, the supervisor returned and then waited for it for good
+    at exit (multiprocessing joins its children), and the port stayed taken."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    supervisor = subprocess.Popen(
+        [PY, "-m", "deploy.router", "--listen", endpoint], cwd=ROOT, stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert supervisor.stdout is not None and "router listening on" in supervisor.stdout.readline()
+        children = Path(f"/proc/{supervisor.pid}/task/{supervisor.pid}/children").read_text().split()
+        assert len(children) == 1, children
+        router = int(children[0])
+        os.kill(router, signal.SIGSTOP)  # a router that cannot act on its SIGTERM
+        supervisor.send_signal(signal.SIGTERM)
+        assert supervisor.wait(15) == 0
+        deadline = time.monotonic() + 5
+        while Path(f"/proc/{router}").exists() and "Z" not in Path(f"/proc/{router}/stat").read_text().split()[2]:
+            assert time.monotonic() < deadline, "the router outlived its supervisor"
+            time.sleep(0.1)
+    finally:
+        supervisor.kill()
+        supervisor.wait(5)
+
+
+def test_a_router_takes_its_swarm_from_its_credentials(tmp_path, capsys):
+    """deploy.router enforced the policy of swarm 'swarm' when --swarm was left out, whatever
+    the credentials: another swarm's agents never joined through it, and nothing said why."""
+    from deploy import router
+    from transport import credentials
+
+    where = str(credentials.Credentials(tmp_path / "lab").make("lab").dir)
+    listen = "tls/127.0.0.1:7447"
+
+    def policy_of(**given) -> dict:
+        _, access = router.security(router.RouterConfig(listen=listen, **given))
+        assert access is not None
+        return access
+
+    def swarms(access: dict) -> set[str]:
+        return {k.split("/")[1] for r in access["rules"] for k in r["key_exprs"] if k.startswith("sirl/")}
+
+    assert swarms(policy_of(credentials=where)) == {"lab"}
+    assert capsys.readouterr().err == ""
+    assert swarms(policy_of(credentials=where, swarm="lab2")) == {"lab2"}  # a CA reused, as run_swarm allows
+    assert capsys.readouterr().err == f"warning: --swarm lab2: {where} was made for swarm 'lab'\n"
+    with pytest.raises(SystemExit) as refused:
+        router.security(router.RouterConfig(listen=listen))
+    assert refused.value.code == 2
+    assert "give --swarm NAME" in capsys.readouterr().err

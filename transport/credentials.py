@@ -242,6 +242,13 @@ class Credentials:
                 return self.identity(subject)
         return self.identity(options[-1])
 
+    def swarm(self) -> str | None:
+        """The swarm this directory's CA was made for (its name, `sirl <swarm> CA`), None if it
+        names none."""
+        cns = self.certificate(CA).subject.get_attributes_for_oid(NameOID.COMMON_NAME)
+        name = str(cns[0].value) if cns else ""
+        return name[5:-3] if name.startswith("sirl ") and name.endswith(" CA") and len(name) > 8 else None
+
     # ------------------------------------------------------------ minting
 
     def has_ca(self) -> bool:
