@@ -5,8 +5,9 @@
 
 Every learned method is trained on "4" only (deploy.train, seed 0) and tested on the six
 paper shapes, next to the hand-set baselines, 5 seeded runs each. Reports (JSON) land in
-docs/reproduction/reports/, figures and README.md beside them. Trained checkpoints are
-reused when present, so a second run only re-evaluates.
+docs/reproduction/reports/, figures and README.md beside them. A training run already in
+--train-dir is resumed (deploy.train --resume): one cut short is finished, one made with other
+settings (another --rounds) is refused, and a finished one is only re-evaluated.
 """
 
 from __future__ import annotations
@@ -47,14 +48,18 @@ PAPER = {
 
 
 def ensure_trained(method: str, out: Path, rounds: int, gamma2: float | None = None) -> Path:
-    """The final checkpoint of a training run (it deploys the run's weight average), made if missing."""
+    """The final checkpoint of a training run (it deploys the run's weight average): made if
+    missing, else resumed, so that a run cut short is finished and one trained with other
+    settings (another --rounds) is refused, never taken as this one."""
     ckpt = out / "checkpoint.pt"
-    if not ckpt.exists():
-        argv = ["--method", method, "--out", str(out), "--rounds", str(rounds), "--quiet"]
-        if gamma2 is not None:
-            argv += ["--gamma2", str(gamma2)]
-        if trainer.main(argv) != 0:
-            raise SystemExit(f"training {method} failed")
+    argv = ["--method", method, "--out", str(out), "--rounds", str(rounds), "--quiet"]
+    if gamma2 is not None:
+        argv += ["--gamma2", str(gamma2)]
+    code = trainer.main(argv + (["--resume"] if ckpt.exists() else []))
+    if code == 130:
+        raise KeyboardInterrupt
+    if code != 0:
+        raise SystemExit(f"training {method} in {out} failed (above)")
     return ckpt
 
 
@@ -134,6 +139,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--train-dir", default="runs/repro")
     ap.add_argument("--out", default="docs/reproduction")
     args = ap.parse_args(argv)
+    try:
+        return reproduce(args)
+    except KeyboardInterrupt:
+        print(f"interrupted: a second run goes on from the training in {args.train_dir}", file=sys.stderr)
+        return 130
+
+
+def reproduce(args) -> int:
     out, train_dir = Path(args.out), Path(args.train_dir)
     (out / "reports").mkdir(parents=True, exist_ok=True)
     ckpts = {m: ensure_trained(m, train_dir / m, args.rounds) for m in LEARNED}

@@ -63,6 +63,28 @@ def configure(args) -> SirlConfig:
         raise ConfigError(cli.validation_line(exc, lambda loc: cli.flag(loc[-1:]))) from None
 
 
+def logged_before(log_path: Path, next_round: int) -> list[str]:
+    """The lines of a resumed run's log for the rounds its checkpoint holds. A missing log
+    starts again empty (the checkpoint is what resumes) and a last line cut short by a crash
+    is dropped; any other line that is not a round's record is refused, naming it."""
+    try:
+        lines = log_path.read_text().splitlines()
+    except FileNotFoundError:
+        return []
+    kept = []
+    for number, line in enumerate(lines, 1):
+        try:
+            row = json.loads(line)
+            done = int(row["round"])
+        except (ValueError, TypeError, KeyError):
+            if number == len(lines):
+                break
+            raise ConfigError(f"{log_path} line {number}: not a round's record ({line[:60]!r})") from None
+        if done < next_round:
+            kept.append(line)
+    return kept
+
+
 def train(args, console: Console) -> Path:
     cfg = configure(args)
     out = Path(args.out)
@@ -80,7 +102,7 @@ def train(args, console: Console) -> Path:
     trainer = Trainer(variant, cfg, samples, load_shape("4"), args.seed)
     if resumed is not None:
         trainer.brain, trainer.va, trainer.round, trainer.average = resumed
-        kept = [ln for ln in log_path.read_text().splitlines() if json.loads(ln)["round"] < trainer.round]
+        kept = logged_before(log_path, trainer.round)
         log_path.write_text("".join(ln + "\n" for ln in kept))
     else:
         log_path.write_text("")
@@ -98,6 +120,12 @@ def train(args, console: Console) -> Path:
         test_si = None
         while trainer.round < rounds:
             row = trainer.play_round()
+            if (name := checkpoint.not_finite(trainer.brain)) is not None:  # the last checkpoint stays
+                kept = f"{ckpt} holds the last round saved" if ckpt.exists() else "nothing was saved"
+                raise ConfigError(
+                    f"round {trainer.round}: {name} is not finite: the training diverged "
+                    f"(lower train.lr or the rewards); {kept}"
+                )
             if trainer.round % args.test_every == 0 or trainer.round == rounds:
                 row["test_si"] = test_si = trainer.test(runs=args.test_runs)
                 checkpoint.save(

@@ -130,7 +130,14 @@ def restore(path: str | Path, method: str | None = None, deployed: bool = True) 
         raise CheckpointError(
             f"checkpoint {path}: nets do not fit {variant.name} with {data['config'].net} ({_one_line(exc)})"
         ) from exc
+    if (name := not_finite(brain)) is not None:
+        raise CheckpointError(f"checkpoint {path}: {name} is not finite (a training that diverged)")
     return brain, variant, data
+
+
+def not_finite(brain: Brain) -> str | None:
+    """The first of the nets' parameters holding a NaN or an infinity, None if none does."""
+    return next((k for k, p in brain.trainable().items() if not torch.isfinite(p).all()), None)
 
 
 def _differences(then: SirlConfig, now: SirlConfig) -> str:

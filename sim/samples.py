@@ -109,7 +109,7 @@ def load(path: str | Path, cfg: SirlConfig) -> Samples:
     if samples.made_with != made_with(cfg):
         raise ValueError(
             f"sample set {path}: made with {samples.made_with}, this config has {made_with(cfg)} "
-            f"(remake it: python -m deploy.samples --out {path})"
+            "(give another --samples path, or move this one away: a missing set is made under this config)"
         )
     if len(samples) < cfg.train.runs:
         raise ValueError(

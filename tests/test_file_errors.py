@@ -95,6 +95,11 @@ REFUSED = {
         + ["--checkpoint", "{tmp}/listmethod.pt"],
         "error: checkpoint {tmp}/listmethod.pt: unknown method ['sirl']",
     ),
+    "evaluate a checkpoint of a training that diverged": (  # it ran, at SI 0.059
+        ["-m", "deploy.evaluate", "--method", "sirl", "--shape", "1", "--runs", "1", "--steps", "3"]
+        + ["--checkpoint", "{tmp}/nan.pt"],
+        "error: checkpoint {tmp}/nan.pt: v_e.2.bias is not finite (a training that diverged)",
+    ),
     "evaluate an empty checkpoint path": (
         [
             "-m",
@@ -146,6 +151,9 @@ def scratch(tmp_path_factory) -> Path:
     (tmp / "deep.json").write_text("[" * 100_000 + "]" * 100_000)
     bundled = torch.load(methods.get("sirl").checkpoint, weights_only=True)
     torch.save({**bundled, "method": ["sirl"]}, tmp / "listmethod.pt")
+    diverged = {k: p.clone() for k, p in bundled["average"]["params"].items()}
+    diverged["v_e.2.bias"][0] = float("nan")  # what a training with train.lr 1e30 saved
+    torch.save({**bundled, "average": {**bundled["average"], "params": diverged}}, tmp / "nan.pt")
     return tmp
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -277,3 +279,58 @@ def test_a_sample_set_smaller_than_a_round_is_refused_when_loaded(tmp_path):
     with pytest.raises(ValueError, match="two.npz: 2 samples; a round plays 16 \\(train.runs\\)"):
         sample_set.load(tmp_path / "two.npz", cfg)
     assert len(sample_set.load(tmp_path / "two.npz", cfg.model_copy(update={"train": TrainConfig(runs=2)}))) == 2
+
+
+def test_a_training_that_diverges_stops_with_an_error_and_saves_no_nan(tmp_path, capsys):
+    """deploy.train with train.lr 1e30 exited 0 with NaN weights saved (which evaluate ran)."""
+    from deploy import train as trainer
+
+    settings = {"train": {"runs": 4, "t_max": 10, "lr": 1e30}, "net": {"hidden": 32}}
+    (tmp_path / "cfg.json").write_text(json.dumps(settings))
+    cfg = SirlConfig.model_validate(settings)
+    sample_set.save(sample_set.generate(0, cfg, shape="4", runs=2, steps=24, every=4), tmp_path / "s.npz", 0)
+    argv = ["--method", "sirl", "--out", str(tmp_path / "run"), "--rounds", "2", "--config", str(tmp_path / "cfg.json")]
+    code = trainer.main([*argv, "--samples", str(tmp_path / "s.npz"), "--test-runs", "1", "--quiet"])
+    assert code == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert "error: round 1: " in err and "is not finite: the training diverged" in err, err
+    assert "nothing was saved" in err and not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+def test_a_resumed_log_keeps_its_rounds_drops_a_cut_line_and_names_a_bad_one(tmp_path):
+    from deploy.train import ConfigError, logged_before
+
+    log = tmp_path / "log.jsonl"
+    assert logged_before(log, 3) == []  # missing: the checkpoint is what resumes
+    rows = [json.dumps({"round": r}) for r in range(1, 5)]
+    log.write_text("\n".join(rows) + '\n{"round": 5, "eval_lo')  # a crash mid-line
+    assert logged_before(log, 3) == rows[:2]
+    log.write_text("\n".join([rows[0], "garbage", rows[1]]) + "\n")
+    with pytest.raises(ConfigError, match="log.jsonl line 2: not a round's record"):
+        logged_before(log, 3)
+
+
+def test_reproduce_never_takes_a_training_of_other_rounds_as_its_own(tmp_path, capsys):
+    """deploy.reproduce reused whatever checkpoint --train-dir held (cut short at round 10 of
+    40, or of --rounds 1 for a --rounds 1000 table) and wrote the README as if it were."""
+    from deploy import reproduce
+
+    cfg = SirlConfig.model_validate({"train": {"rounds": 1}})
+    brain = Brain(VARIANTS["sirl"].input_size, cfg.net)
+    va = FederalAverager.for_training(brain.trainable(), cfg.train)
+    average = WeightAverage({k: p.detach().clone() for k, p in brain.trainable().items()}, 0)
+    run = tmp_path / "sirl"
+    run.mkdir()
+    kwargs = {"method": "sirl", "cfg": cfg, "brain": brain, "va": va, "round": 1, "seed": 0, "command": "test"}
+    checkpoint.save(run / "checkpoint.pt", **kwargs, average=average)
+    with pytest.raises(SystemExit, match=f"training sirl in {run} failed"):
+        reproduce.ensure_trained("sirl", run, rounds=40)
+    assert "train.rounds 1 -> 40" in capsys.readouterr().err
+
+
+def test_a_sample_set_of_another_medium_is_refused_with_a_way_out(tmp_path):
+    """Its hint said `deploy.samples --out PATH`, which makes only sets of "4", under the default config."""
+    sample_set.save(sample_set.generate(0, SirlConfig(), shape="1", runs=1, steps=10, every=5), tmp_path / "s.npz", 0)
+    other = SirlConfig.model_validate({"medium": {"decay": 0.5}, "train": {"runs": 2}})
+    with pytest.raises(ValueError, match="give another --samples path, or move this one away"):
+        sample_set.load(tmp_path / "s.npz", other)
