@@ -23,6 +23,7 @@ from step.config import SirlConfig
 
 FORMAT = 3  # 2: the state's attractor offset is divided by net.offset_scale; 3: the weight average
 KEYS = {"format", "method", "config", "brain", "velocity", "version", "round", "seed", "command", "average"}
+BUS_COMMAND = "python -m virtual_agent"  # the command of a bus training's checkpoints (run_swarm.py --train)
 
 
 class CheckpointError(ValueError):
@@ -160,6 +161,10 @@ def resume(
     a checkpoint made with another method, config or seed (resuming it would silently train
     something else)."""
     brain, variant, data = restore(path, method, deployed=False)
+    if data["command"] == BUS_COMMAND:  # its rounds are the bus's (a sample each), not train.rounds of train.runs
+        raise CheckpointError(
+            f"checkpoint {path}: made by a training over the bus (run_swarm.py --train --resume goes on from it)"
+        )
     if data["config"] != cfg:
         raise CheckpointError(f"checkpoint {path}: trained with another config: {_differences(data['config'], cfg)}")
     if data["seed"] != seed:

@@ -334,3 +334,16 @@ def test_a_sample_set_of_another_medium_is_refused_with_a_way_out(tmp_path):
     other = SirlConfig.model_validate({"medium": {"decay": 0.5}, "train": {"runs": 2}})
     with pytest.raises(ValueError, match="give another --samples path, or move this one away"):
         sample_set.load(tmp_path / "s.npz", other)
+
+
+def test_deploy_train_does_not_resume_a_bus_training(tmp_path):
+    """A run_swarm.py --train checkpoint holds the swarm's config (train.rounds 1000, runs 16)
+    and the bus's rounds: deploy.train --resume went on from it as if it had trained them."""
+    tr = small_trainer(tmp_path)
+    cfg, path = tr.cfg, tmp_path / "bus.pt"
+    checkpoint.save(
+        path, method="sirl", cfg=cfg, brain=tr.brain, va=tr.va, round=2, seed=0, command=checkpoint.BUS_COMMAND
+    )
+    with pytest.raises(checkpoint.CheckpointError, match="made by a training over the bus"):
+        checkpoint.resume(path, "sirl", cfg, 0)
+    assert checkpoint.policy(path, "sirl").variant.name == "sirl"  # evaluated and served as before

@@ -83,7 +83,7 @@ class WeightStore:
             va=self.va,
             round=round,
             seed=self.seed,
-            command="python -m virtual_agent",
+            command=checkpoint.BUS_COMMAND,
         )
 
 
