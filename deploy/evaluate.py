@@ -8,7 +8,6 @@ a table on the terminal and a JSON report with the lower bounds of every start.
 from __future__ import annotations
 
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -237,4 +236,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    cli.exit_with(main, "interrupted: no report written")

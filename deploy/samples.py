@@ -5,8 +5,6 @@ python -m deploy.samples --seed 0 --out runs/samples-4.npz
 
 from __future__ import annotations
 
-import sys
-
 from sim import samples as sample_set
 from step.config import ConfigError, SirlConfig
 from transport import cli
@@ -40,4 +38,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    cli.exit_with(main, "interrupted: no sample set written")

@@ -530,3 +530,23 @@ def test_a_router_takes_its_swarm_from_its_credentials(tmp_path, capsys):
         router.security(router.RouterConfig(listen=listen))
     assert refused.value.code == 2
     assert "give --swarm NAME" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["-m", "deploy.evaluate", "--method", "dc", "--shape", "4", "--runs", "64", "--steps", "20000"],
+        ["-m", "deploy.samples", "--out", "{tmp}/s.npz", "--runs", "2000"],
+    ],
+    ids=["evaluate", "samples"],
+)
+def test_ctrl_c_of_a_long_command_is_one_line_and_130(tmp_path, argv):
+    """Both printed a KeyboardInterrupt traceback (deploy.train and run_swarm.py did not)."""
+    proc = start([a.format(tmp=tmp_path) for a in argv])
+    time.sleep(6)  # past the imports, into the runs
+    assert proc.poll() is None, proc.communicate()
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130, err
+    assert err.strip().splitlines()[-1].startswith("interrupted: no ") and "Traceback" not in err, err
+    assert list(tmp_path.iterdir()) == []

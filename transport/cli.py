@@ -34,6 +34,16 @@ class Parser(argparse.ArgumentParser):
         fail(message)
 
 
+def exit_with(main: Callable[[], int], interrupted: str = "interrupted") -> NoReturn:
+    """sys.exit(main()); a Ctrl-C ends it with status 130 and the line `interrupted`, not a traceback."""
+    try:
+        code = main()
+    except KeyboardInterrupt:
+        print(interrupted, file=sys.stderr)
+        code = 130
+    sys.exit(code)
+
+
 def flag(loc: tuple[int | str, ...]) -> str:
     """The option of a config field: ("steps",) is --steps, ("train", "rounds") --train.rounds."""
     return "--" + ".".join(str(part).replace("_", "-") for part in loc)
