@@ -25,6 +25,7 @@ import numpy as np  # noqa: E402
 from deploy import train as trainer  # noqa: E402
 from deploy.evaluate import evaluate  # noqa: E402
 from deploy.plots import plot_reports  # noqa: E402
+from learning import checkpoint  # noqa: E402
 from sim import methods  # noqa: E402
 from step.config import SirlConfig  # noqa: E402
 from step.shapes import PAPER_ORDER, load_shape  # noqa: E402
@@ -55,7 +56,16 @@ def ensure_trained(method: str, out: Path, rounds: int, gamma2: float | None = N
     argv = ["--method", method, "--out", str(out), "--rounds", str(rounds), "--quiet"]
     if gamma2 is not None:
         argv += ["--gamma2", str(gamma2)]
-    code = trainer.main(argv + (["--resume"] if ckpt.exists() else []))
+    if ckpt.exists():
+        args = trainer.parser().parse_args(argv)
+        try:
+            done = checkpoint.resume(ckpt, method, trainer.configure(args), args.seed)[2]
+        except (checkpoint.CheckpointError, trainer.ConfigError) as exc:
+            raise SystemExit(f"error: {exc}") from None
+        if done >= rounds:
+            return ckpt
+        argv.append("--resume")
+    code = trainer.main(argv)
     if code == 130:
         raise KeyboardInterrupt
     if code != 0:

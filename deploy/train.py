@@ -121,10 +121,10 @@ def train(args, console: Console) -> Path:
         while trainer.round < rounds:
             row = trainer.play_round()
             if (name := checkpoint.not_finite(trainer.brain)) is not None:  # the last checkpoint stays
-                kept = f"{ckpt} holds the last round saved" if ckpt.exists() else "nothing was saved"
+                saved = f"{ckpt} holds the last round saved" if ckpt.exists() else "nothing was saved"
                 raise ConfigError(
                     f"round {trainer.round}: {name} is not finite: the training diverged "
-                    f"(lower train.lr or the rewards); {kept}"
+                    f"(lower train.lr or the rewards); {saved}"
                 )
             if trainer.round % args.test_every == 0 or trainer.round == rounds:
                 row["test_si"] = test_si = trainer.test(runs=args.test_runs)

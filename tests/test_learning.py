@@ -310,7 +310,7 @@ def test_a_resumed_log_keeps_its_rounds_drops_a_cut_line_and_names_a_bad_one(tmp
         logged_before(log, 3)
 
 
-def test_reproduce_never_takes_a_training_of_other_rounds_as_its_own(tmp_path, capsys):
+def test_reproduce_never_takes_a_training_of_other_rounds_as_its_own(tmp_path):
     """deploy.reproduce reused whatever checkpoint --train-dir held (cut short at round 10 of
     40, or of --rounds 1 for a --rounds 1000 table) and wrote the README as if it were."""
     from deploy import reproduce
@@ -323,9 +323,9 @@ def test_reproduce_never_takes_a_training_of_other_rounds_as_its_own(tmp_path, c
     run.mkdir()
     kwargs = {"method": "sirl", "cfg": cfg, "brain": brain, "va": va, "round": 1, "seed": 0, "command": "test"}
     checkpoint.save(run / "checkpoint.pt", **kwargs, average=average)
-    with pytest.raises(SystemExit, match=f"training sirl in {run} failed"):
+    with pytest.raises(SystemExit, match="trained with another config: train.rounds 1 -> 40"):
         reproduce.ensure_trained("sirl", run, rounds=40)
-    assert "train.rounds 1 -> 40" in capsys.readouterr().err
+    assert reproduce.ensure_trained("sirl", run, rounds=1) == run / "checkpoint.pt"  # finished: taken as it is
 
 
 def test_a_sample_set_of_another_medium_is_refused_with_a_way_out(tmp_path):
