@@ -12,11 +12,20 @@ hand, hand a host the ones it needs, or look at them.
 
 from __future__ import annotations
 
+import argparse
 import sys
 
 from cryptography.x509.oid import NameOID
 
 from transport import cli, credentials, wire
+
+
+def san(text: str) -> str:
+    """An argparse type: a name for the routers' certificate (transport.credentials.san_name)."""
+    try:
+        return credentials.san_name(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def parser() -> cli.Parser:
@@ -25,10 +34,14 @@ def parser() -> cli.Parser:
     ap.add_argument("--dir", help="credentials directory (default: ~/.sirl/<swarm>)")
     sub = ap.add_subparsers(dest="op", required=True)
     make = sub.add_parser("make", help="the CA (if missing) and every role's certificate that is missing")
-    make.add_argument("--san", action="append", default=[], help="an address or name the routers are dialled at")
+    make.add_argument(
+        "--san", action="append", default=[], type=san, help="an address or name the routers are dialled at"
+    )
     issue = sub.add_parser("issue", help="a new certificate and key for each subject (router, a role, agent-<id>)")
     issue.add_argument("subjects", nargs="+")
-    issue.add_argument("--san", action="append", default=[], help="router: one more address or name it is dialled at")
+    issue.add_argument(
+        "--san", action="append", default=[], type=san, help="router: one more address or name it is dialled at"
+    )
     export = sub.add_parser("export", help="copy ca.crt and the subjects' pairs to another directory")
     export.add_argument("--to", required=True)
     export.add_argument("subjects", nargs="+")

@@ -48,6 +48,10 @@ REFUSED = {
         CRED + ["--dir", "{tmp}/file.txt", "make"],
         "error: credentials: {tmp}/file.txt: not a directory",
     ),
+    "issue a router name no client can dial": (  # it was written into the router's certificate
+        CRED + ["--dir", "{tmp}/creds", "issue", "router", "--san", "not_a*name"],
+        "error: argument --san: 'not_a*name' is neither an IP address nor a host name",
+    ),
     "show none": (
         CRED + ["--dir", "{tmp}/empty", "show"],
         "error: credentials: {tmp}/empty: no certificates there (*.crt)",

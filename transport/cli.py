@@ -35,7 +35,7 @@ class Parser(argparse.ArgumentParser):
 
 
 def exit_with(main: Callable[[], int], interrupted: str = "interrupted") -> NoReturn:
-    """sys.exit(main()); a Ctrl-C ends it with status 130 and the line `interrupted`, not a traceback."""
+    """sys.exit(main()); a Ctrl-C ends it with status 130 and one line, `interrupted`, not a traceback."""
     try:
         code = main()
     except KeyboardInterrupt:

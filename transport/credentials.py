@@ -116,13 +116,31 @@ def _name(cn: str) -> x509.Name:
     return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)])
 
 
+HOST_NAME = re.compile(
+    r"(?=.{1,253}$)[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*"
+)
+
+
+def san_name(name: str) -> str:
+    """`name` if a client can dial a router at it (an IP address or a host name), else ValueError:
+    a certificate naming anything else (`not_a*name`) would match no address it is dialled at."""
+    with contextlib.suppress(ValueError):
+        return str(ipaddress.ip_address(name))
+    if not HOST_NAME.fullmatch(name):
+        raise ValueError(f"{name!r} is neither an IP address nor a host name")
+    return name
+
+
 def _san(names: Iterable[str]) -> list[x509.GeneralName]:
     out: list[x509.GeneralName] = []
     for n in dict.fromkeys(names):
         try:
             out.append(x509.IPAddress(ipaddress.ip_address(n)))
         except ValueError:
-            out.append(x509.DNSName(n))
+            try:
+                out.append(x509.DNSName(san_name(n)))
+            except ValueError as exc:
+                raise CredentialError(f"credentials: the router's names: {exc}") from None
     return out
 
 

@@ -233,7 +233,7 @@ function procRow(p) {
 $("add-button").onclick = () => {
   const text = $("add-count").value, count = Number(text);
   if (text !== "" && Number.isInteger(count) && count >= 1 && count <= 1000) send({op: "add", count});
-  else notes([`add: ${JSON.stringify(text)} is not a number of agents from 1 to 1000 (feed.Add's bound)`]);
+  else notes([`add: ${JSON.stringify(text)} is not a number of agents from 1 to 1000`]);
 };
 
 function notes(lines) {
