@@ -37,6 +37,7 @@ ROUTER, OPERATOR, OBSERVER = "router", "operator", "observer"
 SERVICES = ("world", "pheromone_server", "virtual_agent")
 ROLES = (ROUTER, *SERVICES, OPERATOR, OBSERVER)  # made with the directory; agents on demand
 AGENT = re.compile(r"agent-(0|[1-9][0-9]*)")
+CA_NAME = ("sirl ", " CA")  # a swarm's CA is called "sirl <swarm> CA" (Credentials.swarm reads it back)
 LOOPBACK = ("127.0.0.1", "::1", "localhost")
 CA_DAYS, LEAF_DAYS = 3650, 825
 OPERATOR_TAPS = ("tap-launcher", "tap-ctl", "tap-dashboard")  # taps that act on the swarm (ctl)
@@ -265,7 +266,8 @@ class Credentials:
         names none."""
         cns = self.certificate(CA).subject.get_attributes_for_oid(NameOID.COMMON_NAME)
         name = str(cns[0].value) if cns else ""
-        return name[5:-3] if name.startswith("sirl ") and name.endswith(" CA") and len(name) > 8 else None
+        swarm = name.removeprefix(CA_NAME[0]).removesuffix(CA_NAME[1])
+        return swarm if swarm and name == f"{CA_NAME[0]}{swarm}{CA_NAME[1]}" else None
 
     # ------------------------------------------------------------ minting
 
@@ -291,7 +293,7 @@ class Credentials:
     def _make_ca(self, swarm: str) -> None:
         _private_dir(self.dir)
         key = ec.generate_private_key(ec.SECP256R1())
-        cert = _ca_certificate(key, f"sirl {swarm} CA")
+        cert = _ca_certificate(key, f"{CA_NAME[0]}{swarm}{CA_NAME[1]}")
         _write(self.path(CA, "key"), _pem_key(key), 0o600)
         _write(self.path(CA, "crt"), cert.public_bytes(serialization.Encoding.PEM), 0o644)
 
