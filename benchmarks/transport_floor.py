@@ -70,9 +70,9 @@ def put(session: zenoh.Session, key: str, data: bytes) -> None:
 class Keying(NamedTuple):
     """How priorities are keyed (`--coord`, `--churn`, `--anchor`)."""
 
-    coord: str = "exact"
-    churn: int = 0
-    anchor: bool = False
+    coord: str
+    churn: int
+    anchor: bool
 
     def put_key(self, agent: int) -> str:
         return f"floor/coord/{agent}" if self.coord == "exact" else f"floor/coord/{agent}/{agent}"

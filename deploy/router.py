@@ -119,7 +119,8 @@ def stop_on_signals() -> list[int]:
     Event: a handler runs between two bytecodes of the main thread, and one that took the
     Event's lock while the main thread held it (inside Event.wait) would never return; and a
     signal the kernel hands to one of zenoh's threads never wakes a main thread blocked on a
-    lock, so a router waiting in Event.wait() now and then outlived its SIGTERM."""
+    lock. (A router waiting in Event.wait() was seen to outlive its SIGTERM, about one stop in
+    eight with an agent connected; which of the two it was is not known.)"""
     got: list[int] = []
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda signum, _: got.append(signum))
